@@ -1,0 +1,1 @@
+"""Where preferences come from (oracles) and where they are kept (the label store)."""

@@ -1,0 +1,696 @@
+"""The durable home of every label: an embedded SQLite file, no server to run.
+
+A human's time is never lost (DESIGN.md, invariant 4), so every write here is one SQLite
+transaction in WAL mode with ``synchronous=FULL``: when a method returns, its rows are on
+disk and survive a crash of this process (or a power cut) — that is what lets a gRPC
+handler acknowledge a label only after :meth:`LabelStore.add_comparison` returns. A request
+id makes a submission idempotent, so a client that retries after a lost reply cannot add a
+label twice. Segments are stored alongside, because a label without the clips it compares is
+useless to the reward model once the segment buffer has evicted them.
+
+One connection serves all threads under a lock: gRPC handlers and the reward model share a
+store, and SQLite allows one writer at a time anyway. Several *processes* may open the same
+file too (SQLite's file locks and a busy timeout serialise them), though a run normally has
+one owner.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sqlite3
+import threading
+import time
+import zipfile
+import zlib
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from prefdist.labels.choice import Choice, validate_mu
+from prefdist.queries.segments import Segment, SegmentTruth
+
+# Written into the SQLite header so that a foreign database is recognised before we touch it.
+APPLICATION_ID = int.from_bytes(b"pfds", "big")
+# Bump on any schema change and add a migration from the previous version in _open_schema.
+SCHEMA_VERSION = 1
+# Level 6 (zlib's default) gets Atari frames to a few percent of their raw size; higher
+# levels cost several times the CPU for a little more.
+_ZLIB_LEVEL = 6
+# Another process holding the write lock (a second tool on the same file) makes us wait, not fail.
+_BUSY_TIMEOUT_S = 30.0
+
+_SCHEMA = """
+CREATE TABLE segments (
+    id TEXT PRIMARY KEY,
+    obs BLOB NOT NULL,
+    acts BLOB NOT NULL,
+    true_rewards BLOB NOT NULL,
+    render_state BLOB NOT NULL,
+    info TEXT NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE TABLE comparisons (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    request_id TEXT UNIQUE NOT NULL,
+    query_id TEXT,
+    left_id TEXT NOT NULL REFERENCES segments(id),
+    right_id TEXT NOT NULL REFERENCES segments(id),
+    choice INTEGER NOT NULL CHECK (choice IN (1, 2, 3, 4)),
+    mu_left REAL,
+    mu_right REAL,
+    labeller TEXT NOT NULL,
+    source TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    CHECK (left_id <> right_id),
+    CHECK ((choice = 4) = (mu_left IS NULL AND mu_right IS NULL))
+);
+CREATE INDEX comparisons_created_at ON comparisons(created_at);
+CREATE TABLE meta (
+    key TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+"""
+
+_COMPARISON_COLUMNS = (
+    "id, request_id, query_id, left_id, right_id, choice, mu_left, mu_right, labeller, source,"
+    " created_at"
+)
+_INCOMPARABLE = int(Choice.INCOMPARABLE)
+_REQUIRED_FIELDS = frozenset({"left_id", "right_id", "choice", "labeller", "source", "request_id"})
+_OPTIONAL_FIELDS = frozenset({"query_id", "mu"})
+
+
+@dataclass(frozen=True)
+class ComparisonRecord:
+    """One stored label, as every reader (reward model, statistics, gRPC replies) sees it.
+
+    ``seq`` is the store's sequence number: strictly increasing in commit order and never
+    reused, so a reader can poll for new labels with ``comparisons(since_seq=last_seq)``.
+    ``mu`` is ``None`` exactly when ``choice`` is ``INCOMPARABLE``.
+    """
+
+    seq: int
+    request_id: str
+    query_id: str | None
+    left_id: str
+    right_id: str
+    choice: Choice
+    mu: tuple[float, float] | None
+    labeller: str
+    source: str
+    created_at: float
+
+
+@dataclass(frozen=True)
+class _NewComparison:
+    """A submission that has passed every check that does not need the database."""
+
+    left_id: str
+    right_id: str
+    choice: Choice
+    mu: tuple[float, float] | None
+    labeller: str
+    source: str
+    request_id: str
+    query_id: str | None
+
+
+@dataclass(frozen=True)
+class _SegmentRow:
+    id: str
+    obs: bytes
+    acts: bytes
+    true_rewards: bytes
+    render_state: bytes
+    info: str
+
+
+class LabelStore:
+    """Segments, comparisons between them, and run state, in one SQLite file.
+
+    Open it with a path (created if absent); use it as a context manager or call
+    :meth:`close`. All methods are safe to call from any thread.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        self._lock = threading.RLock()
+        self._closed = False
+        try:
+            self._conn = sqlite3.connect(
+                self.path,
+                timeout=_BUSY_TIMEOUT_S,
+                check_same_thread=False,
+                isolation_level=None,  # we issue BEGIN/COMMIT ourselves
+            )
+        except sqlite3.Error as e:
+            raise ValueError(f"cannot open label store {self.path!r}: {e}") from None
+        try:
+            self._open_schema()
+        except BaseException:
+            self._conn.close()
+            raise
+
+    # ----------------------------------------------------------------------------- lifecycle
+
+    def _open_schema(self) -> None:
+        conn = self._conn
+        try:
+            # Read-only probes first: a file that is not ours must not be modified at all.
+            app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            n_objects = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
+        except sqlite3.DatabaseError as e:
+            raise ValueError(f"{self.path!r} is not a readable SQLite database: {e}") from None
+        fresh = app_id == 0 and version == 0 and n_objects == 0
+        if not fresh:
+            self._check_version(app_id, version)
+        mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        if mode not in ("wal", "memory"):
+            raise ValueError(f"label store {self.path!r}: cannot switch to WAL (got {mode!r})")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        if fresh:
+            with self._transaction():
+                # Re-check under the write lock: another process may have created it meanwhile.
+                app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+                version = conn.execute("PRAGMA user_version").fetchone()[0]
+                if app_id == 0 and version == 0:
+                    for statement in _SCHEMA.split(";"):
+                        if statement.strip():
+                            conn.execute(statement)
+                    # Header pragmas are part of the transaction: a crash leaves no half schema.
+                    conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
+                    conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                else:
+                    self._check_version(app_id, version)
+
+    def _check_version(self, app_id: int, version: int) -> None:
+        if app_id != APPLICATION_ID:
+            raise ValueError(
+                f"{self.path!r} is a SQLite database but not a prefdist label store"
+                f" (application_id {app_id:#x}, expected {APPLICATION_ID:#x})"
+            )
+        if version > SCHEMA_VERSION:
+            raise ValueError(
+                f"label store {self.path!r} has schema version {version}, newer than the"
+                f" {SCHEMA_VERSION} this prefdist understands; upgrade prefdist to open it"
+            )
+        if version < SCHEMA_VERSION:
+            raise ValueError(
+                f"label store {self.path!r} has schema version {version}, which this prefdist"
+                f" (version {SCHEMA_VERSION}) cannot migrate"
+            )
+
+    def close(self) -> None:
+        """Close the file; later calls raise. Closing twice is harmless."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._conn.close()
+
+    def __enter__(self) -> LabelStore:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"LabelStore({self.path!r}{', closed' if self._closed else ''})"
+
+    @contextmanager
+    def _connection(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"label store {self.path!r} is closed")
+            yield self._conn
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction: all of it commits (and is fsynced) or none of it does.
+
+        IMMEDIATE takes the write lock up front, so a second process waits at BEGIN rather
+        than failing half-way with SQLITE_BUSY.
+        """
+        with self._connection() as conn:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+                conn.execute("COMMIT")
+            except BaseException:
+                # SQLite rolls back by itself after some errors; a second ROLLBACK would fail.
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+
+    # ------------------------------------------------------------------------------ segments
+
+    def put_segment(self, seg: Segment) -> None:
+        """Store ``seg``; storing the same segment again is a no-op.
+
+        Raises ValueError if a *different* segment with the same id is already stored: ids
+        are references from comparisons, so a silent overwrite would change old labels'
+        meaning.
+        """
+        self.put_segments([seg])
+
+    def put_segments(self, segments: Iterable[Segment]) -> int:
+        """Store many segments in one transaction (one fsync); return how many were new.
+
+        All or nothing: if any segment conflicts with a stored one, none is stored.
+        """
+        # Compression is the expensive part; do it before taking the lock.
+        rows = [(seg, _encode_segment(seg)) for seg in segments]
+        if not rows:
+            return 0
+        now = time.time()
+        new = 0
+        with self._transaction() as conn:
+            for seg, row in rows:
+                stored = conn.execute(
+                    "SELECT obs, acts, true_rewards, render_state, info FROM segments WHERE id = ?",
+                    (row.id,),
+                ).fetchone()
+                if stored is not None:
+                    if not _same_segment(stored, seg, row.info):
+                        raise ValueError(
+                            f"segment {row.id!r} is already stored with different content;"
+                            " segment ids must be unique"
+                        )
+                    continue
+                conn.execute(
+                    "INSERT INTO segments (id, obs, acts, true_rewards, render_state, info,"
+                    " created_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        row.id,
+                        row.obs,
+                        row.acts,
+                        row.true_rewards,
+                        row.render_state,
+                        row.info,
+                        now,
+                    ),
+                )
+                new += 1
+        return new
+
+    def get_segment(self, segment_id: str) -> Segment:
+        """The stored segment, arrays bit-for-bit as put (dtype and shape included)."""
+        with self._connection() as conn:
+            row = conn.execute(
+                "SELECT obs, acts, true_rewards, render_state, info FROM segments WHERE id = ?",
+                (segment_id,),
+            ).fetchone()
+        if row is None:
+            raise KeyError(f"segment {segment_id!r} is not in the label store")
+        obs, acts, rewards, render_state, info = row
+        return Segment(
+            obs=_load_array(obs),
+            acts=_load_array(acts),
+            truth=SegmentTruth(_load_array(rewards), _load_arrays(render_state)),
+            id=segment_id,
+            info=json.loads(info),
+        )
+
+    def has_segment(self, segment_id: str) -> bool:
+        with self._connection() as conn:
+            row = conn.execute("SELECT 1 FROM segments WHERE id = ?", (segment_id,)).fetchone()
+        return row is not None
+
+    def segment_count(self) -> int:
+        with self._connection() as conn:
+            return conn.execute("SELECT count(*) FROM segments").fetchone()[0]
+
+    # --------------------------------------------------------------------------- comparisons
+
+    def add_comparison(
+        self,
+        *,
+        left_id: str,
+        right_id: str,
+        choice: Choice,
+        labeller: str,
+        source: str,
+        request_id: str,
+        query_id: str | None = None,
+        mu: tuple[float, float] | None = None,
+    ) -> tuple[ComparisonRecord, bool]:
+        """Record one label durably; return ``(record, created)``.
+
+        ``mu`` defaults to ``choice.mu``; an explicit one allows soft labels and must lie on
+        the simplex (it is refused for ``INCOMPARABLE``, which has no μ).
+
+        Idempotent by ``request_id``: if a label with that id is already stored, nothing is
+        written and the *original* record comes back with ``created=False``, even when this
+        call's other fields differ — the first answer wins, so a client retrying after a lost
+        reply always sees what was actually stored. Checks that need no database (types,
+        empty strings, μ, ``left_id == right_id``) run before that lookup, so a malformed
+        retry is still an error.
+
+        Raises ValueError for a malformed field and KeyError for an unknown segment id, each
+        naming the field or id; on any error nothing is written.
+        """
+        item = _check_comparison(
+            left_id=left_id,
+            right_id=right_id,
+            choice=choice,
+            labeller=labeller,
+            source=source,
+            request_id=request_id,
+            query_id=query_id,
+            mu=mu,
+        )
+        with self._transaction() as conn:
+            return self._insert_comparison(conn, item, time.time())
+
+    def add_comparisons(
+        self, items: Sequence[Mapping[str, Any]]
+    ) -> list[tuple[ComparisonRecord, bool]]:
+        """:meth:`add_comparison` for many labels in one transaction and one fsync.
+
+        Each item is a mapping of :meth:`add_comparison`'s keyword arguments. Group commit
+        lets a server answer many concurrent submissions for the price of one disk flush.
+        All or nothing: if any item is invalid the error names its index and none is written.
+        Items repeating a request id (stored earlier, or earlier in ``items``) come back as
+        the original record with ``created=False``.
+        """
+        checked: list[_NewComparison] = []
+        for i, raw in enumerate(items):
+            with _item_context(i, raw):
+                if not isinstance(raw, Mapping):
+                    raise ValueError(f"must be a mapping of field names, got {type(raw).__name__}")
+                unknown = set(raw) - _REQUIRED_FIELDS - _OPTIONAL_FIELDS
+                if unknown:
+                    raise ValueError(f"unknown field(s) {sorted(unknown)}")
+                missing = _REQUIRED_FIELDS - set(raw)
+                if missing:
+                    raise ValueError(f"missing field(s) {sorted(missing)}")
+                checked.append(_check_comparison(**raw))
+        if not checked:
+            return []
+        now = time.time()
+        results: list[tuple[ComparisonRecord, bool]] = []
+        with self._transaction() as conn:
+            for i, item in enumerate(checked):
+                with _item_context(i, item):
+                    results.append(self._insert_comparison(conn, item, now))
+        return results
+
+    def _insert_comparison(
+        self, conn: sqlite3.Connection, item: _NewComparison, now: float
+    ) -> tuple[ComparisonRecord, bool]:
+        existing = conn.execute(
+            f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id = ?",
+            (item.request_id,),
+        ).fetchone()
+        if existing is not None:
+            return _record(existing), False
+        for field_name, segment_id in (("left_id", item.left_id), ("right_id", item.right_id)):
+            found = conn.execute("SELECT 1 FROM segments WHERE id = ?", (segment_id,)).fetchone()
+            if found is None:
+                raise KeyError(
+                    f"{field_name}: segment {segment_id!r} is not in the label store;"
+                    " store the segment before labelling it"
+                )
+        mu_left, mu_right = item.mu if item.mu is not None else (None, None)
+        try:
+            cursor = conn.execute(
+                "INSERT INTO comparisons (request_id, query_id, left_id, right_id, choice,"
+                " mu_left, mu_right, labeller, source, created_at)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    item.request_id,
+                    item.query_id,
+                    item.left_id,
+                    item.right_id,
+                    int(item.choice),
+                    mu_left,
+                    mu_right,
+                    item.labeller,
+                    item.source,
+                    now,
+                ),
+            )
+        except sqlite3.IntegrityError as e:  # the checks above should make this unreachable
+            raise ValueError(
+                f"comparison {item.request_id!r} violates the store's schema: {e}"
+            ) from None
+        seq = cursor.lastrowid
+        assert seq is not None
+        record = ComparisonRecord(
+            seq=seq,
+            request_id=item.request_id,
+            query_id=item.query_id,
+            left_id=item.left_id,
+            right_id=item.right_id,
+            choice=item.choice,
+            mu=item.mu,
+            labeller=item.labeller,
+            source=item.source,
+            created_at=now,
+        )
+        return record, True
+
+    def get_comparison_by_request(self, request_id: str) -> ComparisonRecord | None:
+        """The label stored under ``request_id``, so a server can answer a retry it already took."""
+        with self._connection() as conn:
+            row = conn.execute(
+                f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id = ?",
+                (request_id,),
+            ).fetchone()
+        return None if row is None else _record(row)
+
+    def comparisons(
+        self,
+        *,
+        since_seq: int = 0,
+        limit_recent: int | None = None,
+        include_incomparable: bool = True,
+    ) -> list[ComparisonRecord]:
+        """Labels with ``seq > since_seq``, oldest first.
+
+        ``limit_recent`` keeps only the newest N after filtering (the paper's Atari predictor
+        trains on the latest 3,000 labels); ``include_incomparable=False`` drops labels with no
+        μ, which the reward model cannot train on.
+        """
+        if limit_recent is not None and limit_recent < 0:
+            raise ValueError(f"limit_recent must be >= 0 or None, got {limit_recent}")
+        where = "id > ?" + ("" if include_incomparable else f" AND choice != {_INCOMPARABLE}")
+        sql = f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE {where}"
+        params: tuple[int, ...] = (since_seq,)
+        if limit_recent is None:
+            sql += " ORDER BY id"
+        else:
+            sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT ?) ORDER BY id"
+            params = (since_seq, limit_recent)
+        with self._connection() as conn:
+            rows = conn.execute(sql, params).fetchall()
+        return [_record(row) for row in rows]
+
+    def comparison_count(self, include_incomparable: bool = True) -> int:
+        sql = "SELECT count(*) FROM comparisons"
+        if not include_incomparable:
+            sql += f" WHERE choice != {_INCOMPARABLE}"
+        with self._connection() as conn:
+            return conn.execute(sql).fetchone()[0]
+
+    def counts_by_labeller(self) -> dict[str, int]:
+        """Labels per labeller, incomparable ones included (they cost the labeller as much)."""
+        with self._connection() as conn:
+            rows = conn.execute(
+                "SELECT labeller, count(*) FROM comparisons GROUP BY labeller ORDER BY labeller"
+            ).fetchall()
+        return dict(rows)
+
+    # ---------------------------------------------------------------------------------- meta
+
+    def set_meta(self, key: str, value: str) -> None:
+        """Durably record a piece of run state (e.g. the label schedule's position) for resume."""
+        if not isinstance(key, str) or not key:
+            raise ValueError(f"meta key must be a non-empty string, got {key!r}")
+        if not isinstance(value, str):
+            raise ValueError(f"meta {key!r}: value must be a string, got {type(value).__name__}")
+        with self._transaction() as conn:
+            conn.execute(
+                "INSERT INTO meta (key, value) VALUES (?, ?)"
+                " ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+                (key, value),
+            )
+
+    def get_meta(self, key: str, default: str | None = None) -> str | None:
+        with self._connection() as conn:
+            row = conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if row is None else row[0]
+
+
+# ---------------------------------------------------------------------------------- helpers
+
+
+def _check_comparison(
+    *,
+    left_id: str,
+    right_id: str,
+    choice: Choice,
+    labeller: str,
+    source: str,
+    request_id: str,
+    query_id: str | None = None,
+    mu: tuple[float, float] | None = None,
+) -> _NewComparison:
+    for name, value in (
+        ("request_id", request_id),
+        ("left_id", left_id),
+        ("right_id", right_id),
+        ("labeller", labeller),
+        ("source", source),
+    ):
+        if not isinstance(value, str) or not value:
+            raise ValueError(f"{name} must be a non-empty string, got {value!r}")
+    if query_id is not None and (not isinstance(query_id, str) or not query_id):
+        raise ValueError(f"query_id must be a non-empty string or None, got {query_id!r}")
+    if left_id == right_id:
+        raise ValueError(f"left_id and right_id are the same segment {left_id!r}")
+    if not isinstance(choice, Choice):
+        raise ValueError(f"choice must be a Choice, got {choice!r}")
+    if mu is None:
+        mu = choice.mu
+    elif choice is Choice.INCOMPARABLE:
+        raise ValueError(f"mu must be None for an INCOMPARABLE choice, got {mu!r}")
+    else:
+        try:
+            mu = validate_mu(mu)
+        except ValueError as e:
+            raise ValueError(f"mu: {e}") from None
+    return _NewComparison(
+        left_id=left_id,
+        right_id=right_id,
+        choice=choice,
+        mu=mu,
+        labeller=labeller,
+        source=source,
+        request_id=request_id,
+        query_id=query_id,
+    )
+
+
+@contextmanager
+def _item_context(index: int, item: object) -> Iterator[None]:
+    """Prefix an error with which batch item caused it, keeping its type (ValueError/KeyError)."""
+    try:
+        yield
+    except (ValueError, KeyError) as e:
+        if isinstance(item, Mapping):
+            request_id = item.get("request_id")
+        else:
+            request_id = getattr(item, "request_id", None)
+        message = e.args[0] if e.args else repr(e)
+        raise type(e)(f"comparison #{index} (request_id={request_id!r}): {message}") from None
+
+
+def _record(row: tuple[Any, ...]) -> ComparisonRecord:
+    seq, request_id, query_id, left_id, right_id, choice, mu_left, mu_right, *rest = row
+    labeller, source, created_at = rest
+    return ComparisonRecord(
+        seq=seq,
+        request_id=request_id,
+        query_id=query_id,
+        left_id=left_id,
+        right_id=right_id,
+        choice=Choice(choice),
+        mu=None if mu_left is None else (float(mu_left), float(mu_right)),
+        labeller=labeller,
+        source=source,
+        created_at=created_at,
+    )
+
+
+def _dump_array(segment_id: str, name: str, value: object) -> bytes:
+    buf = io.BytesIO()
+    try:
+        np.save(buf, np.asarray(value), allow_pickle=False)
+    except ValueError as e:  # object arrays: pickling would make the store unsafe to open
+        raise ValueError(f"segment {segment_id!r}: cannot store {name}: {e}") from None
+    return zlib.compress(buf.getvalue(), _ZLIB_LEVEL)
+
+
+def _dump_arrays(segment_id: str, arrays: Mapping[str, np.ndarray]) -> bytes:
+    """The layout of ``np.savez`` (a zip of ``<key>.npy``), written by hand: ``np.savez(**d)``
+    would mistake a key named ``file`` or ``allow_pickle`` for its own arguments, and only
+    recent numpy lets it refuse object arrays."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for key, value in arrays.items():
+            # A fixed timestamp keeps the bytes a function of the arrays alone.
+            entry = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with zf.open(entry, "w", force_zip64=True) as f:
+                try:
+                    np.lib.format.write_array(f, np.asarray(value), allow_pickle=False)
+                except ValueError as e:
+                    raise ValueError(
+                        f"segment {segment_id!r}: cannot store render_state[{key!r}]: {e}"
+                    ) from None
+    return zlib.compress(buf.getvalue(), _ZLIB_LEVEL)
+
+
+def _load_array(blob: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(zlib.decompress(blob)), allow_pickle=False)
+
+
+def _load_arrays(blob: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(zlib.decompress(blob)), allow_pickle=False) as npz:
+        return {key: npz[key] for key in npz.files}
+
+
+def _dump_info(segment_id: str, info: Mapping[str, float | int | str]) -> str:
+    try:
+        return json.dumps(dict(info), sort_keys=True, allow_nan=True)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"segment {segment_id!r}: info is not JSON-serialisable: {e}") from None
+
+
+def _encode_segment(seg: Segment) -> _SegmentRow:
+    if not isinstance(seg, Segment):
+        raise ValueError(f"expected a Segment, got {type(seg).__name__}")
+    return _SegmentRow(
+        id=seg.id,
+        obs=_dump_array(seg.id, "obs", seg.obs),
+        acts=_dump_array(seg.id, "acts", seg.acts),
+        true_rewards=_dump_array(seg.id, "true rewards", seg.truth.rewards),
+        render_state=_dump_arrays(seg.id, seg.truth.render_state),
+        info=_dump_info(seg.id, seg.info),
+    )
+
+
+def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
+    # Bitwise, so NaNs and -0.0 compare as stored: "the same segment" means the same bytes.
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def _same_segment(stored: tuple[bytes, bytes, bytes, bytes, str], seg: Segment, info: str) -> bool:
+    """Compare decoded arrays, not blobs: compressed bytes may differ across zlib builds."""
+    obs, acts, rewards, render_state, stored_info = stored
+    # Re-dump so that both sides are in the same canonical form (and NaN equals NaN).
+    if json.dumps(json.loads(stored_info), sort_keys=True) != info:
+        return False
+    old_render = _load_arrays(render_state)
+    new_render = seg.truth.render_state
+    if list(old_render) != list(new_render):
+        return False
+    pairs = [
+        (_load_array(obs), seg.obs),
+        (_load_array(acts), seg.acts),
+        (_load_array(rewards), seg.truth.rewards),
+        *((old_render[k], new_render[k]) for k in old_render),
+    ]
+    return all(_same_array(a, np.asarray(b)) for a, b in pairs)

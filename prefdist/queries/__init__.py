@@ -1,0 +1,1 @@
+"""Segments, the buffer they wait in, query selection and the label schedule."""
