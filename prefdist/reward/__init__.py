@@ -1,0 +1,1 @@
+"""Reward predictors, the ensemble that fits them to preferences, and its normalisation."""

@@ -1,0 +1,379 @@
+"""Fitting the reward ensemble to comparisons, with every trick of Section 2.2.3.
+
+* Bradley-Terry cross-entropy over summed segment rewards (Eq. 1), with a
+  ``random_response`` chance (paper: 10%) that the labeller answered uniformly at random, so
+  predicted probabilities stay within [ε/2, 1 - ε/2].
+* Ties are μ = (0.5, 0.5); incomparable pairs never enter the data.
+* Each member trains on |D| comparisons drawn with replacement. Labels arrive online, so the
+  draw is the online bootstrap: every comparison gets a Poisson(1) count per member when it
+  arrives (the limit of |D| draws with replacement). A count of zero, which happens with
+  probability exactly 1/e, puts the comparison in that member's validation set: the paper's
+  "1/e of the data held out per member" is this out-of-bag fraction. With ``bootstrap`` off,
+  each member holds out an explicit random ``holdout_fraction`` instead.
+* L2 regularisation whose coefficient, per member, rises when validation loss exceeds 1.5x
+  the training loss and falls when it drops below 1.1x.
+* Optional cap on how many recent labels are trained on (Atari: the last 3,000).
+* Ablations: ``objective="target"`` regresses summed rewards on true segment returns (MSE);
+  one member is "no ensemble"; ``adaptive_l2=False, l2=0`` with dropout is "no regularisation".
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from prefdist.labels.choice import validate_mu
+from prefdist.reward.model import RewardModel
+
+OBJECTIVES = ("preference", "target")
+
+
+@dataclass
+class FitConfig:
+    """Reward-fitting hyperparameters; every paper trick is on by default."""
+
+    objective: str = "preference"
+    random_response: float = 0.1
+    bootstrap: bool = True
+    holdout_fraction: float = 1 / math.e  # only used with bootstrap off
+    adaptive_l2: bool = True
+    l2: float = 1e-3  # initial coefficient (fixed when adaptive_l2 is off)
+    l2_bounds: tuple[float, float] = (1.1, 1.5)  # target range of validation / training loss
+    l2_step: float = 1.25  # multiplicative adjustment per fit round
+    l2_limits: tuple[float, float] = (1e-7, 10.0)
+    max_labels: int | None = None
+    lr: float = 1e-3
+    batch_size: int = 64
+    eval_max: int = 2048  # comparisons per member used to estimate training/validation loss
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if not 0.0 <= self.random_response < 1.0:
+            raise ValueError(f"random_response must be in [0, 1), got {self.random_response}")
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        lo, hi = self.l2_bounds
+        if not 0 < lo < hi:
+            raise ValueError(f"l2_bounds must satisfy 0 < low < high, got {self.l2_bounds}")
+        if self.l2 < 0 or self.l2_step <= 1:
+            raise ValueError(f"need l2 >= 0 and l2_step > 1, got {self.l2}, {self.l2_step}")
+        if self.max_labels is not None and self.max_labels < 1:
+            raise ValueError(f"max_labels must be positive or None, got {self.max_labels}")
+        if self.batch_size < 1 or self.lr <= 0:
+            raise ValueError("batch_size and lr must be positive")
+
+
+@dataclass
+class FitStats:
+    """What one fit round did, per member where it says so."""
+
+    comparisons: int
+    steps: int
+    seconds: float
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    val_accuracy: list[float] = field(default_factory=list)
+    l2: list[float] = field(default_factory=list)
+
+    @property
+    def loss_ratio(self) -> list[float]:
+        return [v / t if t > 0 else math.nan for v, t in zip(self.val_loss, self.train_loss,
+                                                               strict=True)]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "loss_ratio": self.loss_ratio}
+
+
+def preference_probability(returns: torch.Tensor, random_response: float) -> torch.Tensor:
+    """P̂[σ¹ ≻ σ²] and P̂[σ² ≻ σ¹] from summed rewards ``(..., 2)`` (Eq. 1), assuming the
+    labeller answers uniformly at random with probability ``random_response``."""
+    return (1.0 - random_response) * torch.softmax(returns, dim=-1) + random_response / 2.0
+
+
+def adapt_l2(l2: float, train_loss: float, val_loss: float, config: FitConfig) -> float:
+    """One step of the paper's rule: keep validation loss within ``l2_bounds`` times the
+    training loss by raising the coefficient when the model overfits and lowering it when
+    it underfits. Undefined losses (an empty validation set) leave it unchanged."""
+    if not (train_loss > 0 and math.isfinite(val_loss)):
+        return l2
+    lo, hi = config.l2_bounds
+    ratio = val_loss / train_loss
+    if ratio > hi:
+        l2 *= config.l2_step
+    elif ratio < lo:
+        l2 /= config.l2_step
+    return float(np.clip(l2, *config.l2_limits))
+
+
+class _Growable:
+    """An append-only array that doubles its storage, so adds are amortised O(1)."""
+
+    def __init__(self, item_shape: tuple[int, ...], dtype: np.dtype) -> None:
+        self.data = np.zeros((16, *item_shape), dtype=dtype)
+        self.size = 0
+
+    def append(self, item: np.ndarray) -> int:
+        if self.size == len(self.data):
+            bigger = np.zeros((2 * len(self.data), *self.data.shape[1:]), dtype=self.data.dtype)
+            bigger[: self.size] = self.data[: self.size]
+            self.data = bigger
+        self.data[self.size] = item
+        self.size += 1
+        return self.size - 1
+
+    def view(self) -> np.ndarray:
+        return self.data[: self.size]
+
+
+class ComparisonDataset:
+    """Labelled comparisons with their segments, and each member's bootstrap counts.
+
+    Segments are stored once however many comparisons use them. ``weights`` holds, per member
+    and comparison, how often the comparison appears in that member's training sample; zero
+    means it is in that member's validation set.
+    """
+
+    def __init__(self, members: int, bootstrap: bool, holdout_fraction: float,
+                 rng: np.random.Generator) -> None:
+        self.members = members
+        self.bootstrap = bootstrap
+        self.holdout_fraction = holdout_fraction
+        self.rng = rng
+        self._seg_index: dict[str, int] = {}
+        self._obs: _Growable | None = None
+        self._acts: _Growable | None = None
+        self._returns = _Growable((), np.dtype(np.float64))
+        self._left = _Growable((), np.dtype(np.int64))
+        self._right = _Growable((), np.dtype(np.int64))
+        self._mu = _Growable((2,), np.dtype(np.float32))
+        self._weights = _Growable((members,), np.dtype(np.float32))
+        self.new_obs: list[np.ndarray] = []  # segments' observations not yet in input stats
+
+    def __len__(self) -> int:
+        return self._left.size
+
+    def has_segment(self, segment_id: str) -> bool:
+        return segment_id in self._seg_index
+
+    def add_segment(self, segment_id: str, obs: np.ndarray, acts: np.ndarray,
+                    true_return: float | None = None) -> None:
+        """Keep a segment's observations and actions (and, for oracle labels, its true return,
+        which only the "target" ablation trains on). Adding a known id is a no-op."""
+        if segment_id in self._seg_index:
+            return
+        obs, acts = np.asarray(obs), np.asarray(acts)
+        if self._obs is None or self._acts is None:
+            self._obs = _Growable(obs.shape, obs.dtype)
+            self._acts = _Growable(acts.shape, acts.dtype)
+        if obs.shape != self._obs.data.shape[1:] or acts.shape != self._acts.data.shape[1:]:
+            raise ValueError(
+                f"segment {segment_id}: obs {obs.shape} / acts {acts.shape} differ from earlier "
+                f"segments' {self._obs.data.shape[1:]} / {self._acts.data.shape[1:]}"
+            )
+        self._obs.append(obs)
+        self._acts.append(acts)
+        self.new_obs.append(obs)
+        self._returns.append(np.float64(math.nan if true_return is None else true_return))
+        self._seg_index[segment_id] = self._obs.size - 1
+
+    def add_comparison(self, left_id: str, right_id: str, mu: Sequence[float]) -> None:
+        mu = validate_mu(mu)
+        for side, sid in (("left", left_id), ("right", right_id)):
+            if sid not in self._seg_index:
+                raise KeyError(f"comparison names unknown {side} segment {sid!r}: add it first")
+        if left_id == right_id:
+            raise ValueError(f"a comparison needs two different segments, got {left_id!r} twice")
+        if self.bootstrap:
+            w = self.rng.poisson(1.0, size=self.members)
+        else:
+            w = (self.rng.random(self.members) >= self.holdout_fraction).astype(np.float32)
+        self._left.append(np.int64(self._seg_index[left_id]))
+        self._right.append(np.int64(self._seg_index[right_id]))
+        self._mu.append(np.asarray(mu, dtype=np.float32))
+        self._weights.append(w.astype(np.float32))
+
+    # Views of the stored arrays: index with comparison indices from ``active``.
+    def active(self, max_labels: int | None) -> np.ndarray:
+        n = len(self)
+        start = 0 if max_labels is None else max(0, n - max_labels)
+        return np.arange(start, n)
+
+    @property
+    def weights(self) -> np.ndarray:  # (n, members)
+        return self._weights.view()
+
+    @property
+    def mu(self) -> np.ndarray:  # (n, 2)
+        return self._mu.view()
+
+    def pair_arrays(self, comp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For comparison indices of any shape ``s``: obs ``(*s, 2, k, ...)``, acts likewise,
+        true returns ``(*s, 2)``."""
+        assert self._obs is not None and self._acts is not None
+        segs = np.stack([self._left.view()[comp], self._right.view()[comp]], axis=-1)
+        return self._obs.view()[segs], self._acts.view()[segs], self._returns.view()[segs]
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "seg_ids": list(self._seg_index),
+            "left": self._left.view().copy(),
+            "right": self._right.view().copy(),
+            "mu": self.mu.copy(),
+            "weights": self.weights.copy(),
+        }
+
+
+class RewardFitter:
+    """Trains a :class:`RewardModel`'s members on a growing :class:`ComparisonDataset`."""
+
+    def __init__(self, model: RewardModel, config: FitConfig | None = None,
+                 seed: int = 0) -> None:
+        self.model = model
+        self.config = config or FitConfig()
+        self.data = ComparisonDataset(
+            model.members, self.config.bootstrap, self.config.holdout_fraction,
+            np.random.default_rng(seed),
+        )
+        self.l2 = np.full(model.members, self.config.l2, dtype=np.float64)
+        self.optimizer = torch.optim.Adam(model.nets.parameters(), lr=self.config.lr)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.rounds = 0
+        self.skipped_incomparable = 0
+
+    # -- data ---------------------------------------------------------------------------------
+    def add_segment(self, segment_id: str, obs: np.ndarray, acts: np.ndarray,
+                    true_return: float | None = None) -> None:
+        self.data.add_segment(segment_id, obs, acts, true_return)
+
+    def add_comparison(self, left_id: str, right_id: str, mu: Sequence[float] | None) -> bool:
+        """Add a labelled pair; ``mu=None`` (incomparable) is dropped, as in the paper.
+        Returns whether the comparison entered the data."""
+        if mu is None:
+            self.skipped_incomparable += 1
+            return False
+        self.data.add_comparison(left_id, right_id, mu)
+        return True
+
+    # -- losses -------------------------------------------------------------------------------
+    def _per_comparison_loss(self, comp: torch.Tensor | np.ndarray, per_member: bool
+                             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Loss and correctness of each comparison: shape ``(members, b)`` each.
+
+        ``comp`` is ``(members, b)`` indices when ``per_member``, else ``(b,)`` shared."""
+        comp_np = np.asarray(comp)
+        obs, acts, true_ret = self.data.pair_arrays(comp_np)
+        ret = self.model.nets(
+            torch.as_tensor(obs), torch.as_tensor(acts), per_member=per_member
+        ).sum(dim=-1)  # (members, b, 2)
+        mu = torch.as_tensor(self.data.mu[comp_np])  # (members, b, 2) or (b, 2)
+        if self.config.objective == "target":
+            target = torch.as_tensor(true_ret, dtype=torch.float32)
+            if torch.isnan(target).any():
+                raise ValueError(
+                    "the 'target' objective needs true segment returns, which only oracle "
+                    "labels carry; this data has comparisons without them"
+                )
+            loss = (ret - target).pow(2).mean(dim=-1)
+        else:
+            prob = preference_probability(ret, self.config.random_response)
+            loss = -(mu * torch.log(prob)).sum(dim=-1)
+        pred_left = ret[..., 0] > ret[..., 1]
+        decided = mu[..., 0] != mu[..., 1]
+        correct = torch.where(decided, (pred_left == (mu[..., 0] > mu[..., 1])).float(),
+                              torch.full_like(loss, math.nan))
+        return loss, correct
+
+    # -- training -----------------------------------------------------------------------------
+    def train(self, epochs: float = 1.0) -> FitStats:
+        """Train every member for ``epochs`` passes over its bootstrap sample of the current
+        (capped) data, then adapt the L2 coefficients from training vs validation loss."""
+
+        active = self.data.active(self.config.max_labels)
+        if len(active) == 0:
+            raise ValueError("no comparisons to fit: label some pairs first (incomparable "
+                             "answers are not trained on)")
+        start = time.perf_counter()
+        if self.data.new_obs:
+            self.model.nets.update_input_stats(torch.as_tensor(np.concatenate(self.data.new_obs)))
+            self.data.new_obs.clear()
+        weights = torch.as_tensor(self.data.weights[active].T.copy())  # (members, n)
+        empty = weights.sum(dim=1) == 0
+        weights[empty] = 1.0  # a member whose sample is empty trains on all (tiny data only)
+        bs = self.config.batch_size
+        steps = max(1, math.ceil(epochs * len(active) / bs))
+        l2 = torch.as_tensor(self.l2, dtype=torch.float32)
+        self.model.nets.train()
+        for _ in range(steps):
+            pick = torch.multinomial(weights, bs, replacement=True, generator=self.generator)
+            loss, _ = self._per_comparison_loss(active[pick.numpy()], per_member=True)
+            total = loss.mean(dim=1).sum() + (l2 * self.model.nets.l2_penalty()).sum()
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
+        self.model.nets.eval()
+        stats = self._evaluate_members(active)
+        stats.steps, stats.seconds = steps, time.perf_counter() - start
+        self.rounds += 1
+        return stats
+
+    @torch.no_grad()
+    def _evaluate_members(self, active: np.ndarray) -> FitStats:
+        """Training and validation loss per member (no penalty, eval mode) and L2 update."""
+        w = self.data.weights[active]  # (n, members)
+        stats = FitStats(comparisons=len(active), steps=0, seconds=0.0)
+        rng = np.random.default_rng(self.rounds)
+        for m in range(self.model.members):
+            train_idx = active[w[:, m] > 0]
+            val_idx = active[w[:, m] == 0]
+            losses = []
+            for idx in (train_idx, val_idx):
+                if len(idx) > self.config.eval_max:
+                    idx = rng.choice(idx, self.config.eval_max, replace=False)
+                if len(idx) == 0:
+                    losses.append((math.nan, math.nan))
+                    continue
+                loss, correct = self._per_comparison_loss(idx, per_member=False)
+                acc = correct[m][~torch.isnan(correct[m])]
+                losses.append((loss[m].mean().item(),
+                               acc.mean().item() if len(acc) else math.nan))
+            (train_loss, _), (val_loss, val_acc) = losses
+            stats.train_loss.append(train_loss)
+            stats.val_loss.append(val_loss)
+            stats.val_accuracy.append(val_acc)
+            if self.config.adaptive_l2:
+                self.l2[m] = adapt_l2(self.l2[m], train_loss, val_loss, self.config)
+        stats.l2 = self.l2.tolist()
+        return stats
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "l2": self.l2.copy(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "rng": self.data.rng.bit_generator.state,
+            "rounds": self.rounds,
+            "data": self.data.state(),
+        }
+
+
+@torch.no_grad()
+def preference_accuracy(model: RewardModel, left_obs: np.ndarray, left_acts: np.ndarray,
+                        right_obs: np.ndarray, right_acts: np.ndarray,
+                        mu: np.ndarray) -> float:
+    """Fraction of decided comparisons (μ not a tie) on which r̂ summed over each segment
+    prefers the segment the labeller preferred."""
+    mu = np.asarray(mu, dtype=np.float64)
+    left = model.predict(left_obs, left_acts).sum(axis=-1)
+    right = model.predict(right_obs, right_acts).sum(axis=-1)
+    decided = mu[:, 0] != mu[:, 1]
+    if not decided.any():
+        raise ValueError("no decided comparisons (all ties) to measure accuracy on")
+    return float(np.mean((left > right)[decided] == (mu[:, 0] > mu[:, 1])[decided]))
