@@ -1,0 +1,227 @@
+"""The paper's env modifications as Gymnasium wrappers, and the oracle's reward functions.
+
+:class:`HideReward` is invariant 1 made structural: it is the outermost wrapper of every env
+:func:`prefdist.envs.tasks.make_env` builds, and whatever the agent steps gets reward 0.0 and
+an ``info`` holding only the two prefdist keys. The oracle's reward rides in
+``info[TRUE_REWARD_KEY]`` for the segment recorder; every other info entry is dropped, because
+MuJoCo's ``reward_forward``/``x_velocity`` (and Atari's ``lives``, or an ``episode`` return
+from ``RecordEpisodeStatistics``) would hand the agent its reward by another door.
+
+:class:`NoTermination` removes agent-dependent episode ends (Appendix A: termination "encodes
+information about the task"), marking instead each step on which the env would have ended the
+episode, so that the oracle can charge a penalty the agent has to learn from preferences.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
+
+# Set by NoTermination on every step: True where the env would have ended the episode
+# (fallen over, pole down). Only oracle rewards read it; HideReward strips it from what the
+# agent sees, since it is exactly the termination signal Appendix A removes.
+UNHEALTHY_KEY = "prefdist.unhealthy"
+
+OracleRewardFn = Callable[[gym.Env, Any, float, Mapping[str, Any]], float]
+"""``(env, obs, env_reward, info) -> oracle reward`` for one step; ``env`` is the wrapped env
+below :class:`HideReward`, ``info`` the step's full info (MuJoCo v5 reward terms included)."""
+
+
+def _info_term(info: Mapping[str, Any], key: str, base: str) -> float:
+    try:
+        return float(info[key])
+    except KeyError:
+        raise KeyError(
+            f"oracle reward {base!r} needs info[{key!r}], which this env does not report "
+            f"(info keys: {sorted(info)}); pick another oracle for this task"
+        ) from None
+
+
+def env_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """The env's own reward: for tasks whose reward has no hidden terms (Pendulum, generic ids,
+    InvertedPendulum's survive bonus, InvertedDoublePendulum's distance/velocity penalties,
+    which a viewer can see)."""
+    return float(reward)
+
+
+def forward_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """Swimmer, HalfCheetah: forward velocity only; the control cost is dropped (A.1)."""
+    return _info_term(info, "reward_forward", "forward")
+
+
+def reacher_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """Reacher: negative fingertip-target distance only; the control cost is dropped (A.1)."""
+    return _info_term(info, "reward_dist", "reacher")
+
+
+def healthy_forward_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """Hopper, Walker2d, Ant: forward velocity plus the healthy bonus while healthy.
+
+    Dropped: the control cost (torques are invisible, A.1) and, for Ant, the contact cost: it
+    is a penalty on contact *forces* (``cfrc_ext``), just as invisible in a clip as torques,
+    and tiny anyway (weight 5e-4). The original rl-teacher Ant oracle also used the forward
+    term alone. v5 already pays ``reward_survive`` only while healthy; the explicit check
+    keeps that true for envs made with a different ``healthy_reward`` convention.
+    """
+    forward = _info_term(info, "reward_forward", "healthy_forward")
+    if info.get(UNHEALTHY_KEY, False):
+        return forward
+    return forward + _info_term(info, "reward_survive", "healthy_forward")
+
+
+BASE_ORACLE_REWARDS: dict[str, OracleRewardFn] = {
+    "env": env_reward,
+    "forward": forward_reward,
+    "reacher": reacher_reward,
+    "healthy_forward": healthy_forward_reward,
+}
+"""Oracle reward functions by the name a :class:`~prefdist.envs.tasks.TaskSpec` uses."""
+
+
+@dataclass(frozen=True)
+class OracleReward:
+    """A named base reward minus ``termination_penalty`` on every unhealthy step.
+
+    A picklable value (not a closure) so that an env factory can travel to a Ray actor.
+    The penalty applies only where :class:`NoTermination` marked the step unhealthy.
+    """
+
+    base: str = "env"
+    termination_penalty: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.base not in BASE_ORACLE_REWARDS:
+            raise ValueError(
+                f"unknown oracle reward {self.base!r}; known: {sorted(BASE_ORACLE_REWARDS)}"
+            )
+        if not np.isfinite(self.termination_penalty) or self.termination_penalty < 0:
+            raise ValueError(
+                f"termination_penalty must be finite and >= 0, got {self.termination_penalty}"
+            )
+
+    def __call__(self, env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+        value = BASE_ORACLE_REWARDS[self.base](env, obs, reward, info)
+        if info.get(UNHEALTHY_KEY, False):
+            value -= self.termination_penalty
+        return value
+
+
+def render_state(env: gym.Env) -> dict[str, np.ndarray]:
+    """Copies of what a renderer needs to redraw ``env`` as it is now.
+
+    MuJoCo: ``qpos``/``qvel`` (``set_state`` plus a forward pass reproduces the frame).
+    Classic control (Pendulum, MountainCar, ...): the ``state`` vector their ``render`` draws.
+    Anything else: empty; such tasks need another way to be shown (e.g. frames for Atari).
+    """
+    base = env.unwrapped
+    data = getattr(base, "data", None)
+    if data is not None and hasattr(data, "qpos") and hasattr(data, "qvel"):
+        return {
+            "qpos": np.array(data.qpos, dtype=np.float64),
+            "qvel": np.array(data.qvel, dtype=np.float64),
+        }
+    state = getattr(base, "state", None)
+    if isinstance(state, np.ndarray) or (
+        isinstance(state, tuple | list) and all(isinstance(x, int | float) for x in state)
+    ):
+        return {"state": np.array(state, dtype=np.float64)}
+    return {}
+
+
+class HideReward(gym.Wrapper):
+    """Reward 0.0 to the agent; the oracle's reward and render state go into ``info``.
+
+    ``info`` after ``reset`` is ``{RENDER_STATE_KEY: ...}``; after ``step`` it is
+    ``{TRUE_REWARD_KEY: float, RENDER_STATE_KEY: ...}``, plus only the keys listed in
+    ``keep_info`` (default none): every other key is dropped, since env info commonly carries
+    reward terms. Render state describes the state the returned observation was taken in.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        oracle_reward: OracleRewardFn = env_reward,
+        *,
+        keep_info: Collection[str] = (),
+    ) -> None:
+        super().__init__(env)
+        self.oracle_reward = oracle_reward
+        self.keep_info = frozenset(keep_info)
+        forbidden = self.keep_info & {TRUE_REWARD_KEY, RENDER_STATE_KEY, UNHEALTHY_KEY}
+        if forbidden:
+            raise ValueError(f"keep_info may not name prefdist's own keys: {sorted(forbidden)}")
+
+    def _kept(self, info: Mapping[str, Any]) -> dict[str, Any]:
+        if not self.keep_info:
+            return {}
+        return {k: v for k, v in info.items() if k in self.keep_info}
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        out = self._kept(info)
+        out[RENDER_STATE_KEY] = render_state(self.env)
+        return obs, out
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        true_reward = float(self.oracle_reward(self.env, obs, float(reward), info))
+        out = self._kept(info)
+        out[TRUE_REWARD_KEY] = true_reward
+        out[RENDER_STATE_KEY] = render_state(self.env)
+        return obs, 0.0, terminated, truncated, out
+
+
+class NoTermination(gym.Wrapper):
+    """Never ends an episode early; marks ``info[UNHEALTHY_KEY]`` on steps that would have.
+
+    Put it outside the ``TimeLimit`` so episodes last exactly the time limit. Envs with a v5
+    ``terminate_when_unhealthy`` kwarg (Hopper, Walker2d, Ant) should be made with it False,
+    and are judged by their ``is_healthy``; envs without one (InvertedPendulum,
+    InvertedDoublePendulum) have their ``terminated`` swallowed and keep stepping, which
+    MuJoCo allows: their termination test is recomputed from the state each step, so a pole
+    that swings back up counts as healthy again.
+
+    One exception: if the simulation has diverged (non-finite observation) continuing is
+    meaningless, so the step is reported as ``truncated`` (not ``terminated``: a forced reset
+    that says nothing about the task).
+    """
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        healthy = getattr(self.env.unwrapped, "is_healthy", True)
+        unhealthy = bool(terminated) or not bool(healthy)
+        info = dict(info)
+        info[UNHEALTHY_KEY] = unhealthy
+        if unhealthy and not np.all(np.isfinite(np.asarray(obs, dtype=np.float64))):
+            truncated = True
+        return obs, reward, False, truncated, info
+
+
+class SeedOnFirstReset(gym.Wrapper):
+    """Seeds the first ``reset`` (and the spaces) so a factory can take a seed up front.
+
+    An env worker then just calls ``reset()``; later resets continue the seeded generator,
+    so a run is reproducible from the factory's seed alone.
+    """
+
+    def __init__(self, env: gym.Env, seed: int) -> None:
+        super().__init__(env)
+        self._pending_seed: int | None = seed
+        env.action_space.seed(seed)
+        env.observation_space.seed(seed)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is None:
+            seed = self._pending_seed
+        self._pending_seed = None
+        return self.env.reset(seed=seed, options=options)
