@@ -1,0 +1,28 @@
+"""PPO on the true reward actually learns Pendulum (the baseline every comparison uses)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from prefdist.envs.wrappers import HideReward
+from prefdist.rl.train import PENDULUM_PPO, evaluate, train
+
+# A random (initial) policy scores about -1200..-1400 on Pendulum-v1; a swing-up policy
+# about -150. This budget takes ~12 s on one core.
+BUDGET_STEPS = 20_480
+
+
+def _env() -> gym.Env:
+    return HideReward(gym.make("Pendulum-v1"))
+
+
+def test_ppo_true_reward_learns_pendulum() -> None:
+    torch.set_num_threads(1)
+    result = train(_env, PENDULUM_PPO, BUDGET_STEPS, seed=0)
+    first = np.nanmean([r for _, r in result.curve[:2]])
+    last = np.nanmean([r for _, r in result.curve[-3:]])
+    assert first < -900, f"the initial policy should be about random, got {first:.0f}"
+    assert last > -700, f"training returns did not improve enough: {first:.0f} -> {last:.0f}"
+    assert evaluate(result.policy, _env, n_episodes=5) > -500
