@@ -1,0 +1,222 @@
+"""The roles of a run: env worker, learner, reward model and the in-process oracle labeller.
+
+Each role is a plain class with one job. Placement (one process here; Ray actors in cluster
+mode) is decided where the roles are wired together, never inside them. What crosses between
+roles is numpy data and weight snapshots carrying a version, so the same objects can be
+shipped by Ray unchanged; receivers ignore snapshots older than what they hold.
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from prefdist.envs.recorder import SegmentRecorder
+from prefdist.envs.tasks import TaskSpec, make_env
+from prefdist.labels.oracle import SyntheticOracle
+from prefdist.labels.store import ComparisonRecord, LabelStore
+from prefdist.queries.queue import QueryQueue
+from prefdist.queries.schedule import LabelSchedule
+from prefdist.queries.segments import Segment, SegmentBuffer
+from prefdist.queries.selection import select_queries
+from prefdist.reward.fitting import FitConfig, FitStats, RewardFitter
+from prefdist.reward.model import RewardModel, RewardNetSpec
+from prefdist.rl.buffers import RolloutBatch
+from prefdist.rl.policies import GaussianMlpPolicy
+from prefdist.rl.rollout import (
+    EpisodeStats,
+    ModelReward,
+    RewardSource,
+    RolloutCollector,
+    TrueReward,
+)
+from prefdist.rl.train import Learner, RLPreset, make_learner
+
+
+@dataclass
+class Rollout:
+    """What one worker rollout yields: the learner's batch (r̂ only) and, kept apart, what
+    the query side and metrics need."""
+
+    batch: RolloutBatch
+    segments: list[Segment]
+    episodes: list[EpisodeStats]
+    true_rewards: np.ndarray  # (T, N): metrics only, never given to the learner
+    policy_version: int
+    reward_version: int
+
+
+class EnvWorker:
+    """Vectorised envs, a policy replica and (unless on the true reward) an r̂ replica."""
+
+    def __init__(self, task: TaskSpec, rl: RLPreset, reward_spec: RewardNetSpec | None,
+                 seed: int, worker_index: int = 0) -> None:
+        base = seed + 1000 * worker_index
+        self.envs = [make_env(task, seed=base + i) for i in range(rl.n_envs)]
+        space_env = self.envs[0]
+        self.policy = GaussianMlpPolicy(space_env.observation_space, space_env.action_space,
+                                        rl.hidden_sizes, rl.log_std_init, seed=seed)
+        self.reward = RewardModel(reward_spec, seed=seed) if reward_spec is not None else None
+        source: RewardSource = (
+            TrueReward() if self.reward is None else ModelReward(self.reward.predict)
+        )
+        self.recorder = SegmentRecorder(rl.n_envs, task.segment_length, hold=False)
+        self._segments: list[Segment] = []
+        self._true: list[tuple[int, float]] = []
+        self.collector = RolloutCollector(self.envs, self.policy, rl.n_steps, source,
+                                          on_step=self._on_step,
+                                          on_episode_end=self.recorder.episode_end, seed=base)
+
+    def _on_step(self, env_index: int, obs: np.ndarray, act: np.ndarray, true_reward: float,
+                 render_state: Any) -> None:
+        self._true.append((env_index, true_reward))
+        seg = self.recorder.record(env_index, obs, act, true_reward, render_state)
+        if seg is not None:
+            self._segments.append(seg)
+
+    def set_policy_weights(self, weights: Mapping[str, Any]) -> bool:
+        return self.policy.set_weights(weights)
+
+    def set_reward_weights(self, weights: Mapping[str, Any]) -> bool:
+        return self.reward is not None and self.reward.set_weights(weights)
+
+    def rollout(self) -> Rollout:
+        batch, episodes = self.collector.collect()
+        true = np.array([r for _, r in self._true], dtype=np.float32).reshape(
+            batch.n_steps, batch.n_envs)
+        segments, self._segments, self._true = self._segments, [], []
+        return Rollout(batch, segments, episodes, true, self.policy.version,
+                       self.reward.version if self.reward is not None else -1)
+
+    @property
+    def total_steps(self) -> int:
+        return self.collector.total_steps
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+class LearnerRole:
+    """Owns the policy and its optimiser; every update bumps the weights' version."""
+
+    def __init__(self, observation_space: Any, action_space: Any, rl: RLPreset,
+                 seed: int) -> None:
+        from dataclasses import replace
+
+        self.policy = GaussianMlpPolicy(observation_space, action_space, rl.hidden_sizes,
+                                        rl.log_std_init, seed=seed)
+        self.learner: Learner = make_learner(self.policy, replace(rl.learner, seed=seed))
+
+    def update(self, batch: RolloutBatch) -> dict[str, float]:
+        return self.learner.update(batch)
+
+    def weights(self) -> dict[str, Any]:
+        return self.policy.get_weights()
+
+
+@dataclass
+class RewardRoleConfig:
+    fit: FitConfig = field(default_factory=FitConfig)
+    buffer_capacity: int = 2000
+    oversample: int = 10
+    selection: str = "disagreement"
+    # r̂ normalisation is refreshed on this many of the buffer's most recent steps.
+    norm_steps: int = 20_000
+
+
+class RewardModelRole:
+    """Fits the ensemble on labels as they arrive, selects queries, publishes r̂."""
+
+    def __init__(self, spec: RewardNetSpec, config: RewardRoleConfig, schedule: LabelSchedule,
+                 store: LabelStore, seed: int) -> None:
+        self.config = config
+        self.schedule = schedule
+        self.model = RewardModel(spec, seed=seed)
+        self.fitter = RewardFitter(self.model, config.fit, seed=seed)
+        self.buffer = SegmentBuffer(config.buffer_capacity)
+        self.queue = QueryQueue(store, on_label=self._on_label)
+        self.store = store
+        self.rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()  # fitting vs publishing vs new labels
+        self._asked: set[frozenset[str]] = set()
+        self.last_fit: FitStats | None = None
+
+    # -- segments and queries -------------------------------------------------------------
+    def add_segments(self, segments: list[Segment]) -> None:
+        self.buffer.extend(segments)
+
+    def request_labels(self, env_steps: int) -> int:
+        """Offer as many new queries as the schedule owes; returns how many."""
+        owed = self.schedule.owed(env_steps, self.queue.offered)
+        if owed <= 0 or len(self.buffer) < 2:
+            return 0
+        with self._lock:
+            pairs = select_queries(self.model, self.buffer, owed, self.rng,
+                                   oversample=self.config.oversample,
+                                   method=self.config.selection, exclude=self._asked)
+        for pair in pairs:
+            self._asked.add(frozenset((pair.left_id, pair.right_id)))
+            self.queue.offer(self.buffer.get(pair.left_id), self.buffer.get(pair.right_id),
+                             pair.disagreement)
+        return len(pairs)
+
+    def _on_label(self, record: ComparisonRecord) -> None:
+        if record.mu is None:  # incomparable: kept in the store, never trained on
+            self.fitter.skipped_incomparable += 1
+            return
+        with self._lock:
+            for sid in (record.left_id, record.right_id):
+                if not self.fitter.data.has_segment(sid):
+                    seg = self.store.get_segment(sid)
+                    self.fitter.add_segment(sid, seg.obs, seg.acts, seg.truth.ret)
+            self.fitter.add_comparison(record.left_id, record.right_id, record.mu)
+
+    @property
+    def labels(self) -> int:
+        return len(self.fitter.data)
+
+    # -- fitting and publishing -------------------------------------------------------------
+    def fit_round(self, epochs: float = 1.0) -> FitStats | None:
+        """One round of fitting over the current labels, then new normalised weights."""
+        with self._lock:
+            if len(self.fitter.data) == 0:
+                return None
+            stats = self.fitter.train(epochs)
+            ids = self.buffer.ids()[-max(1, self.config.norm_steps // 25):]
+            if ids:
+                obs, acts = self.buffer.arrays(ids)
+                flat_obs = obs.reshape(-1, *obs.shape[2:])[-self.config.norm_steps:]
+                flat_acts = acts.reshape(-1, *acts.shape[2:])[-self.config.norm_steps:]
+                self.model.update_normalisation(flat_obs, flat_acts, reset=True)
+            self.model.version += 1
+            self.last_fit = stats
+            return stats
+
+    def weights(self) -> dict[str, Any]:
+        with self._lock:
+            return self.model.get_weights()
+
+
+class OracleLabeller:
+    """The in-process synthetic oracle: leases from the same queue a gRPC client would."""
+
+    def __init__(self, queue: QueryQueue, oracle: SyntheticOracle, store: LabelStore,
+                 labeller: str = "oracle") -> None:
+        self.queue, self.oracle, self.store, self.labeller = queue, oracle, store, labeller
+
+    def drain(self) -> int:
+        """Answer every pending query; returns how many were answered."""
+        answered = 0
+        while (query := self.queue.lease(self.labeller)) is not None:
+            left = self.store.get_segment(query.left_id)
+            right = self.store.get_segment(query.right_id)
+            choice = self.oracle.label(left, right)
+            self.queue.submit(query.id, choice, self.labeller, uuid.uuid4().hex, "oracle")
+            answered += 1
+        return answered

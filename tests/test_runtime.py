@@ -1,0 +1,111 @@
+"""The query queue, the roles, and an end-to-end run of the quick preset in one process."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prefdist.envs.tasks import resolve_task
+from prefdist.labels.choice import Choice
+from prefdist.labels.store import LabelStore
+from prefdist.queries.queue import QueryQueue
+from prefdist.queries.segments import Segment, SegmentTruth
+from prefdist.reward.model import RewardNetSpec
+from prefdist.rl.train import default_preset
+from prefdist.runtime.local import LocalRun, RunConfig, override
+from prefdist.runtime.roles import EnvWorker
+
+
+def seg(sid: str) -> Segment:
+    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
+                   SegmentTruth(np.ones(3, np.float32)), id=sid)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(tmp_path: Path) -> None:
+    clock = Clock()
+    got = []
+    with LabelStore(tmp_path / "l.sqlite") as store:
+        queue = QueryQueue(store, lease_seconds=10, on_label=got.append, clock=clock)
+        q = queue.offer(seg("a"), seg("b"))
+        assert store.has_segment("a") and store.has_segment("b")  # durable before labelling
+        assert queue.lease("alice") == q
+        assert queue.lease("bob") is None  # leased to alice
+        clock.now = 11
+        assert queue.lease("bob") == q  # alice's lease expired
+        with pytest.raises(PermissionError):
+            queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
+        rec = queue.submit(q.id, Choice.RIGHT, "bob", "r2", "human")
+        assert rec.mu == (0.0, 1.0) and queue.pending() == 0 and got == [rec]
+        again = queue.submit(q.id, Choice.LEFT, "bob", "r2", "human")  # resubmission
+        assert again == rec and store.comparison_count() == 1 and len(got) == 1
+        with pytest.raises(KeyError, match="not pending"):
+            queue.submit("nope", Choice.LEFT, "bob", "r3", "human")
+
+
+def test_expired_but_not_reassigned_lease_still_accepts_the_label(tmp_path: Path) -> None:
+    clock = Clock()
+    with LabelStore(tmp_path / "l.sqlite") as store:
+        queue = QueryQueue(store, lease_seconds=5, clock=clock)
+        q = queue.offer(seg("a"), seg("b"))
+        queue.lease("alice")
+        clock.now = 100
+        assert queue.submit(q.id, Choice.TIE, "alice", "r1", "human").mu == (0.5, 0.5)
+
+
+def test_env_worker_rewards_the_learner_with_r_hat_only() -> None:
+    task = resolve_task("pendulum")
+    rl = default_preset(task.env_id, task.learner)
+    probe = EnvWorker(task, rl, None, seed=0)
+    obs_space, act_space = probe.envs[0].observation_space, probe.envs[0].action_space
+    probe.close()
+    worker = EnvWorker(task, rl, RewardNetSpec(obs_space, act_space), seed=0)
+    rollout = worker.rollout()
+    batch = rollout.batch
+    assert worker.reward is not None
+    clipped = np.clip(batch.actions, -2.0, 2.0)
+    expected = worker.reward.predict(batch.obs.reshape(-1, 3), clipped.reshape(-1, 1))
+    assert np.allclose(batch.rewards.ravel(), expected, atol=1e-5)
+    assert not np.allclose(batch.rewards, rollout.true_rewards)
+    assert rollout.segments and all(len(s) == task.segment_length for s in rollout.segments)
+    worker.close()
+
+
+def test_overrides_are_type_checked() -> None:
+    config = override(RunConfig(), ["steps=5000", "selection=random", "task.segment_steps=10"])
+    assert config.steps == 5000 and config.task_overrides == {"segment_steps": 10}
+    with pytest.raises(ValueError, match="unknown setting 'stepz'"):
+        override(RunConfig(), ["stepz=1"])
+    with pytest.raises(ValueError, match="takes a int"):
+        override(RunConfig(), ["steps=many"])
+    with pytest.raises(ValueError, match="feedback must be one of"):
+        RunConfig(feedback="crowd")
+
+
+def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
+    """End to end in one process: pretraining, labelling, asynchronous fitting and RL.
+    A random Pendulum policy scores about -1,200 to -1,400."""
+    config = RunConfig(task="pendulum", feedback="oracle", seed=0, steps=40_000, labels=100,
+                       pretrain_epochs=30)
+    summary = LocalRun(config, tmp_path / "run").run()
+    assert summary["labels"] == 100
+    assert summary["true_return_final"] > -900, summary
+    assert summary["heldout_accuracy"] > 0.75
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
+    assert rows[-1]["env_steps"] >= 40_000 and not math.isnan(rows[-1]["reward_pearson"])
+    assert (tmp_path / "run" / "labels.sqlite").exists()
+    with LabelStore(tmp_path / "run" / "labels.sqlite") as store:
+        assert store.comparison_count() == 100
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        LocalRun(config, tmp_path / "run").run()
