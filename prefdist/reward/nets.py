@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from prefdist.rl.normalization import RunningMeanStd
+
 
 def _space_dim(space: gym.Space, what: str) -> int:
     if isinstance(space, gym.spaces.Box):
@@ -115,10 +117,7 @@ class MlpRewardEnsemble(nn.Module):
         # Observation features are standardised with statistics of the data seen so far:
         # velocities and positions differ in scale by orders of magnitude, and without this
         # the net leans on the largest features and ignores the actions.
-        obs_dim = int(np.prod(self.inputs.obs_shape))
-        self.register_buffer("obs_mean", torch.zeros(obs_dim, dtype=torch.float64))
-        self.register_buffer("obs_var", torch.ones(obs_dim, dtype=torch.float64))
-        self.register_buffer("obs_count", torch.zeros((), dtype=torch.float64))
+        self.obs_rms = RunningMeanStd((int(np.prod(self.inputs.obs_shape)),))
         self.act = nn.LeakyReLU(negative_slope)
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
 
@@ -128,10 +127,7 @@ class MlpRewardEnsemble(nn.Module):
         """Raw rewards ``(members, *lead)`` for inputs with leading shape ``lead``; with
         ``per_member`` the first leading dimension indexes members and is not repeated."""
         lead = self.inputs.lead_shape(obs, acts)
-        x = obs.reshape(*lead, -1).to(torch.float32)
-        if self.obs_count > 0:
-            std = torch.sqrt(self.obs_var + 1e-8).to(torch.float32)
-            x = ((x - self.obs_mean.to(torch.float32)) / std).clamp(-10.0, 10.0)
+        x = self.obs_rms.normalize(obs.reshape(*lead, -1).to(torch.float32))
         if self.use_actions:
             x = torch.cat([x, self.inputs.actions(acts, lead)], dim=-1)
         if per_member:
@@ -144,20 +140,9 @@ class MlpRewardEnsemble(nn.Module):
         r = self.out(x).squeeze(-1)
         return r.reshape(*lead) if per_member else r.reshape(self.members, *lead)
 
-    @torch.no_grad()
     def update_input_stats(self, obs: torch.Tensor) -> None:
-        """Merge a batch of observations into the running feature statistics (Chan et al.)."""
-        x = obs.reshape(-1, self.obs_mean.numel()).to(torch.float64)
-        n = float(len(x))
-        if n == 0:
-            return
-        mean, var = x.mean(dim=0), x.var(dim=0, unbiased=False)
-        total = self.obs_count + n
-        delta = mean - self.obs_mean
-        m2 = self.obs_var * self.obs_count + var * n + delta.pow(2) * self.obs_count * n / total
-        self.obs_mean += delta * n / total
-        self.obs_var.copy_(m2 / total)
-        self.obs_count.fill_(total)
+        """Merge a batch of observations into the running feature statistics."""
+        self.obs_rms.update(obs)
 
     def l2_penalty(self) -> torch.Tensor:
         """Sum of squared weights (biases excluded) per member: shape ``(members,)``."""
