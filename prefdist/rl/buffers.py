@@ -9,6 +9,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import torch
+
+from prefdist.rl.normalization import ReturnScaler
 
 
 class RolloutBatch(NamedTuple):
@@ -84,3 +87,20 @@ def explained_variance(predictions: np.ndarray, targets: np.ndarray) -> float:
 def flatten_steps(x: np.ndarray) -> np.ndarray:
     """``(T, N, ...)`` → ``(T * N, ...)``, the sample axis learners shuffle over."""
     return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def prepare_batch(
+    batch: RolloutBatch, gamma: float, gae_lambda: float, scaler: ReturnScaler | None
+) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What every policy-gradient update starts from: GAE advantages and value targets
+    ``(T, N)`` (on rewards divided by the running return std when ``scaler`` is given), and
+    the flattened observations, actions and old log-probabilities as tensors."""
+    rewards = batch.rewards if scaler is None else scaler.scale(batch.rewards, batch.dones)
+    advantages, returns = compute_gae(
+        rewards, batch.values, batch.dones, batch.truncation_values, batch.last_values,
+        gamma, gae_lambda,
+    )  # fmt: skip
+    obs = torch.from_numpy(flatten_steps(batch.obs)).float()
+    actions = torch.from_numpy(flatten_steps(batch.actions)).float()
+    old_log_probs = torch.from_numpy(flatten_steps(batch.log_probs)).float()
+    return advantages, returns, obs, actions, old_log_probs

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from prefdist.rl.buffers import RolloutBatch, compute_gae, explained_variance, flatten_steps
+from prefdist.rl.buffers import RolloutBatch, explained_variance, flatten_steps, prepare_batch
 from prefdist.rl.normalization import REWARD_SCALES, ReturnScaler, RewardScale
 from prefdist.rl.policies import GaussianMlpPolicy
 
@@ -86,17 +86,10 @@ class PPO:
         """One PPO iteration on ``batch``; returns diagnostics for logging."""
         cfg = self.config
         policy = self.policy
-        rewards = batch.rewards
-        if cfg.reward_scale == "return_std":
-            rewards = self.return_scaler.scale(batch.rewards, batch.dones)
-        advantages, returns = compute_gae(
-            rewards, batch.values, batch.dones, batch.truncation_values, batch.last_values,
-            cfg.gamma, cfg.gae_lambda,
-        )  # fmt: skip
-
-        obs = torch.from_numpy(flatten_steps(batch.obs)).float()
-        actions = torch.from_numpy(flatten_steps(batch.actions)).float()
-        old_log_probs = torch.from_numpy(flatten_steps(batch.log_probs)).float()
+        scaler = self.return_scaler if cfg.reward_scale == "return_std" else None
+        advantages, returns, obs, actions, old_log_probs = prepare_batch(
+            batch, cfg.gamma, cfg.gae_lambda, scaler
+        )
         old_values = torch.from_numpy(flatten_steps(batch.values)).float()
         adv = torch.from_numpy(flatten_steps(advantages))
         ret = torch.from_numpy(flatten_steps(returns))
