@@ -93,14 +93,32 @@ def test_overrides_are_type_checked() -> None:
         RunConfig(feedback="crowd")
 
 
+def random_policy_return(episodes: int = 8) -> float:
+    from prefdist.envs import TRUE_REWARD_KEY
+    from prefdist.envs.tasks import make_env
+
+    env = make_env(resolve_task("pendulum"), seed=123)
+    env.action_space.seed(123)
+    total = 0.0
+    for _ in range(episodes):
+        env.reset()
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            total += info[TRUE_REWARD_KEY]
+            done = terminated or truncated
+    return total / episodes
+
+
 def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
-    """End to end in one process: pretraining, labelling, asynchronous fitting and RL.
-    A random Pendulum policy scores about -1,200 to -1,400."""
+    """End to end in one process: pretraining, labelling, fitting and RL, with fit rounds
+    interleaved deterministically so the figure does not depend on machine load."""
     config = RunConfig(task="pendulum", feedback="oracle", seed=0, steps=40_000, labels=100,
-                       pretrain_epochs=30)
+                       pretrain_epochs=30, fit_rounds_per_update=3)
     summary = LocalRun(config, tmp_path / "run").run()
     assert summary["labels"] == 100
-    assert summary["true_return_final"] > -900, summary
+    random_return = random_policy_return()  # about -1,200 to -1,400
+    assert summary["true_return_final"] > random_return + 400, (summary, random_return)
     assert summary["heldout_accuracy"] > 0.75
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
     assert rows[-1]["env_steps"] >= 40_000 and not math.isnan(rows[-1]["reward_pearson"])
@@ -109,3 +127,14 @@ def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
         assert store.comparison_count() == 100
     with pytest.raises(FileExistsError, match="already holds a run"):
         LocalRun(config, tmp_path / "run").run()
+
+
+def test_same_seed_gives_identical_updates_in_process(tmp_path: Path) -> None:
+    config = RunConfig(task="pendulum", steps=3072, labels=20, pretrain_epochs=3,
+                       fit_rounds_per_update=1)
+    runs = []
+    for name in ("a", "b"):
+        LocalRun(config, tmp_path / name).run()
+        rows = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").open()]
+        runs.append([{k: v for k, v in row.items() if "second" not in k} for row in rows])
+    assert len(runs[0]) == 3 and runs[0] == runs[1]

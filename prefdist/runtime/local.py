@@ -51,6 +51,10 @@ class RunConfig:
     initial_fraction: float = 0.25
     pretrain_epochs: int = 50
     fit_epochs_per_round: float = 1.0
+    # 0: fit continuously on a background thread (the paper's asynchronous processes).
+    # N > 0: instead run N fit rounds after each policy update on the calling thread, which
+    # makes a seeded run exactly reproducible and independent of machine load.
+    fit_rounds_per_update: int = 0
     selection: str = "disagreement"
     members: int = 3
     log_every: int = 1
@@ -170,9 +174,10 @@ class LocalRun:
                 for _ in range(cfg.pretrain_epochs):
                     role.fit_round(cfg.fit_epochs_per_round)
                 worker.set_reward_weights(role.weights())
-                fitter_thread = threading.Thread(
-                    target=self._fit_forever, args=(role, stop), daemon=True, name="reward-fit")
-                fitter_thread.start()
+                if cfg.fit_rounds_per_update == 0:
+                    fitter_thread = threading.Thread(target=self._fit_forever, args=(role, stop),
+                                                     daemon=True, name="reward-fit")
+                    fitter_thread.start()
             steps_done = worker.total_steps
             rl_start_steps = steps_done
             rl_start = time.perf_counter()
@@ -197,6 +202,8 @@ class LocalRun:
                     role.add_segments(rollout.segments)
                     role.request_labels(worker.total_steps - rl_start_steps)
                     labeller.drain()
+                    for _ in range(cfg.fit_rounds_per_update):
+                        role.fit_round(cfg.fit_epochs_per_round)
                     pred = rollout.batch.rewards.ravel()
                     true = rollout.true_rewards.ravel()
                     fit = role.last_fit
