@@ -184,9 +184,11 @@ PRESETS: dict[str, TaskSpec] = {
             # torque term) is left unchanged, as is its 200-step episode.
             description="quick non-paper task: swing up and balance; env reward unchanged",
             learner="ppo",
-            # Pendulum needs a short horizon (SB3 zoo PPO: γ 0.9, λ 0.95).
-            gamma=0.9,
+            # Pendulum needs a short horizon; these are the values PPO was tuned with on the
+            # true reward (prefdist.rl.train.PENDULUM_PPO), and no entropy bonus.
+            gamma=0.95,
             lam=0.95,
+            entropy_coef=0.0,
             episode_steps=200,
         ),
         TaskSpec(

@@ -104,9 +104,11 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:
+    """The learner's collection shape and settings, with the task's γ, λ and entropy bonus
+    (the paper's 0.995 / 0.97 / 0.01 for MuJoCo, 0.001 for Swimmer)."""
     preset = default_preset(task.env_id, task.learner)
-    learner = replace(preset.learner, gamma=task.gamma if task.env_id != "Pendulum-v1"
-                      else preset.learner.gamma)
+    learner = replace(preset.learner, gamma=task.gamma, gae_lambda=task.lam,
+                      ent_coef=task.entropy_coef)
     return replace(preset, learner=learner)
 
 
