@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from prefdist.rl.normalization import ReturnScaler
+from prefdist.rl.normalization import REWARD_SCALES, ReturnScaler
 
 
 class RolloutBatch(NamedTuple):
@@ -104,3 +104,13 @@ def prepare_batch(
     actions = torch.from_numpy(flatten_steps(batch.actions)).float()
     old_log_probs = torch.from_numpy(flatten_steps(batch.log_probs)).float()
     return advantages, returns, obs, actions, old_log_probs
+
+
+def check_return_settings(reward_scale: str, gamma: float, gae_lambda: float) -> None:
+    """Validate the settings every GAE-based learner config shares."""
+    if reward_scale not in REWARD_SCALES:
+        raise ValueError(f"reward_scale must be one of {REWARD_SCALES}, got {reward_scale!r}")
+    if not 0.0 < gamma <= 1.0 or not 0.0 <= gae_lambda <= 1.0:
+        raise ValueError(
+            f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {gamma}, {gae_lambda}"
+        )

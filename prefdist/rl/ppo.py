@@ -14,8 +14,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from prefdist.rl.buffers import RolloutBatch, explained_variance, flatten_steps, prepare_batch
-from prefdist.rl.normalization import REWARD_SCALES, ReturnScaler, RewardScale
+from prefdist.rl.buffers import (
+    RolloutBatch,
+    check_return_settings,
+    explained_variance,
+    flatten_steps,
+    prepare_batch,
+)
+from prefdist.rl.normalization import ReturnScaler, RewardScale
 from prefdist.rl.policies import GaussianMlpPolicy
 
 
@@ -45,14 +51,7 @@ class PPOConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.reward_scale not in REWARD_SCALES:
-            raise ValueError(
-                f"reward_scale must be one of {REWARD_SCALES}, got {self.reward_scale!r}"
-            )
-        if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
-            raise ValueError(
-                f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}"
-            )
+        check_return_settings(self.reward_scale, self.gamma, self.gae_lambda)
         if self.n_epochs < 1 or self.minibatch_size < 1:
             raise ValueError("n_epochs and minibatch_size must be positive")
         if self.clip_range <= 0.0:

@@ -27,8 +27,14 @@ import torch
 import torch.nn.functional as F
 from torch.nn.utils import parameters_to_vector
 
-from prefdist.rl.buffers import RolloutBatch, explained_variance, flatten_steps, prepare_batch
-from prefdist.rl.normalization import REWARD_SCALES, ReturnScaler, RewardScale
+from prefdist.rl.buffers import (
+    RolloutBatch,
+    check_return_settings,
+    explained_variance,
+    flatten_steps,
+    prepare_batch,
+)
+from prefdist.rl.normalization import ReturnScaler, RewardScale
 from prefdist.rl.policies import GaussianMlpPolicy
 
 
@@ -58,14 +64,7 @@ class TRPOConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.reward_scale not in REWARD_SCALES:
-            raise ValueError(
-                f"reward_scale must be one of {REWARD_SCALES}, got {self.reward_scale!r}"
-            )
-        if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
-            raise ValueError(
-                f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}"
-            )
+        check_return_settings(self.reward_scale, self.gamma, self.gae_lambda)
         if self.max_kl <= 0.0 or self.cg_damping < 0.0:
             raise ValueError("max_kl must be positive and cg_damping non-negative")
         if not 0.0 < self.line_search_shrink < 1.0:
