@@ -1,0 +1,34 @@
+"""Learners and policies: PPO and TRPO on Gaussian MLP policies, fed by a rollout collector
+whose rewards come only from a reward source (the reward model, or the true reward for the
+baseline)."""
+
+from prefdist.rl.buffers import RolloutBatch, compute_gae
+from prefdist.rl.normalization import ReturnScaler, RunningMeanStd
+from prefdist.rl.policies import GaussianMlpPolicy
+from prefdist.rl.ppo import PPO, PPOConfig
+from prefdist.rl.rollout import (
+    EpisodeStats,
+    ModelReward,
+    RewardSource,
+    RolloutCollector,
+    TrueReward,
+)
+from prefdist.rl.trpo import TRPO, TRPOConfig, conjugate_gradient
+
+__all__ = [
+    "PPO",
+    "TRPO",
+    "EpisodeStats",
+    "GaussianMlpPolicy",
+    "ModelReward",
+    "PPOConfig",
+    "ReturnScaler",
+    "RewardSource",
+    "RolloutBatch",
+    "RolloutCollector",
+    "RunningMeanStd",
+    "TRPOConfig",
+    "TrueReward",
+    "compute_gae",
+    "conjugate_gradient",
+]
