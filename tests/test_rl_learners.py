@@ -78,3 +78,18 @@ def test_update_advances_version_and_normaliser() -> None:
     np.testing.assert_allclose(
         policy.obs_rms.mean.numpy(), batch.obs.reshape(-1, 3).mean(0), rtol=1e-3, atol=1e-4
     )
+
+
+def test_ppo_target_kl_stops_the_epoch_loop_early() -> None:
+    learner, collector = _setup("ppo")
+    learner = PPO(learner.policy, PPOConfig(n_epochs=10, target_kl=1e-6))
+    stats = learner.update(collector.collect()[0])
+    assert stats["epochs"] < 10
+    assert stats["approx_kl"] > 1.5e-6
+
+
+def test_configs_reject_unknown_reward_scale() -> None:
+    with pytest.raises(ValueError, match="reward_scale"):
+        PPOConfig(reward_scale="vecnormalize")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="reward_scale"):
+        TRPOConfig(reward_scale="std")  # type: ignore[arg-type]

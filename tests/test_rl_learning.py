@@ -9,9 +9,11 @@ import torch
 from prefdist.envs.wrappers import HideReward
 from prefdist.rl.train import PENDULUM_PPO, evaluate, train
 
-# A random (initial) policy scores about -1200..-1400 on Pendulum-v1; a swing-up policy
-# about -150. This budget takes ~12 s on one core.
-BUDGET_STEPS = 20_480
+# A random (initial) policy scores about -1200..-1400 on Pendulum-v1, a swing-up policy
+# about -150. With this budget (~14 s on one core) seeds 0-5 reach -190..-500 on their last
+# training episodes and -130..-410 greedy, so the thresholds leave a margin for platform
+# differences in floating point.
+BUDGET_STEPS = 25_600
 
 
 def _env() -> gym.Env:
@@ -21,8 +23,8 @@ def _env() -> gym.Env:
 def test_ppo_true_reward_learns_pendulum() -> None:
     torch.set_num_threads(1)
     result = train(_env, PENDULUM_PPO, BUDGET_STEPS, seed=0)
-    first = np.nanmean([r for _, r in result.curve[:2]])
-    last = np.nanmean([r for _, r in result.curve[-3:]])
+    first = np.mean([r for steps, r in result.episodes if steps <= 2048])
+    last = np.mean([r for steps, r in result.episodes if steps > BUDGET_STEPS - 4096])
     assert first < -900, f"the initial policy should be about random, got {first:.0f}"
     assert last > -700, f"training returns did not improve enough: {first:.0f} -> {last:.0f}"
-    assert evaluate(result.policy, _env, n_episodes=5) > -500
+    assert evaluate(result.policy, _env, n_episodes=5) > -600

@@ -111,6 +111,4 @@ def check_return_settings(reward_scale: str, gamma: float, gae_lambda: float) ->
     if reward_scale not in REWARD_SCALES:
         raise ValueError(f"reward_scale must be one of {REWARD_SCALES}, got {reward_scale!r}")
     if not 0.0 < gamma <= 1.0 or not 0.0 <= gae_lambda <= 1.0:
-        raise ValueError(
-            f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {gamma}, {gae_lambda}"
-        )
+        raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {gamma}, {gae_lambda}")

@@ -40,11 +40,13 @@ class RLPreset:
     log_std_init: float = 0.0
 
 
-# Tuned on Pendulum-v1 (true reward, 100k steps; see the RL notes in the report/README).
-# Pendulum is short-horizon, so a small γ learns much faster than the MuJoCo defaults.
+# Tuned on Pendulum-v1 with the true reward over 100k steps (3 seeds each). Pendulum is
+# short-horizon and its returns are large (-1500..0): a small γ and return scaling learn much
+# faster than the MuJoCo defaults (with γ 0.995 and entropy 0.01 TRPO is still near random
+# at 60k steps).
 PENDULUM_PPO = RLPreset(
-    n_envs=4,
-    n_steps=256,
+    n_envs=8,
+    n_steps=128,
     learner=PPOConfig(
         gamma=0.95, gae_lambda=0.95, learning_rate=1e-3, n_epochs=10, minibatch_size=64,
         ent_coef=0.0, reward_scale="return_std",
@@ -55,7 +57,7 @@ PENDULUM_TRPO = RLPreset(
     n_steps=256,
     learner=TRPOConfig(
         gamma=0.95, gae_lambda=0.95, max_kl=0.01, ent_coef=0.0, vf_learning_rate=1e-3,
-        vf_epochs=10, reward_scale="return_std",
+        vf_epochs=5, reward_scale="return_std",
     ),
 )  # fmt: skip
 PRESETS: dict[tuple[str, str], RLPreset] = {
@@ -89,6 +91,8 @@ class TrainResult:
     learner: Learner
     # (env steps so far, mean true return of the episodes finished in that update)
     curve: list[tuple[int, float]] = field(default_factory=list)
+    # (env steps when the collect that finished it ended, true return) of every episode
+    episodes: list[tuple[int, float]] = field(default_factory=list)
     update_stats: list[dict[str, float]] = field(default_factory=list)
     steps_per_second: float = 0.0
 
@@ -121,6 +125,7 @@ def train(
             float(np.mean([e.true_return for e in episodes])) if episodes else float("nan")
         )
         result.curve.append((collector.total_steps, mean_return))
+        result.episodes += [(collector.total_steps, e.true_return) for e in episodes]
         result.update_stats.append(stats)
         if log is not None:
             log({"env_steps": float(collector.total_steps), "true_return": mean_return, **stats})
@@ -173,14 +178,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     result = train(
         env_fn, default_preset(args.env, args.algo), args.total_steps, args.seed, log=log
     )
-    last = [r for _, r in result.curve[-5:] if np.isfinite(r)]
+    # Training episodes (stochastic policy) of the last 10% of the budget.
+    last = [r for s, r in result.episodes if s > 0.9 * args.total_steps]
     summary = {
         "env": args.env,
         "algo": args.algo,
         "seed": args.seed,
         "env_steps": result.curve[-1][0],
-        "train_return_last5": float(np.mean(last)) if last else float("nan"),
-        "eval_return": evaluate(result.policy, env_fn),
+        "train_return_last10pct": round(float(np.mean(last)), 1) if last else float("nan"),
+        "train_episodes_last10pct": len(last),
+        "eval_return": round(evaluate(result.policy, env_fn), 1),
         "steps_per_second": round(result.steps_per_second, 1),
     }
     print(json.dumps(summary))
