@@ -30,7 +30,7 @@ def _progress(row: dict) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from prefdist.runtime.local import LocalRun, RunConfig, override
+    from prefdist.runtime.run import Run, RunConfig, override
 
     if args.feedback == "human":
         print("prefdist: --feedback human needs the gRPC labelling service, which is not built "
@@ -44,7 +44,7 @@ def _train(args: argparse.Namespace) -> int:
             config = override(config, [f"labels={args.labels}"])
         config = override(config, args.set)
         run_dir = Path(args.run_dir or f"runs/{args.preset}-{args.feedback}-s{args.seed}")
-        run = LocalRun(config, run_dir, progress=None if args.quiet else _progress)
+        run = Run(config, run_dir, progress=None if args.quiet else _progress)
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2

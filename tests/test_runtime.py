@@ -16,8 +16,8 @@ from prefdist.queries.queue import QueryQueue
 from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.train import default_preset
-from prefdist.runtime.local import LocalRun, RunConfig, override
 from prefdist.runtime.roles import EnvWorker
+from prefdist.runtime.run import Run, RunConfig, override
 
 
 def seg(sid: str) -> Segment:
@@ -115,7 +115,7 @@ def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
     interleaved deterministically so the figure does not depend on machine load."""
     config = RunConfig(task="pendulum", feedback="oracle", seed=0, steps=40_000, labels=100,
                        pretrain_epochs=30, fit_rounds_per_update=3)
-    summary = LocalRun(config, tmp_path / "run").run()
+    summary = Run(config, tmp_path / "run").run()
     assert summary["labels"] == 100
     random_return = random_policy_return()  # about -1,200 to -1,400
     assert summary["true_return_final"] > random_return + 400, (summary, random_return)
@@ -126,7 +126,7 @@ def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
     with LabelStore(tmp_path / "run" / "labels.sqlite") as store:
         assert store.comparison_count() == 100
     with pytest.raises(FileExistsError, match="already holds a run"):
-        LocalRun(config, tmp_path / "run").run()
+        Run(config, tmp_path / "run").run()
 
 
 def test_same_seed_gives_identical_updates_in_process(tmp_path: Path) -> None:
@@ -134,7 +134,7 @@ def test_same_seed_gives_identical_updates_in_process(tmp_path: Path) -> None:
                        fit_rounds_per_update=1)
     runs = []
     for name in ("a", "b"):
-        LocalRun(config, tmp_path / name).run()
+        Run(config, tmp_path / name).run()
         rows = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").open()]
         runs.append([{k: v for k, v in row.items() if "second" not in k} for row in rows])
     assert len(runs[0]) == 3 and runs[0] == runs[1]

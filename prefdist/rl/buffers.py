@@ -112,3 +112,14 @@ def check_return_settings(reward_scale: str, gamma: float, gae_lambda: float) ->
         raise ValueError(f"reward_scale must be one of {REWARD_SCALES}, got {reward_scale!r}")
     if not 0.0 < gamma <= 1.0 or not 0.0 <= gae_lambda <= 1.0:
         raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {gamma}, {gae_lambda}")
+
+
+def concat_batches(batches: list[RolloutBatch]) -> RolloutBatch:
+    """Join batches of the same length from several workers along the env axis."""
+    if len(batches) == 1:
+        return batches[0]
+    lengths = {b.n_steps for b in batches}
+    if len(lengths) != 1:
+        raise ValueError(f"batches to join must have the same n_steps, got {sorted(lengths)}")
+    return RolloutBatch(*(np.concatenate(parts, axis=1 if parts[0].ndim > 1 else 0)
+                          for parts in zip(*batches, strict=True)))

@@ -8,7 +8,9 @@ shipped by Ray unchanged; receivers ignore snapshots older than what they hold.
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -56,6 +58,14 @@ class EnvWorker:
 
     def __init__(self, task: TaskSpec, rl: RLPreset, reward_spec: RewardNetSpec | None,
                  seed: int, worker_index: int = 0) -> None:
+        import os
+
+        import torch
+
+        torch.set_num_threads(1)
+        self.worker_index = worker_index
+        self.node = os.uname().nodename
+        self.pid = os.getpid()
         base = seed + 1000 * worker_index
         self.envs = [make_env(task, seed=base + i) for i in range(rl.n_envs)]
         space_env = self.envs[0]
@@ -84,6 +94,19 @@ class EnvWorker:
 
     def set_reward_weights(self, weights: Mapping[str, Any]) -> bool:
         return self.reward is not None and self.reward.set_weights(weights)
+
+    def identity(self) -> dict[str, Any]:
+        """Where this worker runs (for placement checks and logs)."""
+        return {"worker": self.worker_index, "node": self.node, "pid": self.pid}
+
+    def sync_and_rollout(self, policy_weights: Mapping[str, Any],
+                         reward_weights: Mapping[str, Any] | None) -> Rollout:
+        """Load the newest weights (stale ones are ignored), then roll out: one round trip
+        per update when the worker is remote."""
+        self.set_policy_weights(policy_weights)
+        if reward_weights is not None:
+            self.set_reward_weights(reward_weights)
+        return self.rollout()
 
     def rollout(self) -> Rollout:
         batch, episodes = self.collector.collect()
@@ -131,17 +154,29 @@ class RewardRoleConfig:
 
 
 class RewardModelRole:
-    """Fits the ensemble on labels as they arrive, selects queries, publishes r̂."""
+    """Fits the ensemble on labels as they arrive, selects queries, publishes r̂.
+
+    It owns the label store and the query queue. With an ``oracle`` it is also the run's
+    in-process label source (:meth:`drain_oracle`). :meth:`start_fitting` fits continuously
+    on a thread of its own, the paper's third process, wherever the role is placed.
+    """
 
     def __init__(self, spec: RewardNetSpec, config: RewardRoleConfig, schedule: LabelSchedule,
-                 store: LabelStore, seed: int) -> None:
+                 store_path: str, seed: int, oracle: SyntheticOracle | None = None) -> None:
+        import torch
+
+        torch.set_num_threads(1)
         self.config = config
         self.schedule = schedule
         self.model = RewardModel(spec, seed=seed)
         self.fitter = RewardFitter(self.model, config.fit, seed=seed)
         self.buffer = SegmentBuffer(config.buffer_capacity)
+        store = LabelStore(store_path)
         self.queue = QueryQueue(store, on_label=self._on_label)
         self.store = store
+        self.labeller = OracleLabeller(self.queue, oracle, store) if oracle else None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self.rng = np.random.default_rng(seed)
         self._lock = threading.Lock()  # fitting vs publishing vs new labels
         self._asked: set[frozenset[str]] = set()
@@ -201,6 +236,65 @@ class RewardModelRole:
     def weights(self) -> dict[str, Any]:
         with self._lock:
             return self.model.get_weights()
+
+    def ingest(self, segments: list[Segment], env_steps: int, fit_rounds: int = 0,
+               epochs: float = 1.0) -> dict[str, Any]:
+        """After a rollout, in order: keep its segments, offer the queries now owed, let the
+        in-process oracle answer them, optionally fit; returns :meth:`status`. One call, so
+        a remote reward model sees the steps in this order (actor calls may interleave)."""
+        self.add_segments(segments)
+        self.request_labels(env_steps)
+        self.drain_oracle()
+        for _ in range(fit_rounds):
+            self.fit_round(epochs)
+        return self.status()
+
+    def drain_oracle(self) -> int:
+        return self.labeller.drain() if self.labeller is not None else 0
+
+    def status(self) -> dict[str, Any]:
+        """What the driver logs: labels, r̂ version and the latest fit's figures."""
+        fit = self.last_fit
+
+        def mean(xs: list[float]) -> float:
+            xs = [x for x in xs if not math.isnan(x)]
+            return float(np.mean(xs)) if xs else math.nan
+
+        return {
+            "labels": self.labels,
+            "queries_pending": self.queue.pending(),
+            "reward_version": self.model.version,
+            "fit_rounds": self.fitter.rounds,
+            "heldout_accuracy": mean(fit.val_accuracy) if fit else math.nan,
+            "val_train_loss_ratio": mean(fit.loss_ratio) if fit else math.nan,
+            "l2": mean(fit.l2) if fit else math.nan,
+        }
+
+    def start_fitting(self, duty_cycle: float = 0.5) -> None:
+        """Fit round after round on a background thread, resting between rounds so that
+        fitting takes at most ``duty_cycle`` of the wall clock: Python-side work holds the
+        GIL, and on two cores an unthrottled fitter would starve env stepping."""
+        if self._thread is not None:
+            return
+
+        def loop() -> None:
+            while not self._stop.is_set():
+                started = time.perf_counter()
+                if self.fit_round() is None:
+                    self._stop.wait(0.05)
+                    continue
+                busy = time.perf_counter() - started
+                self._stop.wait(busy * (1.0 - duty_cycle) / duty_cycle)
+
+        self._thread = threading.Thread(target=loop, daemon=True, name="reward-fit")
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        self.store.close()
 
 
 class OracleLabeller:
