@@ -1,0 +1,243 @@
+"""``prefdist eval``: a trained policy's true return, and optionally a video of it.
+
+The task comes from the run directory's ``config.json`` and the policy from its
+``checkpoint.pt`` (``torch.load(...)["policy"]`` is :meth:`GaussianMlpPolicy.get_weights`
+output). Episodes use the deterministic policy (the action mean) and are scored with the
+oracle's reward, ``info[TRUE_REWARD_KEY]`` -- the number the paper's plots report, which the
+agent itself never saw.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+# Headless MuJoCo rendering; must be set before gymnasium's MuJoCo renderer (and PyOpenGL)
+# are imported, which happens lazily, on the first rgb_array env.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+
+from prefdist.envs import TRUE_REWARD_KEY
+from prefdist.envs.tasks import TaskSpec, make_env, resolve_task
+
+CONFIG_FILE = "config.json"
+CHECKPOINT_FILE = "checkpoint.pt"
+# WebM codecs in order of preference; OpenCV's FFmpeg build may lack VP9.
+WEBM_FOURCCS = ("VP90", "VP80")
+
+
+@dataclass
+class EvalResult:
+    task: str
+    episodes: int
+    seed: int
+    returns: list[float]
+    lengths: list[int]
+    policy_version: int
+    video: str | None = None
+    video_frames: int = 0
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std_return(self) -> float:
+        return float(np.std(self.returns))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "mean_return": self.mean_return, "std_return": self.std_return}
+
+    def line(self) -> str:
+        """One ``key=value`` line for logs and shell scripts."""
+        parts = [f"task={self.task}", f"episodes={self.episodes}",
+                 f"mean_return={self.mean_return:.3f}", f"std_return={self.std_return:.3f}",
+                 f"min_return={min(self.returns):.3f}", f"max_return={max(self.returns):.3f}",
+                 f"policy_version={self.policy_version}"]
+        if self.video is not None:
+            parts.append(f"video={self.video}")
+        return " ".join(parts)
+
+
+def load_task(run_dir: Path | str) -> TaskSpec:
+    """The run's task: the resolved spec it recorded, so a preset changed since the run was
+    trained does not change what is evaluated; else its preset name and overrides."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run directory {run_dir} does not exist")
+    path = run_dir / CONFIG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no {CONFIG_FILE}; is it a prefdist run directory?")
+    try:
+        config = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from None
+    recorded = config.get("task")
+    if isinstance(recorded, dict):
+        known = {f.name for f in fields(TaskSpec)}
+        return TaskSpec(**{k: v for k, v in recorded.items() if k in known})
+    run = config.get("run")
+    if not isinstance(run, dict) or not isinstance(run.get("task"), str):
+        raise ValueError(f"{path} names no task (expected a \"run\" object with a \"task\")")
+    return resolve_task(run["task"], **(run.get("task_overrides") or {}))
+
+
+def load_policy_weights(run_dir: Path | str) -> dict[str, Any]:
+    import torch
+
+    path = Path(run_dir) / CHECKPOINT_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{Path(run_dir)} has no {CHECKPOINT_FILE}; a run writes it as "
+                                "it trains -- has this run completed a policy update?")
+    # weights_only with numpy allowed (as the driver's own resume loads it): opening a run
+    # directory someone sent you never runs code from it.
+    reconstruct, scalar = np.zeros(1).__reduce__()[0], np.float64(0).__reduce__()[0]
+    dtypes = {type(np.dtype(t)) for t in (np.bool_, np.int8, np.int16, np.int32, np.int64,
+                                          np.uint8, np.uint16, np.uint32, np.uint64,
+                                          np.float16, np.float32, np.float64)}
+    try:
+        with torch.serialization.safe_globals([reconstruct, scalar, np.ndarray, np.dtype,
+                                               *dtypes]):
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a torn or foreign file: say which, not a pickle traceback
+        reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise ValueError(f"{path} cannot be read as a checkpoint ({reason})") from None
+    if not isinstance(checkpoint, dict) or "policy" not in checkpoint:
+        raise ValueError(f"{path} holds no policy weights (no \"policy\" entry)")
+    return checkpoint["policy"]
+
+
+def _hidden_sizes(state: dict[str, Any]) -> tuple[int, ...]:
+    """The policy MLP's hidden widths, read off its weight shapes, so evaluation needs no
+    knowledge of which preset built the network."""
+    layers = sorted((int(k.split(".")[1]), np.shape(v)) for k, v in state.items()
+                    if k.startswith("pi_net.") and k.endswith(".weight"))
+    return tuple(int(shape[0]) for _, shape in layers[:-1])
+
+
+def build_policy(task: TaskSpec, weights: dict[str, Any]) -> Any:
+    from prefdist.rl.policies import GaussianMlpPolicy
+
+    env = make_env(task)
+    try:
+        policy = GaussianMlpPolicy(env.observation_space, env.action_space,
+                                   hidden_sizes=_hidden_sizes(weights["state"]))
+    finally:
+        env.close()
+    expected = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    got = {k: tuple(np.shape(v)) for k, v in weights["state"].items()}
+    problems = [f"{k} is {got.get(k)} in the checkpoint, {shape} here"
+                for k, shape in expected.items() if got.get(k) != shape]
+    problems += [f"unexpected {k}" for k in got if k not in expected]
+    if problems:
+        raise ValueError(f"checkpoint does not fit task {task.name!r}'s policy (trained on "
+                         f"another task?): {'; '.join(problems[:3])}")
+    policy.set_weights(weights)
+    return policy.eval()
+
+
+class _WebmWriter:
+    def __init__(self, path: Path, fps: float, size: tuple[int, int]) -> None:
+        import cv2
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._cv2 = cv2
+        level = cv2.utils.logging.getLogLevel()
+        # FFmpeg warns that the WebM muxer does not know the tag, then encodes fine.
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+        try:
+            for code in WEBM_FOURCCS:
+                self._writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*code), fps,
+                                               size)
+                if self._writer.isOpened():
+                    break
+            else:
+                raise RuntimeError(f"OpenCV cannot write WebM ({'/'.join(WEBM_FOURCCS)}) here;"
+                                   " its FFmpeg build lacks libvpx")
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        self.size = size
+        self.frames = 0
+
+    def write(self, rgb: np.ndarray) -> None:
+        frame = np.ascontiguousarray(rgb[..., :3][..., ::-1])  # RGB -> OpenCV's BGR
+        if (frame.shape[1], frame.shape[0]) != self.size:
+            raise ValueError(f"frame size changed mid-episode: {frame.shape[1::-1]} vs "
+                             f"{self.size}")
+        self._writer.write(frame)
+        self.frames += 1
+
+    def close(self) -> None:
+        self._writer.release()
+
+
+def _render(env: gym.Env, task: TaskSpec) -> np.ndarray:
+    try:
+        frame = env.render()
+    except gym.error.DependencyNotInstalled as e:
+        raise RuntimeError(f"rendering {task.env_id} needs a package that is not installed: "
+                           f"{e}") from None
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3:
+        raise RuntimeError(f"{task.env_id} rendered no RGB frame (got {type(frame).__name__})")
+    return frame
+
+
+def _fps(env: gym.Env, task: TaskSpec) -> float:
+    fps = env.unwrapped.metadata.get("render_fps")
+    if fps:
+        return float(fps)
+    return 1.0 / task.dt if task.dt else 30.0
+
+
+def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
+             video: Path | str | None = None) -> EvalResult:
+    """Run ``episodes`` deterministic episodes of the run's latest checkpoint.
+
+    ``video`` (a ``.webm`` path) records the first episode: the frame after reset and one
+    after every step, so an episode of T steps gives T + 1 frames.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    video_path = Path(video) if video is not None else None
+    if video_path is not None and video_path.suffix.lower() != ".webm":
+        raise ValueError(f"--video writes WebM; give a path ending in .webm, not {video_path}")
+    task = load_task(run_dir)
+    weights = load_policy_weights(run_dir)
+    policy = build_policy(task, weights)
+    env = make_env(task, seed=seed, render_mode="rgb_array" if video_path else None)
+    writer: _WebmWriter | None = None
+    returns: list[float] = []
+    lengths: list[int] = []
+    try:
+        for episode in range(episodes):
+            obs, _ = env.reset()
+            if episode == 0 and video_path is not None:
+                frame = _render(env, task)
+                writer = _WebmWriter(video_path, _fps(env, task), (frame.shape[1], frame.shape[0]))
+                writer.write(frame)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                actions, _, _ = policy.act(np.asarray(obs)[None], deterministic=True)
+                obs, _, terminated, truncated, info = env.step(policy.clip_actions(actions)[0])
+                total += float(info[TRUE_REWARD_KEY])
+                steps += 1
+                done = terminated or truncated
+                if writer is not None and episode == 0:
+                    writer.write(_render(env, task))
+            returns.append(total)
+            lengths.append(steps)
+            if writer is not None and episode == 0:
+                writer.close()
+    finally:
+        if writer is not None:
+            writer.close()
+        env.close()
+    return EvalResult(task=task.name, episodes=episodes, seed=seed, returns=returns,
+                      lengths=lengths, policy_version=int(weights.get("version", 0)),
+                      video=str(video_path) if video_path is not None else None,
+                      video_frames=writer.frames if writer is not None else 0)

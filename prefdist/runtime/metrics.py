@@ -1,0 +1,108 @@
+"""A run's metrics: one JSON row per policy update in ``metrics.jsonl``, mirrored to TensorBoard.
+
+``metrics.jsonl`` is the record (``prefdist report`` plots it, :func:`read_metrics` reads
+it); the TensorBoard events under ``tensorboard/`` are a convenience for watching a run live
+(``tensorboard --logdir RUN_DIR``). Every numeric key becomes a scalar of the same name,
+stepped by ``env_steps``; NaNs (a figure not measured yet, e.g. held-out accuracy before the
+first fit) are left out rather than drawn as gaps or zeros.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+METRICS_FILE = "metrics.jsonl"
+TENSORBOARD_DIR = "tensorboard"
+
+
+def _finite_number(value: Any) -> float | None:
+    """``value`` as a float if it is a finite int/float (numpy scalars included), else None."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.number):
+        return None
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
+class MetricsLog:
+    """Append-only metrics for one run directory; each :meth:`write` is flushed at once."""
+
+    def __init__(self, run_dir: Path | str, tensorboard: bool = True,
+                 purge_step: int | None = None) -> None:
+        """``purge_step``: on a resume, the first env step not covered by the checkpoint;
+        TensorBoard hides events the dead run logged from there on (they are redone), as
+        the driver drops those rows from ``metrics.jsonl``."""
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.run_dir / METRICS_FILE
+        self._file = self.path.open("a")
+        self._writer: Any = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # tensorboard not installed: metrics.jsonl still has it all
+                pass
+            else:
+                self._writer = SummaryWriter(str(self.run_dir / TENSORBOARD_DIR),
+                                             purge_step=purge_step)
+
+    def write(self, row: dict[str, Any]) -> None:
+        """One row: a JSON line (non-JSON numbers such as numpy floats become floats) and a
+        scalar per finite numeric value at step ``row["env_steps"]`` (0 if absent)."""
+        self._file.write(json.dumps(row, default=float) + "\n")
+        self._file.flush()
+        if self._writer is None:
+            return
+        step = int(row.get("env_steps", 0))
+        for key, value in row.items():
+            number = _finite_number(value)
+            if number is not None and key != "env_steps":
+                self._writer.add_scalar(key, number, global_step=step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self) -> MetricsLog:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def read_metrics(run_dir: Path | str) -> list[dict[str, Any]]:
+    """The rows of ``run_dir/metrics.jsonl`` in order (NaN comes back as ``float('nan')``).
+
+    Raises FileNotFoundError if the run directory or its metrics file is missing. A torn last
+    line (a run killed mid-write) is skipped; a malformed line elsewhere is a ValueError.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run directory {run_dir} does not exist")
+    path = run_dir / METRICS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no {METRICS_FILE}; is it a prefdist run "
+                                "directory, and has its first policy update finished?")
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    rows: list[dict[str, Any]] = []
+    for i, line in enumerate(lines):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:
+                break
+            raise ValueError(f"{path}:{i + 1} is not valid JSON ({e})") from None
+        if not isinstance(row, dict):
+            raise ValueError(f"{path}:{i + 1} is not a JSON object")
+        rows.append(row)
+    return rows

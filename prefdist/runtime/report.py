@@ -1,0 +1,126 @@
+"""``prefdist report``: PNG plots of a run's ``metrics.jsonl``, each figure against env steps.
+
+One PNG per measured quantity plus ``overview.png`` with all of them on one page. Panels
+whose metric the run never logged (a true-reward run has no labels, no reward model and so
+no accuracy, correlation or L2) are left out; NaN points (not measured yet at that update)
+are skipped, not drawn as zeros.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from prefdist.runtime.metrics import read_metrics
+
+
+@dataclass(frozen=True)
+class Panel:
+    key: str
+    title: str
+    ylabel: str
+    log_y: bool = False
+    # A target band to shade, e.g. the paper's 1.1x-1.5x validation/training loss ratio.
+    band: tuple[float, float] | None = None
+    hline: float | None = None
+
+
+PANELS: tuple[Panel, ...] = (
+    Panel("true_return", "True return (mean of episodes ended in the update)", "return"),
+    Panel("predicted_reward_mean", "Predicted reward r̂ (mean per step)", "r̂"),
+    Panel("labels", "Labels collected", "labels"),
+    Panel("heldout_accuracy", "Held-out preference accuracy", "accuracy", hline=0.5),
+    Panel("reward_pearson", "Learned vs true reward (Pearson r, per step)", "r", hline=0.0),
+    Panel("val_train_loss_ratio", "Validation / training loss (target 1.1-1.5)", "ratio",
+          band=(1.1, 1.5)),
+    Panel("l2", "L2 coefficient of the reward model", "L2", log_y=True),
+    Panel("steps_per_second", "Throughput", "env steps / s"),
+)
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def series(rows: Sequence[dict[str, Any]], key: str) -> tuple[list[float], list[float]]:
+    """(env_steps, value) for the rows where ``key`` holds a finite number."""
+    xs, ys = [], []
+    for row in rows:
+        value, step = row.get(key), row.get("env_steps")
+        if _finite(value) and _finite(step):
+            xs.append(float(step))
+            ys.append(float(value))
+    return xs, ys
+
+
+def _title(run_dir: Path) -> str:
+    try:
+        run = json.loads((run_dir / "config.json").read_text()).get("run", {})
+        return (f"{run.get('task', '?')} · {run.get('feedback', '?')} feedback · "
+                f"seed {run.get('seed', '?')} · {run_dir.name}")
+    except (OSError, ValueError, AttributeError):
+        return run_dir.name
+
+
+def _draw(ax: Any, panel: Panel, xs: list[float], ys: list[float]) -> None:
+    if panel.band is not None:
+        ax.axhspan(*panel.band, color="tab:green", alpha=0.12, lw=0)
+    if panel.hline is not None:
+        ax.axhline(panel.hline, color="0.6", lw=0.8, ls="--")
+    ax.plot(xs, ys, color="tab:blue", lw=1.5, marker="o" if len(xs) <= 30 else None, ms=3)
+    if panel.log_y and all(y > 0 for y in ys):
+        ax.set_yscale("log")
+    ax.set_title(panel.title, fontsize=10)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(panel.ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 5))
+
+
+def write_report(run_dir: Path | str, out_dir: Path | str | None = None) -> list[Path]:
+    """Write the PNGs for ``run_dir`` into ``out_dir`` (default ``run_dir/report``) and
+    return their paths, ``overview.png`` last.
+
+    Raises FileNotFoundError for a missing run directory or metrics file and ValueError for
+    a metrics file with no rows.
+    """
+    # Figure without pyplot: no global backend state, no display needed (Agg canvas).
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    run_dir = Path(run_dir)
+    rows = read_metrics(run_dir)
+    if not rows:
+        raise ValueError(f"{run_dir / 'metrics.jsonl'} has no rows yet; wait for the run's "
+                         "first policy update")
+    drawn = [(p, *series(rows, p.key)) for p in PANELS]
+    drawn = [(p, xs, ys) for p, xs, ys in drawn if xs]
+    if not drawn:
+        raise ValueError(f"{run_dir / 'metrics.jsonl'} has no finite values to plot")
+    out = Path(out_dir) if out_dir is not None else run_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    title = _title(run_dir)
+    paths: list[Path] = []
+    for panel, xs, ys in drawn:
+        fig = Figure(figsize=(6.4, 4.0), dpi=100, layout="constrained")
+        FigureCanvasAgg(fig)
+        _draw(fig.add_subplot(), panel, xs, ys)
+        fig.suptitle(title, fontsize=8, color="0.4")
+        path = out / f"{panel.key}.png"
+        fig.savefig(path)
+        paths.append(path)
+    cols = 2 if len(drawn) > 1 else 1
+    n_rows = math.ceil(len(drawn) / cols)
+    fig = Figure(figsize=(6.0 * cols, 3.4 * n_rows), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    for i, (panel, xs, ys) in enumerate(drawn):
+        _draw(fig.add_subplot(n_rows, cols, i + 1), panel, xs, ys)
+    fig.suptitle(title, fontsize=12)
+    path = out / "overview.png"
+    fig.savefig(path)
+    paths.append(path)
+    return paths
