@@ -9,6 +9,7 @@ against handles, so the same role classes and the same loop serve both placement
 from __future__ import annotations
 
 import os
+import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -30,6 +31,63 @@ class Placement(Protocol):
 
 class WorkerLost(RuntimeError):
     """A role's process died; its handle restarts it (Ray) and the caller should retry."""
+
+
+class ClusterUnreachable(ConnectionError):
+    """No Ray cluster answers at the address given. Raised before anything is started."""
+
+
+class NotEnoughCapacity(ValueError):
+    """The Ray cluster has fewer CPUs than the env workers ask for."""
+
+
+# The Ray Client server's port, where a ray:// address leaves it out.
+CLIENT_PORT = 10001
+
+
+def split_address(address: str) -> tuple[str, int] | None:
+    """(host, port) of a ``HOST:PORT`` or ``ray://HOST[:PORT]`` address; None for ``auto``
+    and the like, which Ray resolves (and fails on) by itself."""
+    client = address.startswith("ray://")
+    rest = address[len("ray://"):] if client else address
+    rest = rest.split("/", 1)[0]
+    if rest.startswith("["):  # [IPv6]:PORT
+        host, _, tail = rest[1:].partition("]")
+        port_text = tail[1:] if tail.startswith(":") else ""
+    elif rest.count(":") == 1:
+        host, _, port_text = rest.partition(":")
+    elif client and rest and ":" not in rest:
+        host, port_text = rest, ""
+    else:
+        return None
+    if not host:
+        return None
+    if not port_text:
+        return (host, CLIENT_PORT) if client else None
+    if not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise ClusterUnreachable(f"Ray address {address!r} has no valid port; give HOST:PORT "
+                                 "(e.g. 10.0.0.5:6379), ray://HOST:10001 or auto")
+    return host, int(port_text)
+
+
+def check_reachable(address: str, timeout: float = 3.0) -> None:
+    """Fail fast where nothing listens at ``address``: ``ray.init`` would retry for minutes
+    (it logs and waits on an unreachable GCS rather than raising)."""
+    target = split_address(address)
+    if target is None:
+        return
+    host, port = target
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as e:
+        reason = e.strerror or type(e).__name__
+        flag = "--ray-client-server-port" if address.startswith("ray://") else "--port"
+        raise ClusterUnreachable(
+            f"cannot reach a Ray cluster at {address!r}: nothing answers at {host}:{port} "
+            f"({reason}). Start one there with `ray start --head {flag}={port}` (or `ray up`), "
+            "check the address, or leave out --address for a run on this machine"
+        ) from None
 
 
 # -- one process ----------------------------------------------------------------------------
@@ -81,7 +139,9 @@ class RayHandle:
 class RayPlacement:
     """Roles as Ray actors. Env workers are restarted by Ray when their process dies (the
     driver re-sends current weights and retries); the learner and reward model sit on the
-    driver's node. ``address`` is None (start a local Ray), "auto", HOST:PORT or ray://..."""
+    driver's node. ``address`` is None (start a local Ray), "auto", HOST:PORT or ray://...;
+    where Ray is already initialised in this process, the placement joins that session
+    whatever ``address`` says, and leaves it up at :meth:`shutdown`."""
 
     name = "ray"
 
@@ -91,26 +151,35 @@ class RayPlacement:
 
         self._ray = ray
         self.worker_cpus = worker_cpus
+        # Shut Ray down at the end only if this placement started it: a caller (a notebook,
+        # a test) that initialised Ray itself keeps its session.
+        self.owned = False
         if not ray.is_initialized():
             try:
                 if address is None:
                     ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
                              log_to_driver=False, configure_logging=False)
                 else:
+                    check_reachable(address)
                     ray.init(address=address, log_to_driver=False, configure_logging=False)
+            except ClusterUnreachable:
+                raise
             except (ConnectionError, RuntimeError, ValueError) as e:
-                raise ConnectionError(
-                    f"cannot reach a Ray cluster at {address!r}: {e}. Start one with "
-                    "`ray start --head` (or `ray up`), or leave out --address for a local run"
+                detail = " ".join(str(e).split()).rstrip(".")
+                raise ClusterUnreachable(
+                    f"cannot reach a Ray cluster at {address!r}: {detail}. Start one with "
+                    "`ray start --head` (or `ray up`), or leave out --address for a run on "
+                    "this machine"
                 ) from None
-        self.owned = address is None
+            self.owned = True
+        self._actors: list[Any] = []
 
     def spawn(self, role: type, *args: Any, kind: str = "role", **kwargs: Any) -> RayHandle:
         ray = self._ray
         if kind == "worker":
             total = ray.cluster_resources().get("CPU", 0.0)
             if self.worker_cpus > total:
-                raise ValueError(
+                raise NotEnoughCapacity(
                     f"an env worker asks for {self.worker_cpus} CPU but the Ray cluster has "
                     f"{total:g}; lower worker_cpus"
                 )
@@ -121,7 +190,9 @@ class RayPlacement:
             # thread while it answers calls; no CPU reservation, they share the driver's.
             options = {"num_cpus": 0, "max_concurrency": 4}
         actor_cls = ray.remote(role).options(**options)
-        return RayHandle(actor_cls.remote(*args, **kwargs))
+        actor = actor_cls.remote(*args, **kwargs)
+        self._actors.append(actor)
+        return RayHandle(actor)
 
     def get(self, futures: Sequence[Any]) -> list[Any]:
         try:
@@ -134,12 +205,20 @@ class RayPlacement:
         the run: refuse up front, naming the shortfall."""
         total = self._ray.cluster_resources().get("CPU", 0.0)
         if workers * self.worker_cpus > total:
-            raise ValueError(
+            raise NotEnoughCapacity(
                 f"{workers} env workers x {self.worker_cpus:g} CPU need "
                 f"{workers * self.worker_cpus:g} CPUs but the Ray cluster has {total:g}: "
                 "use fewer workers (--set workers=N) or less CPU each (--set worker_cpus=0.5)"
             )
 
     def shutdown(self) -> None:
-        if self.owned and self._ray.is_initialized():
+        """End this placement's actors: with Ray itself if this placement started it, else
+        one by one, so a session the caller keeps holds no stray actors or CPUs."""
+        if not self._ray.is_initialized():
+            return
+        if self.owned:
             self._ray.shutdown()
+            return
+        for actor in self._actors:
+            self._ray.kill(actor)
+        self._actors.clear()

@@ -1,0 +1,110 @@
+"""The ``prefdist`` command as a user meets it: bad input gets one line on stderr that names
+the problem and the fix, exit status 2, no traceback, and nothing created or changed on
+disk; good input trains (here with three env workers in one process)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TIMEOUT = 120
+
+
+def prefdist(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "prefdist.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=TIMEOUT)
+
+
+def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file under ``root`` with its bytes and mtime (a change to either shows)."""
+    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def assert_refused(result: subprocess.CompletedProcess[str], *fragments: str) -> str:
+    assert result.returncode == 2, (result.returncode, result.stdout, result.stderr)
+    assert "Traceback" not in result.stderr, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    line = lines[0]
+    assert line.startswith("prefdist: "), line
+    for fragment in fragments:
+        assert fragment in line, (fragment, line)
+    return line
+
+
+@pytest.mark.parametrize(("args", "fragments"), [
+    # An unknown preset: the message lists the presets (and the near miss Gymnasium knows).
+    (["pendulm"], ["unknown task 'pendulm'", "not a preset (pendulum,", "Gymnasium env id"]),
+    (["NoSuchEnv-v0"], ["unknown task 'NoSuchEnv-v0'", "Gymnasium cannot make it"]),
+    (["CartPole-v1"], ["CartPole-v1 has action space Discrete(2)", "need Box"]),
+    (["pendulum", "--set", "stepz=1"], ["unknown setting 'stepz'", "known: address,",
+                                         "task.FIELD"]),
+    (["pendulum", "--set", "steps=many"], ["setting 'steps' takes a int, got 'many'"]),
+    (["pendulum", "--set", "steps"], ["override 'steps' is not key=value"]),
+    (["pendulum", "--set", "workers=0"], ["workers must be at least 1, got 0"]),
+    (["pendulum", "--set", "placement=cloud"], ["placement must be one of", "'cloud'"]),
+    (["pendulum", "--set", "task.segment_stepz=5"], ["unknown task override 'segment_stepz'"]),
+    (["pendulum", "--address", "127.0.0.1:1"],
+     ["cannot reach a Ray cluster at '127.0.0.1:1'", "ray start --head --port=1",
+      "leave out --address"]),
+    (["pendulum", "--address", "ray://127.0.0.1:1"],
+     ["cannot reach a Ray cluster at 'ray://127.0.0.1:1'", "--ray-client-server-port=1"]),
+])
+def test_bad_input_is_one_line_and_touches_nothing(
+        tmp_path: Path, args: list[str], fragments: list[str]) -> None:
+    run_dir = tmp_path / "run"
+    result = prefdist("train", *args, "--run-dir", str(run_dir), "--steps", "1000",
+                      cwd=tmp_path)
+    assert_refused(result, *fragments)
+    assert not run_dir.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no runs/ or stray files either
+
+
+def test_more_workers_than_the_cluster_has_cpus_is_refused(tmp_path: Path) -> None:
+    # A private Ray with this machine's CPUs (2 here); 64 workers of 1 CPU cannot fit.
+    run_dir = tmp_path / "run"
+    result = prefdist("train", "pendulum", "--run-dir", str(run_dir), "--set", "placement=ray",
+                      "--set", "workers=64", cwd=tmp_path)
+    assert_refused(result, "64 env workers x 1 CPU need 64 CPUs but the Ray cluster has",
+                   "--set workers=N")
+    assert not run_dir.exists()
+
+
+def test_a_run_dir_that_holds_a_run_is_left_alone(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text('{"run": {}}')
+    (run_dir / "metrics.jsonl").write_text('{"update": 1}\n')
+    before = snapshot(tmp_path)
+    result = prefdist("train", "pendulum", "--run-dir", str(run_dir), cwd=tmp_path)
+    assert_refused(result, f"{run_dir} already holds a run", "pass another --run-dir",
+                   f"--resume {run_dir}")
+    assert snapshot(tmp_path) == before
+
+
+def test_a_run_dir_that_is_a_file_is_refused(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.write_text("notes")
+    before = snapshot(tmp_path)
+    result = prefdist("train", "pendulum", "--run-dir", str(run_dir), cwd=tmp_path)
+    assert_refused(result, "is a file, not a directory", "pass another --run-dir")
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.slow
+def test_train_with_three_local_workers(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    result = prefdist("train", "pendulum", "--steps", "3000", "--labels", "10", "--quiet",
+                      "--run-dir", str(run_dir), "--set", "workers=3", "--set",
+                      "pretrain_epochs=2", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["placement"] == "local" and summary["workers"] == 3
+    assert summary["env_steps"] >= 3000 and summary["labels"] == 10
+    assert json.loads((run_dir / "summary.json").read_text()) == summary
+    assert json.loads((run_dir / "config.json").read_text())["run"]["workers"] == 3

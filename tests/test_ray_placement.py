@@ -1,0 +1,221 @@
+"""Placements: env workers as Ray actors in processes of their own, a killed worker that is
+restarted and rejoins with current weights, the errors for a cluster too small or not there,
+and several workers in one process.
+
+The Ray tests share one small local Ray (2 CPUs) that the module starts and shuts down;
+runs join it, so each leaves its own actors ended but the session up."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from prefdist.envs.tasks import resolve_task
+from prefdist.rl.train import default_preset
+from prefdist.runtime.placement import (
+    ClusterUnreachable,
+    NotEnoughCapacity,
+    RayPlacement,
+    check_reachable,
+    split_address,
+)
+from prefdist.runtime.roles import EnvWorker
+from prefdist.runtime.run import Run, RunConfig
+
+ray = pytest.importorskip("ray")
+
+RAY_CPUS = 2
+
+
+def tiny(steps: int, **changes: Any) -> RunConfig:
+    """A pendulum run small enough for a test: few labels, two pretraining epochs."""
+    settings: dict[str, Any] = {"task": "pendulum", "steps": steps, "labels": 10,
+                                "pretrain_epochs": 2, "placement": "ray", "workers": 2,
+                                "worker_cpus": 0.5}
+    settings.update(changes)
+    return RunConfig(**settings)
+
+
+def rows(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def ray_session() -> Iterator[Any]:
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False,
+             configure_logging=False)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def wait_for_free_cpus(cpus: float, timeout: float = 10.0) -> float:
+    deadline = time.monotonic() + timeout
+    free = 0.0
+    while time.monotonic() < deadline:
+        free = ray.available_resources().get("CPU", 0.0)
+        if free >= cpus:
+            break
+        time.sleep(0.2)
+    return free
+
+
+# -- addresses, no Ray needed ------------------------------------------------------------------
+@pytest.mark.parametrize(("address", "target"), [
+    ("127.0.0.1:6379", ("127.0.0.1", 6379)),
+    ("head.example:7000", ("head.example", 7000)),
+    ("[::1]:6379", ("::1", 6379)),
+    ("ray://10.0.0.5", ("10.0.0.5", 10001)),
+    ("ray://10.0.0.5:10002", ("10.0.0.5", 10002)),
+    ("auto", None),
+])
+def test_addresses_name_the_port_to_probe(address: str, target: tuple[str, int] | None) -> None:
+    assert split_address(address) == target
+
+
+def test_unreachable_address_fails_fast_and_touches_nothing(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # As if in a fresh process: with a Ray session already up a placement joins that one.
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    run_dir = tmp_path / "run"
+    started = time.monotonic()
+    with pytest.raises(ConnectionError, match=r"cannot reach a Ray cluster at '127\.0\.0\.1:1'.*"
+                       r"ray start --head --port=1") as info:
+        Run(tiny(1000, address="127.0.0.1:1"), run_dir).run()
+    assert isinstance(info.value, ClusterUnreachable)
+    assert time.monotonic() - started < 10  # ray.init itself would retry for minutes
+    assert "\n" not in str(info.value)
+    assert not run_dir.exists()
+    with pytest.raises(ClusterUnreachable, match="no valid port"):
+        check_reachable("127.0.0.1:http")
+
+
+# -- on Ray ----------------------------------------------------------------------------------
+def test_not_enough_cpus_is_refused_before_anything_is_written(
+        ray_session: Any, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    with pytest.raises(ValueError, match=r"5 env workers x 1 CPU need 5 CPUs but the Ray "
+                       r"cluster has 2: use fewer workers") as info:
+        Run(tiny(1000, workers=5, worker_cpus=1.0), run_dir).run()
+    assert isinstance(info.value, NotEnoughCapacity)
+    assert not run_dir.exists()
+    assert ray.is_initialized()  # a session the caller started is left up
+    assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
+
+
+@pytest.mark.slow
+def test_ray_run_spreads_workers_over_processes(ray_session: Any, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    run = Run(tiny(4096), run_dir)
+    summary = run.run()
+    assert summary["placement"] == "ray" and summary["workers"] == 2
+    assert summary["env_steps"] >= 4096 and summary["worker_restarts"] == 0
+    assert summary["worker_nodes"] == [os.uname().nodename]
+    identities = run.worker_identities
+    assert sorted(w["worker"] for w in identities) == [0, 1]
+    pids = {w["pid"] for w in identities}
+    assert len(pids) == 2 and os.getpid() not in pids
+    steps = [row["env_steps"] for row in rows(run_dir)]
+    assert steps == sorted(steps) and steps[-1] == summary["env_steps"]
+    # The run ended its actors (they held 0.5 CPU each) but not the caller's session.
+    assert ray.is_initialized()
+    assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
+
+
+@pytest.mark.slow
+def test_killed_worker_is_restarted_and_rejoins_with_current_weights(
+        ray_session: Any, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    config = tiny(8192)
+    run = Run(config, run_dir)
+    killed: dict[str, Any] = {}
+
+    def kill_one_worker_mid_run() -> None:
+        deadline = time.monotonic() + 60
+        while len(rows(run_dir)) < 2:  # a few updates in, with weights well past version 0
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
+        killed["pid"] = run.worker_identities[1]["pid"]
+        killed["rows"] = len(rows(run_dir))
+        os.kill(killed["pid"], signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_one_worker_mid_run, daemon=True)
+    killer.start()
+    summary = run.run()
+    killer.join(timeout=5)
+    assert killed, "the run ended before a worker could be killed"
+
+    assert summary["env_steps"] >= config.steps
+    assert summary["worker_restarts"] >= 1
+    metrics = rows(run_dir)
+    assert [row["update"] for row in metrics] == list(range(1, len(metrics) + 1))
+    assert len(metrics) > killed["rows"]  # updates went on after the kill
+    assert metrics[-1]["worker_restarts"] == summary["worker_restarts"]
+    # Every rollout, the restarted worker's included, used the learner's latest weights
+    # (a fresh replica would report version 0), and r̂ versions never went back.
+    assert [row["policy_version"] for row in metrics] == [row["update"] - 1 for row in metrics]
+    used = [row["reward_version_used"] for row in metrics]
+    assert used == sorted(used) and used[-1] > 0
+    # The worker answers from a new process now, and the run knows it.
+    assert run.worker_identities[1]["pid"] != killed["pid"]
+    assert run.worker_identities[1]["worker"] == 1
+    assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
+
+
+def test_ray_placement_kills_its_actors_in_a_session_it_joined(ray_session: Any) -> None:
+    placement = RayPlacement(worker_cpus=0.5)
+    assert not placement.owned
+
+    class Echo:
+        def ping(self, x: int) -> int:
+            return x
+
+    handle = placement.spawn(Echo, kind="worker")
+    assert placement.get([handle.call("ping", 3)]) == [3]
+    placement.shutdown()
+    assert ray.is_initialized()
+    assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
+
+
+# -- several workers in one process ----------------------------------------------------------
+def test_local_run_with_three_workers_steps_them_in_turn(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    run = Run(tiny(3000, placement="local", workers=3), run_dir)
+    summary = run.run()
+    assert summary["placement"] == "local" and summary["workers"] == 3
+    assert [w["worker"] for w in run.worker_identities] == [0, 1, 2]
+    assert {w["pid"] for w in run.worker_identities} == {os.getpid()}
+    task = resolve_task("pendulum")
+    rl = default_preset(task.env_id, task.learner)
+    per_update = [b["env_steps"] - a["env_steps"] for a, b in zip(
+        [{"env_steps": 0}, *rows(run_dir)], rows(run_dir), strict=False)]
+    assert per_update and set(per_update) == {3 * rl.n_steps * rl.n_envs}
+    assert summary["env_steps"] >= 3000
+
+
+def test_workers_roll_out_different_episodes() -> None:
+    """Each worker seeds its envs from its index: three workers are three times the data,
+    not one worker's episodes thrice."""
+    task = resolve_task("pendulum")
+    rl = default_preset(task.env_id, task.learner)
+    first = [EnvWorker(task, rl, None, seed=0, worker_index=i) for i in range(2)]
+    obs = [w.rollout().batch.obs for w in first]
+    for w in first:
+        w.close()
+    assert not np.allclose(obs[0], obs[1])
