@@ -6,8 +6,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from prefdist.envs.tasks import describe_presets
+
+if TYPE_CHECKING:
+    from prefdist.runtime.run import Run
 
 
 def _presets(_: argparse.Namespace) -> int:
@@ -29,9 +33,68 @@ def _progress(row: dict) -> None:
     print("  ".join(parts), flush=True)
 
 
+def _address_changes(args: argparse.Namespace) -> list[str]:
+    """``--address A`` is ``--set placement=ray --set address=A``."""
+    return ["placement=ray", f"address={args.address}"] if args.address else []
+
+
+def _start(run: Run) -> dict[str, Any] | None:
+    """``run.run()``; the errors it raises before touching the run directory (no Ray cluster
+    at the address, fewer CPUs than the workers ask for) become one line on stderr and
+    None. Anything raised by training itself propagates with its traceback."""
+    from prefdist.runtime.placement import ClusterUnreachable, NotEnoughCapacity
+
+    try:
+        return run.run()
+    except (ClusterUnreachable, NotEnoughCapacity) as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return None
+
+
+def _resume(args: argparse.Namespace) -> int:
+    """``train --resume RUN_DIR``: options given beside it become changes to the run's
+    settings, which :meth:`Run.resume` checks (it refuses those the checkpoint fixes)."""
+    from prefdist.runtime.run import Run
+
+    run_dir = Path(args.resume)
+    if args.run_dir is not None and Path(args.run_dir) != run_dir:
+        print(f"prefdist: --resume {run_dir} and --run-dir {args.run_dir} name different "
+              "directories; give the run directory once, as --resume RUN_DIR", file=sys.stderr)
+        return 2
+    changes = [f"{key}={value}" for key, value in (
+        ("task", args.preset), ("feedback", args.feedback), ("seed", args.seed),
+        ("steps", args.steps), ("labels", args.labels)) if value is not None]
+    changes += _address_changes(args)
+    try:
+        run = Run.resume(run_dir, changes + args.set,
+                         progress=None if args.quiet else _progress)
+    except ValueError as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return 2
+    state = run.resume_from or {}
+    print(f"resuming {run.task.name} at {state.get('env_steps')} steps (update "
+          f"{state.get('update')}) for {run.config.steps} steps -> {run_dir}", flush=True)
+    summary = _start(run)
+    if summary is None:
+        return 2
+    if run.labels_after_checkpoint:
+        print(f"took in {run.labels_after_checkpoint} labels stored after the checkpoint",
+              flush=True)
+    print(json.dumps(summary))
+    return 0
+
+
 def _train(args: argparse.Namespace) -> int:
     from prefdist.runtime.run import Run, RunConfig, override
 
+    if args.resume is not None:
+        return _resume(args)
+    if args.preset is None:
+        print("prefdist: train needs a PRESET (see `prefdist presets`), or --resume RUN_DIR "
+              "to continue a run", file=sys.stderr)
+        return 2
+    args.feedback = args.feedback or "oracle"
+    args.seed = 0 if args.seed is None else args.seed
     if args.feedback == "human":
         print("prefdist: --feedback human needs the gRPC labelling service, which is not built "
               "yet; use --feedback oracle or true-reward", file=sys.stderr)
@@ -42,20 +105,52 @@ def _train(args: argparse.Namespace) -> int:
             config = override(config, [f"steps={args.steps}"])
         if args.labels is not None:
             config = override(config, [f"labels={args.labels}"])
-        config = override(config, args.set)
+        config = override(config, _address_changes(args) + args.set)
         run_dir = Path(args.run_dir or f"runs/{args.preset}-{args.feedback}-s{args.seed}")
         run = Run(config, run_dir, progress=None if args.quiet else _progress)
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
     if (run_dir / "config.json").exists():
-        print(f"prefdist: {run_dir} already holds a run; pass another --run-dir",
+        print(f"prefdist: {run_dir} already holds a run; pass another --run-dir, or "
+              f"--resume {run_dir} to continue it", file=sys.stderr)
+        return 2
+    if run_dir.exists() and not run_dir.is_dir():
+        print(f"prefdist: {run_dir} is a file, not a directory; pass another --run-dir",
               file=sys.stderr)
         return 2
     print(f"training {run.task.name} with {config.feedback} feedback for {config.steps} steps"
           f" -> {run_dir}", flush=True)
-    summary = run.run()
+    summary = _start(run)
+    if summary is None:
+        return 2
     print(json.dumps(summary))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from prefdist.runtime.evaluate import evaluate
+
+    try:
+        result = evaluate(args.run_dir, episodes=args.episodes, seed=args.seed, video=args.video)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return 2
+    print(result.line())
+    print(json.dumps(result.to_dict()))
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from prefdist.runtime.report import write_report
+
+    try:
+        paths = write_report(args.run_dir, args.out)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
     return 0
 
 
@@ -68,17 +163,38 @@ def build_parser() -> argparse.ArgumentParser:
     presets = sub.add_parser("presets", help="list the task presets and their settings")
     presets.set_defaults(func=_presets)
     train = sub.add_parser("train", help="train an agent from preferences (or the true reward)")
-    train.add_argument("preset", help="a preset (see `prefdist presets`) or a Gymnasium env id")
+    train.add_argument("preset", nargs="?",
+                       help="a preset (see `prefdist presets`) or a Gymnasium env id; "
+                       "optional with --resume")
     train.add_argument("--feedback", choices=("oracle", "human", "true-reward"),
-                       default="oracle")
-    train.add_argument("--seed", type=int, default=0)
+                       help="default oracle")
+    train.add_argument("--seed", type=int, help="default 0")
     train.add_argument("--steps", type=int, help="RL env steps (default 100000)")
     train.add_argument("--labels", type=int, help="label budget (default 200)")
     train.add_argument("--run-dir", help="where config, metrics and labels go")
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a run setting (task.FIELD for the task)")
+    train.add_argument("--address", metavar="auto|HOST:PORT|ray://HOST:PORT",
+                       help="run the roles on a Ray cluster (sets placement=ray): auto joins "
+                       "the one `ray start` began on this machine, HOST:PORT names its head "
+                       "(GCS, usually port 6379), ray://HOST:10001 goes through Ray Client. "
+                       "Without it, placement=ray starts a private Ray on this machine")
     train.add_argument("--quiet", action="store_true")
+    train.add_argument("--resume", metavar="RUN_DIR",
+                       help="continue the run in RUN_DIR from its latest checkpoint; "
+                       "--steps / --set steps=N trains a finished run further")
     train.set_defaults(func=_train)
+    evaluate = sub.add_parser("eval", help="true return of a run's policy; optionally a video")
+    evaluate.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
+    evaluate.add_argument("--episodes", type=int, default=10)
+    evaluate.add_argument("--seed", type=int, default=0, help="seeds the first episode's reset")
+    evaluate.add_argument("--video", type=Path, metavar="PATH.webm",
+                          help="record the first episode as a WebM video")
+    evaluate.set_defaults(func=_eval)
+    report = sub.add_parser("report", help="plot a run's metrics as PNGs")
+    report.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
+    report.add_argument("--out", type=Path, help="where the PNGs go (default RUN_DIR/report)")
+    report.set_defaults(func=_report)
     return parser
 
 

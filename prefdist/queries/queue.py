@@ -62,6 +62,19 @@ class QueryQueue:
             self.offered += 1
         return query
 
+    def restore(self, queries: list[Query]) -> None:
+        """Queue again, under their old ids, queries a previous process offered and nobody
+        answered, so a labeller's late answer still matches. Their segments are already in
+        the store, and they are not counted in ``offered`` again (the caller restores it)."""
+        with self._lock:
+            for query in queries:
+                self._pending.setdefault(query.id, query)
+
+    def pending_queries(self) -> list[Query]:
+        """The queries waiting for an answer, oldest first (what a checkpoint keeps)."""
+        with self._lock:
+            return list(self._pending.values())
+
     def lease(self, labeller: str) -> Query | None:
         """The oldest query nobody holds a live lease on, or None when there is none."""
         now = self.clock()

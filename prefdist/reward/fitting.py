@@ -19,9 +19,10 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -194,10 +195,13 @@ class ComparisonDataset:
             w = self.rng.poisson(1.0, size=self.members)
         else:
             w = (self.rng.random(self.members) >= self.holdout_fraction).astype(np.float32)
+        self._append(left_id, right_id, mu, w)
+
+    def _append(self, left_id: str, right_id: str, mu: Sequence[float], w: np.ndarray) -> None:
         self._left.append(np.int64(self._seg_index[left_id]))
         self._right.append(np.int64(self._seg_index[right_id]))
         self._mu.append(np.asarray(mu, dtype=np.float32))
-        self._weights.append(w.astype(np.float32))
+        self._weights.append(np.asarray(w, dtype=np.float32))
 
     # Views of the stored arrays: index with comparison indices from ``active``.
     def active(self, max_labels: int | None) -> np.ndarray:
@@ -354,14 +358,56 @@ class RewardFitter:
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        """Everything a resume needs except the model's weights (:meth:`RewardModel.get_weights`)
+        and the segments' arrays, which the label store already holds durably: the dataset is
+        kept as segment ids, pairs, μ and every member's bootstrap counts, so that after a
+        resume each member keeps its own training / validation split."""
         return {
             "l2": self.l2.copy(),
-            "optimizer": self.optimizer.state_dict(),
+            # Deep copies: a background fit round keeps changing these in place.
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "generator": self.generator.get_state(),
-            "rng": self.data.rng.bit_generator.state,
+            "rng": copy.deepcopy(self.data.rng.bit_generator.state),
             "rounds": self.rounds,
+            "skipped_incomparable": self.skipped_incomparable,
+            # Segments added since the last fit round, whose observations are not yet in the
+            # nets' input statistics (always the most recently added ones).
+            "pending_input_stats": len(self.data.new_obs),
             "data": self.data.state(),
         }
+
+    def load_state_dict(self, state: Mapping[str, Any],
+                        segment: Callable[[str], tuple[np.ndarray, np.ndarray, float | None]]
+                        ) -> None:
+        """Restore :meth:`state_dict` onto a fresh fitter of the same configuration whose
+        model already holds the checkpoint's weights. ``segment(id)`` gives a stored
+        segment's (obs, acts, true return), e.g. from the label store; the comparisons come
+        back in their original order with their saved bootstrap counts, not fresh draws."""
+        if len(self.data) or self.data._seg_index:
+            raise ValueError("load_state_dict needs a fresh fitter; this one already has data")
+        data = state["data"]
+        seg_ids = list(data["seg_ids"])
+        left, right = np.asarray(data["left"]), np.asarray(data["right"])
+        mu, weights = np.asarray(data["mu"]), np.asarray(data["weights"], dtype=np.float32)
+        n, members = len(left), self.model.members
+        if (len(right), len(mu)) != (n, n) or weights.shape != (n, members):
+            raise ValueError(f"fitter state is inconsistent: {n} comparisons, {len(mu)} labels "
+                             f"and bootstrap counts of shape {weights.shape} for {members} members")
+        if n and (max(left.max(), right.max()) >= len(seg_ids) or min(left.min(), right.min()) < 0):
+            raise ValueError("fitter state names segments it does not list")
+        for sid in seg_ids:
+            obs, acts, ret = segment(sid)
+            self.data.add_segment(sid, obs, acts, ret)
+        for i in range(n):
+            self.data._append(seg_ids[left[i]], seg_ids[right[i]], mu[i], weights[i])
+        pending = min(int(state.get("pending_input_stats", len(seg_ids))), len(seg_ids))
+        self.data.new_obs = self.data.new_obs[len(seg_ids) - pending:]
+        self.data.rng.bit_generator.state = state["rng"]
+        self.l2 = np.asarray(state["l2"], dtype=np.float64).copy()
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.rounds = int(state["rounds"])
+        self.skipped_incomparable = int(state.get("skipped_incomparable", 0))
 
 
 @torch.no_grad()

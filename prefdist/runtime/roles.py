@@ -8,12 +8,13 @@ shipped by Ray unchanged; receivers ignore snapshots older than what they hold.
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import time
 import uuid
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,7 @@ from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import TaskSpec, make_env
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import ComparisonRecord, LabelStore
-from prefdist.queries.queue import QueryQueue
+from prefdist.queries.queue import Query, QueryQueue
 from prefdist.queries.schedule import LabelSchedule
 from prefdist.queries.segments import Segment, SegmentBuffer
 from prefdist.queries.selection import select_queries
@@ -51,6 +52,9 @@ class Rollout:
     true_rewards: np.ndarray  # (T, N): metrics only, never given to the learner
     policy_version: int
     reward_version: int
+    # The worker's identity() when it rolled out: a new pid tells the driver that the
+    # worker's process was restarted (Ray restarts one killed between calls silently).
+    worker: dict[str, Any] = field(default_factory=dict)
 
 
 class EnvWorker:
@@ -114,7 +118,8 @@ class EnvWorker:
             batch.n_steps, batch.n_envs)
         segments, self._segments, self._true = self._segments, [], []
         return Rollout(batch, segments, episodes, true, self.policy.version,
-                       self.reward.version if self.reward is not None else -1)
+                       self.reward.version if self.reward is not None else -1,
+                       worker=self.identity())
 
     @property
     def total_steps(self) -> int:
@@ -141,6 +146,14 @@ class LearnerRole:
 
     def weights(self) -> dict[str, Any]:
         return self.policy.get_weights()
+
+    def state_dict(self) -> dict[str, Any]:
+        """For a checkpoint: policy (with its observation normaliser and version), optimiser,
+        return scaler, minibatch RNG and update count. A copy, so later updates leave it be."""
+        return copy.deepcopy(self.learner.state_dict())
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.learner.load_state_dict(dict(state))
 
 
 @dataclass
@@ -180,6 +193,9 @@ class RewardModelRole:
         self.rng = np.random.default_rng(seed)
         self._lock = threading.Lock()  # fitting vs publishing vs new labels
         self._asked: set[frozenset[str]] = set()
+        # Store seqs of the labels taken in (incomparable ones too), so a resume can tell
+        # which stored labels arrived after its checkpoint.
+        self._label_seqs: set[int] = set()
         self.last_fit: FitStats | None = None
 
     # -- segments and queries -------------------------------------------------------------
@@ -202,10 +218,11 @@ class RewardModelRole:
         return len(pairs)
 
     def _on_label(self, record: ComparisonRecord) -> None:
-        if record.mu is None:  # incomparable: kept in the store, never trained on
-            self.fitter.skipped_incomparable += 1
-            return
         with self._lock:
+            self._label_seqs.add(record.seq)
+            if record.mu is None:  # incomparable: kept in the store, never trained on
+                self.fitter.skipped_incomparable += 1
+                return
             for sid in (record.left_id, record.right_id):
                 if not self.fitter.data.has_segment(sid):
                     seg = self.store.get_segment(sid)
@@ -295,6 +312,68 @@ class RewardModelRole:
             self._thread.join()
             self._thread = None
         self.store.close()
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """For a checkpoint: r̂ weights (with normalisation and version), the fitter's state
+        (L2 coefficients, optimiser, RNGs, rounds, each member's bootstrap counts), the
+        selection and oracle RNGs, the schedule's position (queries offered), queries still
+        unanswered, the pairs already asked and which stored labels are in. Segments are
+        not copied: every labelled or offered segment is already durable in the store."""
+        with self._lock:
+            oracle = self.labeller.oracle if self.labeller is not None else None
+            return {
+                "model": self.model.get_weights(),
+                "fitter": self.fitter.state_dict(),
+                "label_seqs": sorted(self._label_seqs),
+                "offered": self.queue.offered,
+                "pending": [asdict(q) for q in self.queue.pending_queries()],
+                "asked": sorted(sorted(pair) for pair in self._asked),
+                "rng": copy.deepcopy(self.rng.bit_generator.state),
+                "oracle_rng": (copy.deepcopy(oracle._rng.bit_generator.state)
+                               if oracle is not None else None),
+                "last_fit": asdict(self.last_fit) if self.last_fit is not None else None,
+            }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> int:
+        """Restore :meth:`state_dict` on a freshly built role over the same label store, then
+        take in every stored label the checkpoint lacks (committed after it was written), in
+        store order, with fresh bootstrap draws. Returns how many such labels there were."""
+        records = self.store.comparisons()
+        missing = set(state["label_seqs"]) - {r.seq for r in records}
+        if missing:
+            raise ValueError(
+                f"label store {self.store.path} lacks {len(missing)} of the checkpoint's labels "
+                f"(seq {min(missing)}...): it is not this run's store, or was replaced")
+
+        def segment(sid: str) -> tuple[np.ndarray, np.ndarray, float | None]:
+            seg = self.store.get_segment(sid)
+            return seg.obs, seg.acts, seg.truth.ret
+
+        with self._lock:
+            if len(self.fitter.data) or self._label_seqs:
+                raise ValueError("load_state_dict needs a fresh reward-model role")
+            self.model.set_weights(state["model"])
+            self.fitter.load_state_dict(state["fitter"], segment)
+            self._label_seqs = set(state["label_seqs"])
+            self._asked = {frozenset(pair) for pair in state["asked"]}
+            self.rng.bit_generator.state = state["rng"]
+            if self.labeller is not None and state.get("oracle_rng") is not None:
+                self.labeller.oracle._rng.bit_generator.state = state["oracle_rng"]
+            fit = state.get("last_fit")
+            self.last_fit = FitStats(**fit) if fit is not None else None
+        later = [r for r in records if r.seq not in self._label_seqs]
+        pending = [Query(**q) for q in state["pending"]]
+        pending_ids = {q.id for q in pending}
+        answered = {r.query_id for r in records}
+        # Labels of queries offered after the checkpoint count towards the schedule too.
+        self.queue.offered = int(state["offered"]) + sum(
+            1 for r in later if r.query_id not in pending_ids)
+        self.queue.restore([q for q in pending if q.id not in answered])
+        for record in later:
+            self._asked.add(frozenset((record.left_id, record.right_id)))
+            self._on_label(record)
+        return len(later)
 
 
 class OracleLabeller:

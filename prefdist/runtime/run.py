@@ -16,6 +16,7 @@ The only deliberate wait is reward-model pretraining on the initial labels befor
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -33,11 +34,28 @@ from prefdist.queries.schedule import LabelSchedule
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.buffers import concat_batches
 from prefdist.rl.train import RLPreset, default_preset
+from prefdist.runtime.checkpoint import (
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    FORMAT,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    atomic_write_bytes,
+    global_rng_state,
+    read_run_dir,
+    remove_stale_temp,
+    save_checkpoint,
+    set_global_rng_state,
+    truncate_metrics,
+)
+from prefdist.runtime.metrics import MetricsLog
 from prefdist.runtime.placement import LocalPlacement, Placement, RayPlacement, WorkerLost
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RewardModelRole, RewardRoleConfig
 
 FEEDBACK = ("oracle", "true-reward", "human")
 PLACEMENTS = ("local", "ray")
+# How long the driver keeps asking a lost env worker again while its placement restarts it.
+WORKER_RESTART_SECONDS = 120.0
 
 
 @dataclass
@@ -63,6 +81,9 @@ class RunConfig:
     address: str = ""  # Ray cluster to join ("auto", HOST:PORT, ray://...); "" starts one
     workers: int = 1
     worker_cpus: float = 1.0
+    # Write checkpoint.pt every this many policy updates (and always at the end); 0: only
+    # at the end. A killed run resumes from its latest checkpoint (`train --resume`).
+    checkpoint_every: int = 10
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -74,13 +95,15 @@ class RunConfig:
             raise ValueError(f"steps must be positive, got {self.steps}")
         if self.workers < 1:
             raise ValueError(f"workers must be at least 1, got {self.workers}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if self.labels < 2 and self.feedback == "oracle":
             raise ValueError(f"labels must be >= 2 with preference feedback, got {self.labels}")
 
 
 def override(config: RunConfig, pairs: list[str]) -> RunConfig:
     """Apply ``key=value`` strings to ``config``, checking keys and types."""
-    known = {f.name for f in fields(RunConfig)}
+    known = {f.name for f in fields(RunConfig)} - {"task_overrides"}
     changes: dict[str, Any] = {}
     for pair in pairs:
         key, sep, text = pair.partition("=")
@@ -115,6 +138,12 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
     return replace(config, **changes)
 
 
+# Settings a resume may change: how long, how many labels, and where and how the work runs.
+# The others fix what the checkpointed state means (task, seed, nets, selection, ...).
+RESUME_SETTINGS = ("steps", "labels", "checkpoint_every", "fit_rounds_per_update",
+                   "fit_epochs_per_round", "placement", "address", "workers", "worker_cpus")
+
+
 def rl_preset_for(task: TaskSpec) -> RLPreset:
     """The learner's collection shape and settings, with the task's γ, λ and entropy bonus
     (the paper's 0.995 / 0.97 / 0.01 for MuJoCo, 0.001 for Swimmer)."""
@@ -146,6 +175,9 @@ class Run:
         self.rl = rl_preset_for(self.task)
         self.worker_identities: list[dict[str, Any]] = []
         self.worker_restarts = 0
+        # The checkpoint this run continues from (see :meth:`resume`), or None.
+        self.resume_from: dict[str, Any] | None = None
+        self.labels_after_checkpoint = 0  # stored labels a resume found beyond its checkpoint
 
     def _prepare_dir(self) -> None:
         cfg_path = self.run_dir / "config.json"
@@ -155,6 +187,97 @@ class Run:
         resolved = {"run": asdict(self.config), "task": asdict(self.task), "rl": repr(self.rl)}
         cfg_path.write_text(json.dumps(resolved, indent=2, default=str))
 
+    @classmethod
+    def resume(cls, run_dir: Path | str, changes: list[str] | None = None,
+               progress: Callable[[dict[str, Any]], None] | None = None) -> Run:
+        """The run in ``run_dir``, to continue from its latest checkpoint when :meth:`run`
+        is called. ``changes`` are ``key=value`` overrides, limited to :data:`RESUME_SETTINGS`
+        (e.g. ``steps=...`` to train a finished run further). Every problem (no such
+        directory, no or corrupt checkpoint, a foreign label store, a finished run) is a
+        ValueError saying what to do, raised before anything on disk is touched."""
+        run_dir = Path(run_dir)
+        settings, state = read_run_dir(run_dir)
+        try:
+            config = RunConfig(**settings)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{run_dir / CONFIG_FILE} holds settings this prefdist cannot use "
+                             f"({e}); use the prefdist version that wrote it") from None
+        current, saved = asdict(config), state["config"]
+        differs = [k for k in current if k not in RESUME_SETTINGS and saved.get(k) != current[k]]
+        if differs:
+            raise ValueError(f"{run_dir / CONFIG_FILE} and {CHECKPOINT_FILE} disagree on "
+                             f"{', '.join(differs)}; restore config.json to the run's settings")
+        changed = override(config, list(changes or []))
+        fixed = [k for k, v in asdict(changed).items() if k not in RESUME_SETTINGS
+                 and v != current[k]]
+        if fixed:
+            raise ValueError(f"cannot change {', '.join(fixed)} when resuming: the checkpoint's "
+                             "state depends on it. A resume may change "
+                             f"{', '.join(RESUME_SETTINGS)}; for other settings start a new run")
+        done = int(state["env_steps"])
+        if done >= changed.steps:
+            raise ValueError(f"{run_dir} already finished ({done} of {changed.steps} steps); to "
+                             f"train on, resume with a larger target, e.g. --set steps={2 * done}")
+        run = cls(changed, run_dir, progress)
+        run.resume_from = state
+        return run
+
+    def _prepare_resume(self) -> None:
+        """Make the directory continue from the checkpoint. Metrics rows past it describe
+        updates that will be redone, so they are dropped: the curve goes on from the
+        checkpoint without duplicates. config.json records the resume and any changes."""
+        state = self.resume_from
+        assert state is not None
+        truncate_metrics(self.run_dir / METRICS_FILE, int(state["update"]))
+        remove_stale_temp(self.run_dir / CHECKPOINT_FILE)
+        (self.run_dir / SUMMARY_FILE).unlink(missing_ok=True)  # the run is not finished
+        cfg_path = self.run_dir / CONFIG_FILE
+        resolved = json.loads(cfg_path.read_text())
+        before = resolved["run"]
+        resolved["run"] = asdict(self.config)
+        resolved.setdefault("resumes", []).append({
+            "update": int(state["update"]), "env_steps": int(state["env_steps"]),
+            "time": round(time.time(), 1),
+            "changes": {k: v for k, v in resolved["run"].items() if before.get(k) != v},
+        })
+        text = json.dumps(resolved, indent=2, default=str).encode()
+        atomic_write_bytes(cfg_path, lambda f: f.write(text))
+
+    def _restore(self, placement: Placement, learner: Any, role: Any) -> None:
+        """Load the checkpoint into the freshly built roles. After building them: building
+        a reward model reseeds torch's global RNG, whose saved state is restored here."""
+        state = self.resume_from
+        assert state is not None
+        futures = [learner.call("load_state_dict", state["learner"])]
+        if role is not None:
+            futures.append(role.call("load_state_dict", state["reward"]))
+        results = placement.get(futures)
+        self.labels_after_checkpoint = int(results[1]) if role is not None else 0
+        set_global_rng_state(state.get("rng"))
+        self.worker_restarts = int(state.get("worker_restarts", 0))
+
+    def _checkpoint(self, placement: Placement, learner: Any, role: Any, update: int,
+                    steps: int, returns: list[float], policy_weights: dict[str, Any],
+                    wall_seconds: float) -> None:
+        """Everything a resume needs, written atomically (:mod:`prefdist.runtime.checkpoint`)."""
+        futures = [learner.call("state_dict")]
+        if role is not None:
+            futures.append(role.call("state_dict"))
+        states = placement.get(futures)
+        save_checkpoint(self.run_dir / CHECKPOINT_FILE, {
+            "format": FORMAT,
+            "config": asdict(self.config),
+            "update": update,
+            "env_steps": steps,
+            "wall_seconds": round(wall_seconds, 2),
+            "returns": [float(r) for r in returns[-100:]],
+            "worker_restarts": self.worker_restarts,
+            "policy": policy_weights,
+            "learner": states[0],
+            "reward": states[1] if role is not None else None,
+            "rng": global_rng_state(),
+        })
+
     def run(self) -> dict[str, Any]:
         cfg = self.config
         torch.set_num_threads(1)
@@ -162,7 +285,10 @@ class Run:
         try:
             if isinstance(placement, RayPlacement):
                 placement.check_capacity(cfg.workers)
-            self._prepare_dir()
+            if self.resume_from is None:
+                self._prepare_dir()
+            else:
+                self._prepare_resume()
             return self._run(placement)
         finally:
             placement.shutdown()
@@ -175,7 +301,11 @@ class Run:
         preferences = cfg.feedback != "true-reward"
         spec = (RewardNetSpec(obs_space, act_space, members=cfg.members,
                               target_std=self.task.reward_std) if preferences else None)
-        workers = [placement.spawn(EnvWorker, self.task, self.rl, spec, cfg.seed, i,
+        resumed = self.resume_from
+        # Resumed workers get fresh env and action-noise streams rather than replaying the
+        # ones the run started with (still a function of the seed and the checkpoint).
+        worker_seed = cfg.seed if resumed is None else cfg.seed + 7919 * int(resumed["update"])
+        workers = [placement.spawn(EnvWorker, self.task, self.rl, spec, worker_seed, i,
                                    kind="worker") for i in range(cfg.workers)]
         learner = placement.spawn(LearnerRole, obs_space, act_space, self.rl, cfg.seed)
         role = None
@@ -187,17 +317,29 @@ class Run:
                 RewardModelRole, spec, RewardRoleConfig(selection=cfg.selection), schedule,
                 str(self.run_dir / "labels.sqlite"), cfg.seed, SyntheticOracle(seed=cfg.seed))
         self.worker_identities = placement.get([w.call("identity") for w in workers])
-        metrics = (self.run_dir / "metrics.jsonl").open("a")
-        start = time.perf_counter()
-        returns: list[float] = []
+        # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
+        # truncate_metrics did for metrics.jsonl.
+        metrics = MetricsLog(self.run_dir, purge_step=int(resumed["env_steps"]) + 1
+                             if resumed else None)
+        # A resumed run's clock goes on from the checkpoint's (time spent dead not counted).
+        start = time.perf_counter() - (float(resumed["wall_seconds"]) if resumed else 0.0)
+        returns: list[float] = list(resumed["returns"]) if resumed else []
         row: dict[str, Any] = {}
         try:
+            if resumed is not None:
+                self._restore(placement, learner, role)
             policy_weights = placement.get([learner.call("weights")])[0]
             reward_weights = None
-            if role is not None:
+            if role is not None and resumed is None:
                 reward_weights = self._pretrain(placement, workers, role, policy_weights)
-            steps = 0
-            update = 0
+                # The initial labels are the costliest to redo: resumable from here on.
+                self._checkpoint(placement, learner, role, 0, 0, returns, policy_weights,
+                                 time.perf_counter() - start)
+            elif role is not None and cfg.fit_rounds_per_update == 0:
+                placement.get([role.call("start_fitting")])  # pretrained before the checkpoint
+            steps = int(resumed["env_steps"]) if resumed else 0
+            update = int(resumed["update"]) if resumed else 0
+            first_steps, saved_update = steps, update
             rl_start = time.perf_counter()
             while steps < cfg.steps:
                 if role is not None:
@@ -232,11 +374,18 @@ class Run:
                     row["predicted_reward_mean"] = float(pred.mean())
                     row["reward_pearson"] = (float(np.corrcoef(pred, true)[0, 1])
                                              if pred.std() > 0 and true.std() > 0 else math.nan)
-                row["steps_per_second"] = round(steps / (time.perf_counter() - rl_start), 1)
-                metrics.write(json.dumps(row, default=float) + "\n")
-                metrics.flush()
+                row["steps_per_second"] = round(
+                    (steps - first_steps) / (time.perf_counter() - rl_start), 1)
+                metrics.write(row)
                 if self.progress is not None:
                     self.progress(row)
+                if cfg.checkpoint_every and update % cfg.checkpoint_every == 0:
+                    self._checkpoint(placement, learner, role, update, steps, returns,
+                                     policy_weights, time.perf_counter() - start)
+                    saved_update = update
+            if update != saved_update:  # always one at the end
+                self._checkpoint(placement, learner, role, update, steps, returns,
+                                 policy_weights, time.perf_counter() - start)
             summary = {
                 "task": self.task.name,
                 "feedback": cfg.feedback,
@@ -259,7 +408,10 @@ class Run:
             metrics.close()
             if role is not None:
                 placement.get([role.call("close")])
-            placement.get([w.call("close") for w in workers])
+            for w in workers:
+                # One that died at the very end comes back as a fresh process: nothing to close.
+                with contextlib.suppress(WorkerLost):
+                    placement.get([w.call("close")])
 
     def _pretrain(self, placement: Placement, workers: list[Any], role: Any,
                   policy_weights: dict[str, Any]) -> dict[str, Any]:
@@ -282,18 +434,31 @@ class Run:
     def _gather(self, placement: Placement, workers: list[Any], method: str,
                 *args: Any) -> list[Any]:
         """One call on every worker, in parallel; a worker whose process died is restarted
-        by its placement and asked again (it rejoins with the weights in ``args``)."""
+        by its placement and asked again (it rejoins with the weights in ``args``). Calls
+        fail while the restart is under way, so they are repeated for up to
+        :data:`WORKER_RESTART_SECONDS`."""
         futures = [w.call(method, *args) for w in workers]
         results = []
         for i, future in enumerate(futures):
-            for attempt in range(5):
+            deadline = time.monotonic() + WORKER_RESTART_SECONDS
+            while True:
                 try:
-                    results.append(placement.get([future])[0])
+                    result = placement.get([future])[0]
                     break
                 except WorkerLost:
-                    self.worker_restarts += 1
-                    if attempt == 4:
+                    if time.monotonic() > deadline:
                         raise
                     time.sleep(0.5)
                     future = workers[i].call(method, *args)
+            self._note_worker(i, getattr(result, "worker", None))
+            results.append(result)
         return results
+
+    def _note_worker(self, index: int, identity: dict[str, Any] | None) -> None:
+        """Count a restart when worker ``index`` answers from a new process: that holds
+        whether a call failed or (killed between calls) the worker came back silently."""
+        if not identity or index >= len(self.worker_identities):
+            return
+        if identity != self.worker_identities[index]:
+            self.worker_restarts += 1
+            self.worker_identities[index] = identity

@@ -1,0 +1,279 @@
+"""Checkpoints and resume: a run killed at any moment (SIGKILL included) continues from its
+latest checkpoint with every acknowledged label and its curve intact; a resume that cannot
+work says why in one line and leaves the run directory as it was."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from prefdist.cli import main
+from prefdist.envs.tasks import make_env, resolve_task
+from prefdist.labels.choice import Choice
+from prefdist.labels.oracle import SyntheticOracle
+from prefdist.labels.store import LabelStore
+from prefdist.queries.schedule import LabelSchedule
+from prefdist.queries.segments import Segment, SegmentTruth
+from prefdist.reward.model import RewardNetSpec
+from prefdist.runtime.checkpoint import load_checkpoint
+from prefdist.runtime.roles import LearnerRole, RewardModelRole, RewardRoleConfig
+from prefdist.runtime.run import Run, RunConfig, rl_preset_for
+
+TINY = RunConfig(task="pendulum", steps=3072, labels=20, pretrain_epochs=3,
+                 fit_rounds_per_update=1, checkpoint_every=2)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny finished run (3 updates; checkpoints after updates 2 and 3). Copy before use."""
+    run_dir = tmp_path_factory.mktemp("base") / "run"
+    Run(TINY, run_dir).run()
+    return run_dir
+
+
+def copy_run(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def rows(run_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").open()]
+
+
+def assert_same(a: Any, b: Any, where: str = "state") -> None:
+    """Exact equality of nested checkpoint state (dicts, sequences, arrays, tensors)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, torch.as_tensor(b)), where
+    elif isinstance(a, np.ndarray):
+        assert np.array_equal(a, np.asarray(b), equal_nan=True), where
+    elif isinstance(a, float) and np.isnan(a):
+        assert isinstance(b, float) and np.isnan(b), where
+    else:
+        assert a == b, where
+
+
+def test_checkpoint_restores_every_role_exactly(finished_run: Path, tmp_path: Path) -> None:
+    """Fresh roles loaded from the checkpoint hold the same state, down to the RNGs, the L2
+    coefficients, Adam moments and every member's bootstrap counts; the reward model's
+    dataset is rebuilt from the label store, not stored twice."""
+    run_dir = copy_run(finished_run, tmp_path / "run")
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    assert state["format"] == 1 and state["update"] == 3 and state["env_steps"] == 3072
+    assert state["policy"]["version"] == state["learner"]["policy_version"] == 3
+    task = resolve_task("pendulum")
+    env = make_env(task)
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+
+    learner = LearnerRole(obs_space, act_space, rl_preset_for(task), seed=7)
+    learner.load_state_dict(state["learner"])
+    restored = learner.state_dict()
+    assert restored.pop("config")["seed"] == 7  # construction settings, not state
+    assert_same(restored, {k: v for k, v in state["learner"].items() if k != "config"},
+                "learner")
+    assert_same(learner.weights(), state["policy"], "policy")
+
+    spec = RewardNetSpec(obs_space, act_space, members=3, target_std=task.reward_std)
+    schedule = LabelSchedule(budget=20, total_steps=3072, initial_fraction=0.25)
+    role = RewardModelRole(spec, RewardRoleConfig(), schedule, str(run_dir / "labels.sqlite"),
+                           seed=7, oracle=SyntheticOracle(seed=7))
+    try:
+        assert role.load_state_dict(state["reward"]) == 0  # nothing stored after it
+        assert_same(role.state_dict(), state["reward"], "reward")
+        assert role.labels == 20 and role.queue.offered == 20
+        data = state["reward"]["fitter"]["data"]
+        assert data["weights"].shape == (20, 3) and (data["weights"] == 0).any()  # held out
+    finally:
+        role.close()
+
+
+def test_unanswered_queries_survive_a_restart_under_their_ids(tmp_path: Path) -> None:
+    """Human labelling: queries offered before the checkpoint and not answered by the crash
+    are offered again under the same ids (a labeller's late answer still counts); one
+    answered after the checkpoint is trained on and not offered again."""
+    spec = RewardNetSpec(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-2, 2, (1,)), members=3)
+    schedule = LabelSchedule(budget=4, total_steps=1000, initial_fraction=1.0)
+    rng = np.random.default_rng(0)
+    segments = [Segment(rng.normal(size=(5, 3)).astype(np.float32),
+                        rng.normal(size=(5, 1)).astype(np.float32),
+                        SegmentTruth(rng.normal(size=5).astype(np.float32))) for _ in range(12)]
+
+    def role() -> RewardModelRole:
+        return RewardModelRole(spec, RewardRoleConfig(), schedule, str(tmp_path / "l.sqlite"),
+                               seed=0)
+
+    before = role()
+    before.add_segments(segments)
+    assert before.request_labels(0) == 4
+    queries = before.queue.pending_queries()
+    before.queue.submit(queries[0].id, Choice.LEFT, "alice", "r0", "human")
+    state = before.state_dict()
+    before.queue.submit(queries[1].id, Choice.TIE, "alice", "r1", "human")  # after it
+    before.close()  # the process dies here
+
+    after = role()
+    try:
+        assert after.load_state_dict(state) == 1
+        assert after.labels == 2 and after.queue.offered == 4
+        assert [q.id for q in after.queue.pending_queries()] == [q.id for q in queries[2:]]
+        after.queue.submit(queries[2].id, Choice.RIGHT, "bob", "r2", "human")
+        assert after.labels == 3
+        after.add_segments(segments)
+        assert after.request_labels(0) == 0  # the schedule's position survived too
+    finally:
+        after.close()
+
+
+def test_resume_takes_in_labels_stored_after_the_checkpoint(finished_run: Path,
+                                                            tmp_path: Path) -> None:
+    """A finished run trains on with a larger step target; labels committed after its
+    checkpoint (as a gRPC labeller's would be) are trained on; the curve continues."""
+    run_dir = copy_run(finished_run, tmp_path / "run")
+    saved = load_checkpoint(run_dir / "checkpoint.pt")
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        first, second = store.comparisons()[:2]
+        for i, choice in enumerate((Choice.LEFT, Choice.INCOMPARABLE)):
+            store.add_comparison(left_id=first.left_id, right_id=second.right_id, choice=choice,
+                                 labeller="alice", source="human", request_id=f"late-{i}")
+    with pytest.raises(ValueError, match=r"already finished .*--set steps="):
+        Run.resume(run_dir)
+    run = Run.resume(run_dir, ["steps=5120"])
+    summary = run.run()
+    assert run.labels_after_checkpoint == 2
+    assert summary["env_steps"] == 5120 and (run_dir / "summary.json").exists()
+    got = rows(run_dir)
+    assert [r["update"] for r in got] == [1, 2, 3, 4, 5]
+    assert all(a["env_steps"] < b["env_steps"] for a, b in itertools.pairwise(got))
+    assert got[3]["labels"] == 21  # 20 + the late comparable label; budget already spent
+    assert got[3]["wall_seconds"] >= saved["wall_seconds"]
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        assert store.comparison_count(include_incomparable=False) == got[-1]["labels"]
+    resumes = json.loads((run_dir / "config.json").read_text())["resumes"]
+    assert resumes == [{"update": 3, "env_steps": 3072, "time": resumes[0]["time"],
+                        "changes": {"steps": 5120}}]
+    assert load_checkpoint(run_dir / "checkpoint.pt")["update"] == 5
+
+
+def test_a_sigkilled_run_resumes_with_its_labels_and_curve(tmp_path: Path) -> None:
+    """Kill -9 a CLI run (reward model fitting on its own thread) just after it logged an
+    update it had not checkpointed yet, then resume it to the end."""
+    run_dir = tmp_path / "run"
+    ckpt = run_dir / "checkpoint.pt"
+    cmd = [sys.executable, "-m", "prefdist.cli", "train", "pendulum", "--steps", "60000",
+           "--labels", "60", "--run-dir", str(run_dir), "--quiet",
+           "--set", "checkpoint_every=2", "--set", "pretrain_epochs=5"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 45
+        while time.monotonic() < deadline and proc.poll() is None:
+            logged = (len((run_dir / "metrics.jsonl").read_text().splitlines())
+                      if (run_dir / "metrics.jsonl").exists() else 0)
+            if ckpt.exists() and logged >= 3 and logged % 2 == 1:  # past a checkpoint
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        labels_at_kill = store.comparison_count()
+    saved = load_checkpoint(ckpt)
+    assert labels_at_kill >= len(saved["reward"]["label_seqs"]) > 0
+    assert not (run_dir / "summary.json").exists()
+
+    target = saved["env_steps"] + 3 * 1024  # train on a little, not the original 60k
+    run = Run.resume(run_dir, [f"steps={target}"])
+    summary = run.run()
+    # The schedule asks for a label nearly every update, so the killed run had committed
+    # some after its checkpoint: the resume must have taken them in.
+    assert run.labels_after_checkpoint == labels_at_kill - len(saved["reward"]["label_seqs"]) > 0
+    got = rows(run_dir)
+    updates = [r["update"] for r in got]
+    assert updates == list(range(1, len(got) + 1))  # rows after the checkpoint were dropped
+    after = got[saved["update"]]
+    assert after["env_steps"] > saved["env_steps"] and after["update"] == saved["update"] + 1
+    assert all(a["env_steps"] < b["env_steps"] for a, b in itertools.pairwise(got))
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        assert store.comparison_count() >= labels_at_kill  # no acknowledged label lost
+        assert got[-1]["labels"] == store.comparison_count(include_incomparable=False)
+    assert summary["env_steps"] == got[-1]["env_steps"] >= target
+    assert json.loads((run_dir / "summary.json").read_text())["env_steps"] == target
+
+
+def snapshot(run_dir: Path) -> dict[str, str]:
+    return {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
+def _truncate_checkpoint(d: Path) -> None:
+    data = (d / "checkpoint.pt").read_bytes()
+    (d / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+
+
+def _foreign_checkpoint(d: Path) -> None:
+    torch.save({"model": torch.zeros(3)}, d / "checkpoint.pt")
+
+
+def _foreign_store(d: Path) -> None:
+    (d / "labels.sqlite").unlink()
+    LabelStore(d / "labels.sqlite").close()
+
+
+BAD = {
+    "missing-dir": (lambda d: shutil.rmtree(d), [], "no run directory at"),
+    "no-config": (lambda d: (d / "config.json").unlink(), [], "not a prefdist run directory"),
+    "no-checkpoint": (lambda d: (d / "checkpoint.pt").unlink(), [],
+                      "before its first checkpoint"),
+    "truncated-checkpoint": (_truncate_checkpoint, [], "corrupt or not a prefdist checkpoint"),
+    "foreign-checkpoint": (_foreign_checkpoint, [], "not a prefdist checkpoint"),
+    "corrupt-config": (lambda d: (d / "config.json").write_text("{"), [],
+                       "config.json is corrupt"),
+    "no-label-store": (lambda d: (d / "labels.sqlite").unlink(), [], "labels.sqlite is missing"),
+    "foreign-label-store": (_foreign_store, [], "lacks 20 of the 20 labels"),
+    "finished": (lambda d: None, [], "already finished"),
+    "fixed-setting": (lambda d: None, ["--steps", "9000", "--set", "members=2"],
+                      "cannot change members when resuming"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_resume_is_one_line_and_touches_nothing(case: str, finished_run: Path,
+                                                    tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    damage, extra, message = BAD[case]
+    run_dir = copy_run(finished_run, tmp_path / "run")
+    damage(run_dir)
+    before = snapshot(run_dir) if run_dir.exists() else None
+    assert main(["train", "--resume", str(run_dir), *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("prefdist: ") and err.count("\n") == 1, err
+    assert message in err and "Traceback" not in err
+    assert (snapshot(run_dir) if run_dir.exists() else None) == before
+
+
+def test_train_without_preset_or_resume_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train"]) == 2
+    assert "needs a PRESET" in capsys.readouterr().err
