@@ -5,8 +5,10 @@ true reward (same learner, steps, seed and placement), one run at a time so each
 machine to itself, each in a fresh process through the real CLI. Prints a final line of
 ``key=value`` pairs:
 
-* ``pref_return`` / ``true_return``: mean over seeds of the final true return (mean of the
-  last 16 training episodes);
+* ``pref_return`` / ``true_return``: mean over seeds of the final policy's true return
+  (``prefdist eval``: deterministic policy, 10 episodes from reset seeds 10,000+);
+* ``pref_train_return`` / ``true_train_return``: the same from the last 16 training
+  episodes (stochastic policy);
 * ``return_ratio``: (pref − random) / (true − random), with ``random`` the uniformly random
   policy's mean episode return, so it reads the same for positive and negative rewards;
 * ``pref_sps`` / ``true_sps`` / ``sps_ratio``: RL env steps per second after pretraining;
@@ -30,6 +32,7 @@ import numpy as np
 
 from prefdist.envs import TRUE_REWARD_KEY
 from prefdist.envs.tasks import make_env, resolve_task
+from prefdist.runtime.evaluate import evaluate
 
 
 def random_return(preset: str, episodes: int = 10, seed: int = 12345) -> float:
@@ -57,7 +60,9 @@ def train(preset: str, feedback: str, seed: int, args: argparse.Namespace,
         cmd += ["--set", kv]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     summary = json.loads((run_dir / "summary.json").read_text())
-    print(f"{feedback:>11} seed {seed}: return {summary['true_return_final']:9.1f}  "
+    summary["eval_return"] = evaluate(run_dir, episodes=10, seed=10_000).mean_return
+    print(f"{feedback:>11} seed {seed}: eval {summary['eval_return']:9.1f}  "
+          f"train {summary['true_return_final']:9.1f}  "
           f"{summary['steps_per_second']:7.0f} steps/s  labels {summary['labels']}", flush=True)
     return summary
 
@@ -85,7 +90,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     def mean(rows: list[dict], key: str) -> float:
         return float(np.mean([r[key] for r in rows]))
 
-    pref_return, true_return = mean(pref, "true_return_final"), mean(true, "true_return_final")
+    pref_return, true_return = mean(pref, "eval_return"), mean(true, "eval_return")
     pref_sps, true_sps = mean(pref, "steps_per_second"), mean(true, "steps_per_second")
     result = {
         "preset": args.preset,
@@ -96,12 +101,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "pref_return": round(pref_return, 1),
         "true_return": round(true_return, 1),
         "return_ratio": round((pref_return - base) / (true_return - base), 3),
+        "pref_train_return": round(mean(pref, "true_return_final"), 1),
+        "true_train_return": round(mean(true, "true_return_final"), 1),
         "pref_sps": round(pref_sps, 1),
         "true_sps": round(true_sps, 1),
         "sps_ratio": round(pref_sps / true_sps, 3),
         "labels": int(mean(pref, "labels")),
-        "pref_returns": ",".join(f"{r['true_return_final']:.1f}" for r in pref),
-        "true_returns": ",".join(f"{r['true_return_final']:.1f}" for r in true),
+        "pref_returns": ",".join(f"{r['eval_return']:.1f}" for r in pref),
+        "true_returns": ",".join(f"{r['eval_return']:.1f}" for r in true),
     }
     print(" ".join(f"{k}={v}" for k, v in result.items()))
     return result
