@@ -16,6 +16,7 @@ from prefdist.queries.queue import QueryQueue
 from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.train import default_preset
+from prefdist.runtime.evaluate import random_policy_return
 from prefdist.runtime.roles import EnvWorker
 from prefdist.runtime.run import Run, RunConfig, override
 
@@ -93,23 +94,6 @@ def test_overrides_are_type_checked() -> None:
         RunConfig(feedback="crowd")
 
 
-def random_policy_return(episodes: int = 8) -> float:
-    from prefdist.envs import TRUE_REWARD_KEY
-    from prefdist.envs.tasks import make_env
-
-    env = make_env(resolve_task("pendulum"), seed=123)
-    env.action_space.seed(123)
-    total = 0.0
-    for _ in range(episodes):
-        env.reset()
-        done = False
-        while not done:
-            _, _, terminated, truncated, info = env.step(env.action_space.sample())
-            total += info[TRUE_REWARD_KEY]
-            done = terminated or truncated
-    return total / episodes
-
-
 def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
     """End to end in one process: pretraining, labelling, fitting and RL, with fit rounds
     interleaved deterministically so the figure does not depend on machine load."""
@@ -117,7 +101,7 @@ def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
                        pretrain_epochs=30, fit_rounds_per_update=3)
     summary = Run(config, tmp_path / "run").run()
     assert summary["labels"] == 100
-    random_return = random_policy_return()  # about -1,200 to -1,400
+    random_return = random_policy_return(resolve_task("pendulum"), episodes=8, seed=123)
     assert summary["true_return_final"] > random_return + 400, (summary, random_return)
     assert summary["heldout_accuracy"] > 0.75
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]

@@ -241,3 +241,22 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
                       lengths=lengths, policy_version=int(weights.get("version", 0)),
                       video=str(video_path) if video_path is not None else None,
                       video_frames=writer.frames if writer is not None else 0)
+
+
+def random_policy_return(task: TaskSpec, episodes: int = 10, seed: int = 12345) -> float:
+    """Mean true return of uniformly random actions: the floor every learning figure is
+    compared with."""
+    env = make_env(task, seed=seed)
+    env.action_space.seed(seed)
+    total = 0.0
+    try:
+        for _ in range(episodes):
+            env.reset()
+            done = False
+            while not done:
+                _, _, terminated, truncated, info = env.step(env.action_space.sample())
+                total += float(info[TRUE_REWARD_KEY])
+                done = terminated or truncated
+    finally:
+        env.close()
+    return total / episodes

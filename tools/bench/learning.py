@@ -30,24 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from prefdist.envs import TRUE_REWARD_KEY
-from prefdist.envs.tasks import make_env, resolve_task
-from prefdist.runtime.evaluate import evaluate
-
-
-def random_return(preset: str, episodes: int = 10, seed: int = 12345) -> float:
-    env = make_env(resolve_task(preset), seed=seed)
-    env.action_space.seed(seed)
-    total = 0.0
-    for _ in range(episodes):
-        env.reset()
-        done = False
-        while not done:
-            _, _, terminated, truncated, info = env.step(env.action_space.sample())
-            total += info[TRUE_REWARD_KEY]
-            done = terminated or truncated
-    env.close()
-    return total / episodes
+from prefdist.envs.tasks import resolve_task
+from prefdist.runtime.evaluate import evaluate, random_policy_return
 
 
 def train(preset: str, feedback: str, seed: int, args: argparse.Namespace,
@@ -79,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--keep", help="keep run directories here instead of a temp dir")
     args = p.parse_args(argv)
 
-    base = random_return(args.preset)
+    base = random_policy_return(resolve_task(args.preset))
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(args.keep or tmp)
         pref, true = [], []
