@@ -5,10 +5,11 @@ true reward (same learner, steps, seed and placement), one run at a time so each
 machine to itself, each in a fresh process through the real CLI. Prints a final line of
 ``key=value`` pairs:
 
-* ``pref_return`` / ``true_return``: mean over seeds of the final policy's true return
-  (``prefdist eval``: deterministic policy, 10 episodes from reset seeds 10,000+);
-* ``pref_train_return`` / ``true_train_return``: the same from the last 16 training
-  episodes (stochastic policy);
+* ``pref_return`` / ``true_return``: mean over seeds of the true return of the last 16
+  training episodes, the measure of the paper's learning curves;
+* ``pref_eval_return`` / ``true_eval_return`` / ``eval_return_ratio``: the same for the
+  final policy acting deterministically (``prefdist eval``, 10 episodes, reset seeds
+  10,000+);
 * ``return_ratio``: (pref − random) / (true − random), with ``random`` the uniformly random
   policy's mean episode return, so it reads the same for positive and negative rewards;
 * ``pref_sps`` / ``true_sps`` / ``sps_ratio``: RL env steps per second after pretraining;
@@ -74,7 +75,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     def mean(rows: list[dict], key: str) -> float:
         return float(np.mean([r[key] for r in rows]))
 
-    pref_return, true_return = mean(pref, "eval_return"), mean(true, "eval_return")
+    pref_return, true_return = mean(pref, "true_return_final"), mean(true, "true_return_final")
+    pref_eval, true_eval = mean(pref, "eval_return"), mean(true, "eval_return")
     pref_sps, true_sps = mean(pref, "steps_per_second"), mean(true, "steps_per_second")
     result = {
         "preset": args.preset,
@@ -85,14 +87,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "pref_return": round(pref_return, 1),
         "true_return": round(true_return, 1),
         "return_ratio": round((pref_return - base) / (true_return - base), 3),
-        "pref_train_return": round(mean(pref, "true_return_final"), 1),
-        "true_train_return": round(mean(true, "true_return_final"), 1),
+        "pref_eval_return": round(pref_eval, 1),
+        "true_eval_return": round(true_eval, 1),
+        "eval_return_ratio": round((pref_eval - base) / (true_eval - base), 3),
         "pref_sps": round(pref_sps, 1),
         "true_sps": round(true_sps, 1),
         "sps_ratio": round(pref_sps / true_sps, 3),
         "labels": int(mean(pref, "labels")),
-        "pref_returns": ",".join(f"{r['eval_return']:.1f}" for r in pref),
-        "true_returns": ",".join(f"{r['eval_return']:.1f}" for r in true),
+        "pref_returns": ",".join(f"{r['true_return_final']:.1f}" for r in pref),
+        "true_returns": ",".join(f"{r['true_return_final']:.1f}" for r in true),
     }
     print(" ".join(f"{k}={v}" for k, v in result.items()))
     return result
