@@ -102,8 +102,9 @@ def test_model_reward_is_called_with_obs_and_executed_actions() -> None:
     collector = RolloutCollector([env], _policy(log_std_init=2.0), 4, ModelReward(predict), seed=0)
     batch, _ = collector.collect()
     np.testing.assert_array_equal(batch.rewards[:, 0], [0, 10, 0, 10])  # r̂(o_t), o_t[0] = t
-    np.testing.assert_array_equal(np.stack([c[0] for c in calls]), batch.obs)
-    executed = np.stack([c[1] for c in calls])[:, 0]
+    assert len(calls) == 1  # the whole rollout in one batched call, not one per step
+    np.testing.assert_array_equal(calls[0][0], batch.obs.reshape(4, -1))
+    executed = calls[0][1]
     np.testing.assert_array_equal(executed, np.stack(env.actions))
     assert np.all(np.abs(executed) <= 1.0)  # clipped, although std e^2 samples far outside
 

@@ -75,7 +75,18 @@ class ModelReward:
     def rewards(
         self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, infos: Sequence[Info]
     ) -> np.ndarray:
-        r = np.asarray(self.predict(obs, actions), dtype=np.float32)
+        return self._scaled(np.asarray(self.predict(obs, actions), dtype=np.float32))
+
+    def batch_rewards(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """r̂ for a whole rollout ``(T, N, ...)`` in one call: a model call costs ~100 µs of
+        overhead whatever its size, which per step would dominate a one-env worker."""
+        lead = obs.shape[:2]
+        flat = self.predict(
+            obs.reshape(-1, *obs.shape[2:]), actions.reshape(-1, *actions.shape[2:])
+        )
+        return self._scaled(np.asarray(flat, dtype=np.float32)).reshape(lead)
+
+    def _scaled(self, r: np.ndarray) -> np.ndarray:
         if not self.normalize:
             return r
         self.reward_rms.update(r)
@@ -169,6 +180,9 @@ class RolloutCollector:
         logp_buf = np.empty((n_steps, n_envs), dtype=np.float32)
         value_buf = np.empty((n_steps, n_envs), dtype=np.float32)
         reward_buf = np.empty((n_steps, n_envs), dtype=np.float32)
+        # Sources that can score a whole rollout at once (the reward model) do so after it.
+        batched = hasattr(self.reward_source, "batch_rewards")
+        env_act_buf = np.empty((n_steps, n_envs, *self.policy.action_shape), dtype=np.float32)
         done_buf = np.zeros((n_steps, n_envs), dtype=np.float32)
         trunc_value_buf = np.zeros((n_steps, n_envs), dtype=np.float32)
         episodes: list[EpisodeStats] = []
@@ -211,12 +225,15 @@ class RolloutCollector:
                 reset_obs[i] = o
                 self._render_states[i] = info.get(RENDER_STATE_KEY)
 
-            rewards = np.asarray(self.reward_source.rewards(obs, env_actions, next_obs, infos))
-            if rewards.shape != (n_envs,):
-                raise ValueError(
-                    f"reward source returned shape {rewards.shape}, expected ({n_envs},): one "
-                    "reward per env"
-                )
+            if not batched:
+                rewards = np.asarray(
+                    self.reward_source.rewards(obs, env_actions, next_obs, infos))
+                if rewards.shape != (n_envs,):
+                    raise ValueError(
+                        f"reward source returned shape {rewards.shape}, expected ({n_envs},): "
+                        "one reward per env"
+                    )
+                reward_buf[t] = rewards
             if truncated_envs:
                 trunc_value_buf[t, truncated_envs] = self.policy.predict_values(
                     next_obs[truncated_envs]
@@ -226,8 +243,12 @@ class RolloutCollector:
             act_buf[t] = actions
             logp_buf[t] = log_probs
             value_buf[t] = values
-            reward_buf[t] = rewards
+            env_act_buf[t] = env_actions
             self._obs = reset_obs
+
+        if batched:
+            source: Any = self.reward_source
+            reward_buf[:] = source.batch_rewards(obs_buf, env_act_buf)
 
         self.total_steps += n_steps * n_envs
         batch = RolloutBatch(
