@@ -25,7 +25,10 @@ def _presets(_: argparse.Namespace) -> int:
 
 
 def _progress(row: dict) -> None:
-    parts = [f"steps {row['env_steps']:>8}", f"return {row['true_return']:>9.1f}"]
+    # No episode may end within an update; say so rather than print nan.
+    ret = row["true_return"]
+    shown = f"{ret:>9.1f}" if ret == ret else f"{'-':>9}"
+    parts = [f"steps {row['env_steps']:>8}", f"return {shown}"]
     if "labels" in row:
         parts += [f"labels {row['labels']:>5}", f"acc {row['heldout_accuracy']:.2f}",
                   f"r-corr {row['reward_pearson']:.2f}", f"r̂ v{row['reward_version']}"]
