@@ -113,6 +113,10 @@ def adapt_l2(l2: float, train_loss: float, val_loss: float, config: FitConfig) -
     return float(np.clip(l2, *config.l2_limits))
 
 
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> float:
+    return values[mask].mean().item() if bool(mask.any()) else math.nan
+
+
 class _Growable:
     """An append-only array that doubles its storage, so adds are amortised O(1)."""
 
@@ -329,28 +333,29 @@ class RewardFitter:
 
     @torch.no_grad()
     def _evaluate_members(self, active: np.ndarray) -> FitStats:
-        """Training and validation loss per member (no penalty, eval mode) and L2 update."""
-        w = self.data.weights[active]  # (n, members)
+        """Training and validation loss per member (no penalty, eval mode) and L2 update.
+
+        Every member is evaluated on one shared sample (all of the data up to ``2 *
+        eval_max`` comparisons) in one pass, in chunks to bound memory, and each member's
+        figures are then read off its own training (count > 0) and validation (count 0)
+        comparisons."""
         stats = FitStats(comparisons=len(active), steps=0, seconds=0.0)
-        rng = np.random.default_rng(self.rounds)
+        sample = active
+        if len(active) > 2 * self.config.eval_max:
+            rng = np.random.default_rng(self.rounds)
+            sample = rng.choice(active, 2 * self.config.eval_max, replace=False)
+        parts = [self._per_comparison_loss(sample[i:i + 256], per_member=False)
+                 for i in range(0, len(sample), 256)]
+        loss = torch.cat([p[0] for p in parts], dim=1)  # (members, s)
+        correct = torch.cat([p[1] for p in parts], dim=1)
+        in_train = torch.as_tensor(self.data.weights[sample].T > 0)  # (members, s)
         for m in range(self.model.members):
-            train_idx = active[w[:, m] > 0]
-            val_idx = active[w[:, m] == 0]
-            losses = []
-            for idx in (train_idx, val_idx):
-                if len(idx) > self.config.eval_max:
-                    idx = rng.choice(idx, self.config.eval_max, replace=False)
-                if len(idx) == 0:
-                    losses.append((math.nan, math.nan))
-                    continue
-                loss, correct = self._per_comparison_loss(idx, per_member=False)
-                acc = correct[m][~torch.isnan(correct[m])]
-                losses.append((loss[m].mean().item(),
-                               acc.mean().item() if len(acc) else math.nan))
-            (train_loss, _), (val_loss, val_acc) = losses
+            train_loss = _masked_mean(loss[m], in_train[m])
+            val_loss = _masked_mean(loss[m], ~in_train[m])
+            val_correct = correct[m][~in_train[m]]
             stats.train_loss.append(train_loss)
             stats.val_loss.append(val_loss)
-            stats.val_accuracy.append(val_acc)
+            stats.val_accuracy.append(_masked_mean(val_correct, ~torch.isnan(val_correct)))
             if self.config.adaptive_l2:
                 self.l2[m] = adapt_l2(self.l2[m], train_loss, val_loss, self.config)
         stats.l2 = self.l2.tolist()
