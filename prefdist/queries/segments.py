@@ -100,6 +100,11 @@ class SegmentBuffer:
     def __len__(self) -> int:
         return len(self._slot)
 
+    @property
+    def segment_length(self) -> int:
+        """Steps per segment (0 before the first segment arrives)."""
+        return 0 if self._obs is None else int(self._obs.shape[1])
+
     def __contains__(self, segment_id: object) -> bool:
         return segment_id in self._slot
 

@@ -240,7 +240,8 @@ class RewardModelRole:
             if len(self.fitter.data) == 0:
                 return None
             stats = self.fitter.train(epochs)
-            ids = self.buffer.ids()[-max(1, self.config.norm_steps // 25):]
+            k = max(1, self.buffer.segment_length)
+            ids = self.buffer.ids()[-math.ceil(self.config.norm_steps / k):]
             if ids:
                 obs, acts = self.buffer.arrays(ids)
                 flat_obs = obs.reshape(-1, *obs.shape[2:])[-self.config.norm_steps:]
