@@ -309,6 +309,7 @@ class Run:
                                    kind="worker") for i in range(cfg.workers)]
         learner = placement.spawn(LearnerRole, obs_space, act_space, self.rl, cfg.seed)
         role = None
+        schedule: LabelSchedule | None = None
         if preferences:
             schedule = LabelSchedule(budget=cfg.labels, total_steps=cfg.steps,
                                      mode=cfg.schedule,  # type: ignore[arg-type]
@@ -331,7 +332,9 @@ class Run:
             policy_weights = placement.get([learner.call("weights")])[0]
             reward_weights = None
             if role is not None and resumed is None:
-                reward_weights = self._pretrain(placement, workers, role, policy_weights)
+                assert schedule is not None
+                reward_weights = self._pretrain(placement, workers, role, schedule,
+                                                policy_weights)
                 # The initial labels are the costliest to redo: resumable from here on.
                 self._checkpoint(placement, learner, role, 0, 0, returns, policy_weights,
                                  time.perf_counter() - start)
@@ -414,11 +417,10 @@ class Run:
                     placement.get([w.call("close")])
 
     def _pretrain(self, placement: Placement, workers: list[Any], role: Any,
-                  policy_weights: dict[str, Any]) -> dict[str, Any]:
+                  schedule: LabelSchedule, policy_weights: dict[str, Any]) -> dict[str, Any]:
         """Label segments of the untrained policy and fit on them before RL starts."""
         cfg = self.config
-        need = 2 * LabelSchedule(cfg.labels, cfg.steps, initial_fraction=cfg.initial_fraction
-                                 ).initial() + 2
+        need = 2 * schedule.initial() + 2
         have = 0
         while have < need:
             rollouts = self._gather(placement, workers, "sync_and_rollout", policy_weights, None)
