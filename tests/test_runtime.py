@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 
 from prefdist.envs.tasks import resolve_task
-from prefdist.labels.choice import Choice
 from prefdist.labels.store import LabelStore
-from prefdist.queries.queue import QueryQueue
 from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.train import default_preset
@@ -24,45 +22,6 @@ from prefdist.runtime.run import Run, RunConfig, override
 def seg(sid: str) -> Segment:
     return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
                    SegmentTruth(np.ones(3, np.float32)), id=sid)
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(tmp_path: Path) -> None:
-    clock = Clock()
-    got = []
-    with LabelStore(tmp_path / "l.sqlite") as store:
-        queue = QueryQueue(store, lease_seconds=10, on_label=got.append, clock=clock)
-        q = queue.offer(seg("a"), seg("b"))
-        assert store.has_segment("a") and store.has_segment("b")  # durable before labelling
-        assert queue.lease("alice") == q
-        assert queue.lease("bob") is None  # leased to alice
-        clock.now = 11
-        assert queue.lease("bob") == q  # alice's lease expired
-        with pytest.raises(PermissionError):
-            queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
-        rec = queue.submit(q.id, Choice.RIGHT, "bob", "r2", "human")
-        assert rec.mu == (0.0, 1.0) and queue.pending() == 0 and got == [rec]
-        again = queue.submit(q.id, Choice.LEFT, "bob", "r2", "human")  # resubmission
-        assert again == rec and store.comparison_count() == 1 and len(got) == 1
-        with pytest.raises(KeyError, match="not pending"):
-            queue.submit("nope", Choice.LEFT, "bob", "r3", "human")
-
-
-def test_expired_but_not_reassigned_lease_still_accepts_the_label(tmp_path: Path) -> None:
-    clock = Clock()
-    with LabelStore(tmp_path / "l.sqlite") as store:
-        queue = QueryQueue(store, lease_seconds=5, clock=clock)
-        q = queue.offer(seg("a"), seg("b"))
-        queue.lease("alice")
-        clock.now = 100
-        assert queue.submit(q.id, Choice.TIE, "alice", "r1", "human").mu == (0.5, 0.5)
 
 
 def test_env_worker_rewards_the_learner_with_r_hat_only() -> None:

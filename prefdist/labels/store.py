@@ -71,6 +71,7 @@ CREATE TABLE comparisons (
     CHECK ((choice = 4) = (mu_left IS NULL AND mu_right IS NULL))
 );
 CREATE INDEX comparisons_created_at ON comparisons(created_at);
+CREATE INDEX comparisons_query_id ON comparisons(query_id);
 CREATE TABLE meta (
     key TEXT PRIMARY KEY,
     value TEXT NOT NULL
@@ -190,6 +191,11 @@ class LabelStore:
                     conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
                 else:
                     self._check_version(app_id, version)
+        else:
+            # Stores written before the query index existed get it (same schema version:
+            # an index changes no row and no query's answer).
+            conn.execute(
+                "CREATE INDEX IF NOT EXISTS comparisons_query_id ON comparisons(query_id)")
 
     def _check_version(self, app_id: int, version: int) -> None:
         if app_id != APPLICATION_ID:
@@ -462,6 +468,29 @@ class LabelStore:
         )
         return record, True
 
+    def get_comparisons_by_request(self, request_ids: Sequence[str]) -> dict[str, ComparisonRecord]:
+        """The stored labels among ``request_ids``, by request id (absent ones left out): one
+        lookup for a whole batch of submissions."""
+        found: dict[str, ComparisonRecord] = {}
+        unique = list(dict.fromkeys(request_ids))
+        with self._connection() as conn:
+            for start in range(0, len(unique), 500):  # SQLite's bound-parameter limit
+                chunk = unique[start:start + 500]
+                rows = conn.execute(
+                    f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id IN"
+                    f" ({','.join('?' * len(chunk))})", chunk).fetchall()
+                for row in rows:
+                    record = _record(row)
+                    found[record.request_id] = record
+        return found
+
+    def has_labels_for_query(self, query_id: str) -> bool:
+        """Whether any label answers ``query_id``."""
+        with self._connection() as conn:
+            row = conn.execute("SELECT 1 FROM comparisons WHERE query_id = ? LIMIT 1",
+                               (query_id,)).fetchone()
+        return row is not None
+
     def get_comparison_by_request(self, request_id: str) -> ComparisonRecord | None:
         """The label stored under ``request_id``, so a server can answer a retry it already took."""
         with self._connection() as conn:
@@ -477,20 +506,26 @@ class LabelStore:
         since_seq: int = 0,
         limit_recent: int | None = None,
         include_incomparable: bool = True,
+        limit: int | None = None,
     ) -> list[ComparisonRecord]:
         """Labels with ``seq > since_seq``, oldest first.
 
         ``limit_recent`` keeps only the newest N after filtering (the paper's Atari predictor
-        trains on the latest 3,000 labels); ``include_incomparable=False`` drops labels with no
-        μ, which the reward model cannot train on.
+        trains on the latest 3,000 labels); ``limit`` keeps the oldest N instead (a page);
+        ``include_incomparable=False`` drops labels with no μ, which the reward model cannot
+        train on.
         """
         if limit_recent is not None and limit_recent < 0:
             raise ValueError(f"limit_recent must be >= 0 or None, got {limit_recent}")
         where = "id > ?" + ("" if include_incomparable else f" AND choice != {_INCOMPARABLE}")
         sql = f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE {where}"
         params: tuple[int, ...] = (since_seq,)
+        if limit is not None and (limit < 0 or limit_recent is not None):
+            raise ValueError("limit must be >= 0, and cannot be combined with limit_recent")
         if limit_recent is None:
             sql += " ORDER BY id"
+            if limit is not None:
+                sql += f" LIMIT {int(limit)}"
         else:
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT ?) ORDER BY id"
             params = (since_seq, limit_recent)

@@ -1,24 +1,65 @@
-"""The query queue: selected pairs wait here until a labeller leases and answers them.
+"""The query queue: selected pairs wait here until labellers lease and answer them.
 
 This is the whole label-source contract, kept apart from any transport: the in-process oracle
-calls it directly, and the gRPC LabelingService wraps the same object. A query's segments are
-written to the label store when it is offered, so an answer can always be trained on (and a
-restarted run can re-offer it). Labels go through the store's idempotent insert, so a
-resubmission with the same request id changes nothing and gets the same answer.
+calls it directly, and the gRPC LabelingService wraps the same object, so both follow the
+same rules:
+
+- A query is leased to one labeller at a time; a lease that runs out puts the query back in
+  the pool, and a label from the old holder is still taken as long as nobody has leased the
+  query since.
+- A query collects ``labels_per_query`` labels from different labellers (1 unless a run asks
+  for overlapping labels, for agreement statistics); a further label is refused.
+- A label is committed durably before its submission completes. Submissions are group
+  committed: one writer thread takes every submission waiting and stores them in one SQLite
+  transaction (one fsync), so many concurrent labellers cost one disk flush, not one each.
+- A submission is idempotent by request id: a request id already stored gets the stored
+  label back, marked duplicate, and nothing changes — whatever the rest of the request says,
+  and also after a restart, since the check is the store's.
+
+A query's segments are written to the label store when it is offered, so an answer can
+always be trained on (and a restarted run can re-offer it).
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
+import queue as queue_module
 import threading
 import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from concurrent.futures import Future
+from dataclasses import dataclass, field
 
 from prefdist.labels.choice import Choice
 from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.segments import Segment
+
+# A submission batch is capped so that one huge burst cannot hold the store's lock for long.
+_MAX_BATCH = 512
+# Labels per second are counted in one-second buckets over this many seconds.
+_RATE_WINDOW_S = 60
+
+
+class QueueError(Exception):
+    """A submission or release the queue refuses; nothing was changed."""
+
+
+class QueryNotFound(QueueError, KeyError):
+    """No such query was ever offered (or it was offered by another run)."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class AlreadyLabelled(QueueError):
+    """The query has all its labels, or this labeller already answered it."""
+
+
+class LeasedToOther(QueueError):
+    """Another labeller holds a live lease on the query."""
 
 
 @dataclass(frozen=True)
@@ -28,38 +69,116 @@ class Query:
     right_id: str
     created_at: float
     disagreement: float
+    # Kept for oracle-role labellers only (never shown to people): the segments' true
+    # returns and length, known when the query is offered.
+    left_return: float | None = None
+    right_return: float | None = None
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class Lease:
+    query: Query
+    labeller: str
+    expires_at: float  # on the queue's clock
+    expires_wall: float  # the same moment as a Unix time, for clients
+
+
+@dataclass(frozen=True)
+class Submitted:
+    record: ComparisonRecord
+    duplicate: bool  # the request id was already stored; nothing new was written
+
+
+@dataclass(frozen=True)
+class QueueCounts:
+    pending: int  # waiting for labels, leased or not
+    leased: int  # under a live lease
+    available: int  # leasable now by the caller the counts were asked for
+
+
+@dataclass(frozen=True)
+class LabelStatistics:
+    labelled: int
+    offered: int
+    labels_per_second: float  # over the last minute
+    by_labeller: dict[str, int]
+    agreement: float  # among label pairs on the same query; nan with no such pairs
 
 
 @dataclass
-class _Lease:
+class _LeaseEntry:
     labeller: str
     expires_at: float
+    expires_wall: float
+    token: int
+
+
+@dataclass
+class _Submission:
+    query_id: str
+    choice: Choice
+    labeller: str
+    request_id: str
+    source: str
+    future: Future[Submitted]
+    refusal: QueueError | None = None  # refused unless its request id is already stored
+    accepted: bool = False
+    followers: list[Future[Submitted]] = field(default_factory=list)
 
 
 class QueryQueue:
-    """Pending queries, leased to one labeller at a time; an expired lease is re-offered."""
+    """Pending queries, leases on them, and group-committed labels for them."""
 
     def __init__(self, store: LabelStore, lease_seconds: float = 60.0,
                  on_label: Callable[[ComparisonRecord], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 labels_per_query: int = 1) -> None:
         if lease_seconds <= 0:
             raise ValueError(f"lease_seconds must be positive, got {lease_seconds}")
+        if labels_per_query < 1:
+            raise ValueError(f"labels_per_query must be at least 1, got {labels_per_query}")
         self.store = store
         self.lease_seconds = lease_seconds
+        self.labels_per_query = labels_per_query
         self.on_label = on_label
         self.clock = clock
         self._lock = threading.Lock()
-        self._pending: OrderedDict[str, Query] = OrderedDict()
-        self._leases: dict[str, _Lease] = {}
+        self._pending: OrderedDict[str, Query] = OrderedDict()  # offer order
+        self._free: OrderedDict[str, None] = OrderedDict()  # pending, not leased, not full
+        self._leases: dict[str, _LeaseEntry] = {}
+        self._expiry: list[tuple[float, int, str]] = []  # heap of (expires_at, token, id)
+        self._tokens = itertools.count()
+        self._labelled_by: dict[str, set[str]] = {}  # pending queries' committed labellers
+        self._choices: dict[str, list[Choice]] = {}  # the same, their answers (overlap)
+        self._inflight: dict[str, set[str]] = {}  # labellers whose label is being committed
+        self._inflight_requests: dict[str, _Submission] = {}
+        self._ready: set[str] = set()  # queries whose clips are rendered
+        self._subscribers: list[Callable[[], None]] = []
         self.offered = 0
+        self._by_labeller: dict[str, int] = store.counts_by_labeller()
+        self._labelled = sum(self._by_labeller.values())
+        self._rate_buckets = [0] * _RATE_WINDOW_S
+        self._rate_second = int(time.monotonic())
+        self._rate_started = time.monotonic()
+        self._agree_pairs, self._pairs = (self._stored_agreement() if labels_per_query > 1
+                                          else (0, 0))
+        self._inbox: queue_module.SimpleQueue[_Submission | None] = queue_module.SimpleQueue()
+        self._committer = threading.Thread(target=self._commit_loop, daemon=True,
+                                           name="label-commit")
+        self._committer.start()
+        self._closed = False
 
+    # -- offering ----------------------------------------------------------------------------
     def offer(self, left: Segment, right: Segment, disagreement: float = float("nan")) -> Query:
         """Store both segments durably and queue the pair for labelling."""
         self.store.put_segments([left, right])
-        query = Query(uuid.uuid4().hex, left.id, right.id, time.time(), disagreement)
+        query = Query(uuid.uuid4().hex, left.id, right.id, time.time(), disagreement,
+                      left.truth.ret, right.truth.ret, len(left))
         with self._lock:
-            self._pending[query.id] = query
+            self._add(query)
             self.offered += 1
+        self._notify()
         return query
 
     def restore(self, queries: list[Query]) -> None:
@@ -68,56 +187,354 @@ class QueryQueue:
         the store, and they are not counted in ``offered`` again (the caller restores it)."""
         with self._lock:
             for query in queries:
-                self._pending.setdefault(query.id, query)
+                if query.id not in self._pending:
+                    self._add(query)
+        self._notify()
+
+    def _add(self, query: Query) -> None:
+        self._pending[query.id] = query
+        self._free[query.id] = None
+
+    def mark_ready(self, query_id: str) -> None:
+        """Both of the query's clips are rendered: labellers who need clips may lease it."""
+        with self._lock:
+            if query_id in self._pending:
+                self._ready.add(query_id)
+        self._notify()
 
     def pending_queries(self) -> list[Query]:
-        """The queries waiting for an answer, oldest first (what a checkpoint keeps)."""
+        """The queries waiting for labels, oldest first (what a checkpoint keeps)."""
         with self._lock:
             return list(self._pending.values())
 
-    def lease(self, labeller: str) -> Query | None:
-        """The oldest query nobody holds a live lease on, or None when there is none."""
+    def get(self, query_id: str) -> Query | None:
+        with self._lock:
+            return self._pending.get(query_id)
+
+    # -- leases ------------------------------------------------------------------------------
+    def _reclaim(self, now: float) -> bool:
+        """Return queries whose lease ran out to the pool (front: they are the oldest)."""
+        changed = False
+        while self._expiry and self._expiry[0][0] <= now:
+            _, token, qid = heapq.heappop(self._expiry)
+            entry = self._leases.get(qid)
+            if entry is not None and entry.token == token:
+                del self._leases[qid]
+                if qid in self._pending and not self._full(qid):
+                    self._free[qid] = None
+                    self._free.move_to_end(qid, last=False)
+                changed = True
+        return changed
+
+    def _full(self, qid: str) -> bool:
+        return (len(self._labelled_by.get(qid, ())) + len(self._inflight.get(qid, ()))
+                >= self.labels_per_query)
+
+    def _answered_by(self, qid: str, labeller: str) -> bool:
+        return labeller in self._labelled_by.get(qid, ()) or labeller in self._inflight.get(
+            qid, ())
+
+    def lease(self, labeller: str, ready_only: bool = False) -> Lease | None:
+        """Lease the oldest query nobody holds a live lease on and ``labeller`` has not
+        answered (with ``ready_only``, only queries whose clips are rendered); None when
+        there is none. A labeller may hold several leases at once."""
         now = self.clock()
         with self._lock:
-            for qid, query in self._pending.items():
-                lease = self._leases.get(qid)
-                if lease is None or lease.expires_at <= now or lease.labeller == labeller:
-                    self._leases[qid] = _Lease(labeller, now + self.lease_seconds)
-                    return query
-        return None
+            reclaimed = self._reclaim(now)
+            chosen = None
+            for qid in self._free:
+                if (ready_only and qid not in self._ready) or self._answered_by(qid, labeller):
+                    continue
+                chosen = qid
+                break
+            if chosen is None:
+                lease = None
+            else:
+                del self._free[chosen]
+                token = next(self._tokens)
+                entry = _LeaseEntry(labeller, now + self.lease_seconds,
+                                    time.time() + self.lease_seconds, token)
+                self._leases[chosen] = entry
+                heapq.heappush(self._expiry, (entry.expires_at, token, chosen))
+                lease = Lease(self._pending[chosen], labeller, entry.expires_at,
+                              entry.expires_wall)
+        if lease is not None or reclaimed:
+            self._notify()
+        return lease
 
-    def release(self, query_id: str, labeller: str) -> None:
+    def release(self, query_id: str, labeller: str) -> bool:
+        """Give a lease back; True if ``labeller`` held it. Raises QueryNotFound for a query
+        that is not pending and LeasedToOther when someone else holds it."""
         with self._lock:
-            lease = self._leases.get(query_id)
-            if lease is not None and lease.labeller == labeller:
-                del self._leases[query_id]
+            self._reclaim(self.clock())
+            if query_id not in self._pending:
+                raise QueryNotFound(f"query {query_id!r} is not pending (never offered, or "
+                                    "already labelled)")
+            entry = self._leases.get(query_id)
+            if entry is None:
+                return False
+            if entry.labeller != labeller:
+                raise LeasedToOther(f"query {query_id!r} is leased to another labeller")
+            del self._leases[query_id]
+            if not self._full(query_id):
+                self._free[query_id] = None
+                self._free.move_to_end(query_id, last=False)
+        self._notify()
+        return True
 
-    def submit(self, query_id: str, choice: Choice, labeller: str, request_id: str,
-               source: str) -> ComparisonRecord:
-        """Commit a label durably, then drop the query. A repeat of ``request_id`` returns
-        the original record; a query that was never offered or is already answered by
-        someone else raises KeyError."""
-        earlier = self.store.get_comparison_by_request(request_id)
-        if earlier is not None:
-            return earlier
+    def counts(self, labeller: str | None = None, ready_only: bool = False) -> QueueCounts:
+        """Pool sizes; ``available`` is what ``labeller`` could lease now."""
         with self._lock:
-            query = self._pending.get(query_id)
-            if query is None:
-                raise KeyError(f"query {query_id!r} is not pending (unknown or already labelled)")
-            lease = self._leases.get(query_id)
-            if lease is not None and lease.labeller != labeller and lease.expires_at > self.clock():
-                raise PermissionError(f"query {query_id!r} is leased to another labeller")
-        record, created = self.store.add_comparison(
-            left_id=query.left_id, right_id=query.right_id, choice=choice, labeller=labeller,
-            source=source, request_id=request_id, query_id=query_id,
-        )
+            self._reclaim(self.clock())
+            available = sum(
+                1 for qid in self._free
+                if not (ready_only and qid not in self._ready)
+                and not (labeller is not None and self._answered_by(qid, labeller)))
+            return QueueCounts(len(self._pending), len(self._leases), available)
+
+    def leases_by_labeller(self) -> dict[str, int]:
         with self._lock:
-            self._pending.pop(query_id, None)
-            self._leases.pop(query_id, None)
-        if created and self.on_label is not None:
-            self.on_label(record)
-        return record
+            self._reclaim(self.clock())
+            out: dict[str, int] = {}
+            for entry in self._leases.values():
+                out[entry.labeller] = out.get(entry.labeller, 0) + 1
+            return out
 
     def pending(self) -> int:
         with self._lock:
             return len(self._pending)
+
+    # -- change notification ---------------------------------------------------------------
+    def subscribe(self, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` (from whichever thread made the change) whenever queries are
+        offered, leased, released or labelled. It must be quick and must not block."""
+        with self._lock:
+            self._subscribers.append(callback)
+
+    def unsubscribe(self, callback: Callable[[], None]) -> None:
+        with self._lock:
+            if callback in self._subscribers:
+                self._subscribers.remove(callback)
+
+    def _notify(self) -> None:
+        with self._lock:
+            subscribers = list(self._subscribers)
+        for callback in subscribers:
+            callback()
+
+    # -- labels ------------------------------------------------------------------------------
+    def submit_async(self, query_id: str, choice: Choice, labeller: str, request_id: str,
+                     source: str) -> Future[Submitted]:
+        """Queue a label for the next group commit; the future resolves once it is durable
+        (or with the QueueError that refuses it). Arguments are checked here, so a
+        malformed call raises ValueError at once."""
+        if not isinstance(choice, Choice):
+            raise ValueError(f"choice must be a Choice, got {choice!r}")
+        for name, value in (("query_id", query_id), ("labeller", labeller),
+                            ("request_id", request_id), ("source", source)):
+            if not isinstance(value, str) or not value:
+                raise ValueError(f"{name} must be a non-empty string, got {value!r}")
+        future: Future[Submitted] = Future()
+        sub = _Submission(query_id, choice, labeller, request_id, source, future)
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the query queue is closed")
+            first = self._inflight_requests.get(request_id)
+            if first is not None:  # a retry racing its original: share its outcome
+                first.followers.append(future)
+                return future
+            sub.refusal = self._check(sub)
+            if sub.refusal is None:
+                sub.accepted = True
+                self._inflight.setdefault(query_id, set()).add(labeller)
+                if self._full(query_id):
+                    self._free.pop(query_id, None)
+            self._inflight_requests[request_id] = sub
+        self._inbox.put(sub)
+        return future
+
+    def submit(self, query_id: str, choice: Choice, labeller: str, request_id: str,
+               source: str) -> ComparisonRecord:
+        """:meth:`submit_async`, waiting for the commit; returns the stored record (the
+        original one for a repeated request id) or raises the refusal."""
+        return self.submit_async(query_id, choice, labeller, request_id, source).result().record
+
+    def _check(self, sub: _Submission) -> QueueError | None:
+        qid = sub.query_id
+        if qid not in self._pending:
+            return QueryNotFound(f"query {qid!r} is not pending")  # refined by the committer
+        if self._answered_by(qid, sub.labeller):
+            return AlreadyLabelled(f"query {qid!r} is already labelled by {sub.labeller!r}")
+        entry = self._leases.get(qid)
+        if entry is not None and entry.labeller != sub.labeller and \
+                entry.expires_at > self.clock():
+            return LeasedToOther(f"query {qid!r} is leased to another labeller")
+        if self._full(qid):
+            return AlreadyLabelled(f"query {qid!r} already has its "
+                                   f"{self.labels_per_query} label(s)")
+        return None
+
+    def _commit_loop(self) -> None:
+        while True:
+            first = self._inbox.get()
+            if first is None:
+                return
+            batch = [first]
+            while len(batch) < _MAX_BATCH:
+                try:
+                    item = self._inbox.get_nowait()
+                except queue_module.Empty:
+                    break
+                if item is None:
+                    self._inbox.put(None)  # finish this batch, then stop
+                    break
+                batch.append(item)
+            try:
+                self._commit(batch)
+            except BaseException as e:  # never leave a caller waiting forever
+                for sub in batch:
+                    self._finish(sub, error=e)
+
+    def _commit(self, batch: list[_Submission]) -> None:
+        originals = self.store.get_comparisons_by_request([s.request_id for s in batch])
+        to_insert = [s for s in batch if s.accepted and s.request_id not in originals]
+        results: dict[int, tuple[ComparisonRecord, bool] | BaseException] = {}
+        if to_insert:
+            items = [self._item(s) for s in to_insert]
+            try:
+                for sub, result in zip(to_insert, self.store.add_comparisons(items), strict=True):
+                    results[id(sub)] = result
+            except Exception:  # find the bad one(s); the rest still commit
+                for sub, item in zip(to_insert, items, strict=True):
+                    try:
+                        results[id(sub)] = self.store.add_comparison(**item)
+                    except Exception as e:
+                        results[id(sub)] = e
+        for sub in batch:
+            if sub.request_id in originals:
+                self._finish(sub, submitted=Submitted(originals[sub.request_id], True))
+            elif id(sub) in results:
+                result = results[id(sub)]
+                if isinstance(result, BaseException):
+                    self._finish(sub, error=result)
+                else:
+                    record, created = result
+                    self._finish(sub, submitted=Submitted(record, not created))
+            else:
+                assert sub.refusal is not None
+                self._finish(sub, error=self._refine(sub))
+
+    def _item(self, sub: _Submission) -> dict[str, object]:
+        query = self._pending_or_none(sub.query_id)
+        assert query is not None  # accepted queries stay pending until their commit ends
+        return {"left_id": query.left_id, "right_id": query.right_id, "choice": sub.choice,
+                "labeller": sub.labeller, "source": sub.source, "request_id": sub.request_id,
+                "query_id": sub.query_id}
+
+    def _pending_or_none(self, qid: str) -> Query | None:
+        with self._lock:
+            return self._pending.get(qid)
+
+    def _refine(self, sub: _Submission) -> QueueError:
+        """A query that is not pending: answered already, or never offered?"""
+        refusal = sub.refusal
+        if isinstance(refusal, QueryNotFound) and self.store.has_labels_for_query(sub.query_id):
+            return AlreadyLabelled(f"query {sub.query_id!r} is already labelled")
+        if isinstance(refusal, QueryNotFound):
+            return QueryNotFound(f"query {sub.query_id!r} was never offered by this run")
+        assert refusal is not None
+        return refusal
+
+    def _finish(self, sub: _Submission, submitted: Submitted | None = None,
+                error: BaseException | None = None) -> None:
+        created = submitted is not None and not submitted.duplicate
+        record = submitted.record if submitted is not None else None
+        with self._lock:
+            self._inflight_requests.pop(sub.request_id, None)
+            if sub.accepted:
+                inflight = self._inflight.get(sub.query_id)
+                if inflight is not None:
+                    inflight.discard(sub.labeller)
+                    if not inflight:
+                        del self._inflight[sub.query_id]
+            if created and record is not None and record.query_id in self._pending:
+                self._count_label(record)
+            elif sub.accepted and sub.query_id in self._pending and \
+                    sub.query_id not in self._leases and not self._full(sub.query_id):
+                self._free[sub.query_id] = None  # its commit failed: leasable again
+            followers = list(sub.followers)
+        if created and record is not None and self.on_label is not None:
+            self.on_label(record)
+        for i, future in enumerate([sub.future, *followers]):
+            if submitted is not None:
+                future.set_result(submitted if i == 0 else Submitted(submitted.record, True))
+            else:
+                assert error is not None
+                future.set_exception(error)
+        self._notify()
+
+    def _count_label(self, record: ComparisonRecord) -> None:
+        qid = record.query_id
+        assert qid is not None
+        labellers = self._labelled_by.setdefault(qid, set())
+        labellers.add(record.labeller)
+        choices = self._choices.setdefault(qid, [])
+        self._agree_pairs += sum(1 for c in choices if c == record.choice)
+        self._pairs += len(choices)
+        choices.append(record.choice)
+        lease = self._leases.get(qid)
+        if lease is not None and lease.labeller == record.labeller:
+            del self._leases[qid]
+        if len(labellers) >= self.labels_per_query:
+            self._pending.pop(qid, None)
+            self._free.pop(qid, None)
+            self._leases.pop(qid, None)
+            self._labelled_by.pop(qid, None)
+            self._choices.pop(qid, None)
+            self._ready.discard(qid)
+        elif qid not in self._leases:
+            self._free[qid] = None
+        self._labelled += 1
+        self._by_labeller[record.labeller] = self._by_labeller.get(record.labeller, 0) + 1
+        self._tick_rate()
+
+    def _tick_rate(self, add: int = 1) -> None:
+        now = int(time.monotonic())
+        if now - self._rate_second >= _RATE_WINDOW_S:
+            self._rate_buckets = [0] * _RATE_WINDOW_S
+        else:
+            for second in range(self._rate_second + 1, now + 1):
+                self._rate_buckets[second % _RATE_WINDOW_S] = 0
+        self._rate_second = max(self._rate_second, now)
+        self._rate_buckets[now % _RATE_WINDOW_S] += add
+
+    def _stored_agreement(self) -> tuple[int, int]:
+        by_query: dict[str, list[Choice]] = {}
+        for record in self.store.comparisons():
+            if record.query_id is not None:
+                by_query.setdefault(record.query_id, []).append(record.choice)
+        agree = pairs = 0
+        for choices in by_query.values():
+            for i, c in enumerate(choices):
+                agree += sum(1 for d in choices[:i] if d == c)
+                pairs += i
+        return agree, pairs
+
+    def statistics(self) -> LabelStatistics:
+        with self._lock:
+            self._tick_rate(0)
+            return LabelStatistics(
+                labelled=self._labelled, offered=self.offered,
+                labels_per_second=sum(self._rate_buckets) / max(
+                    1.0, min(_RATE_WINDOW_S, time.monotonic() - self._rate_started)),
+                by_labeller=dict(self._by_labeller),
+                agreement=self._agree_pairs / self._pairs if self._pairs else float("nan"))
+
+    def close(self) -> None:
+        """Commit what was submitted, then stop the writer thread. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._inbox.put(None)
+        self._committer.join()

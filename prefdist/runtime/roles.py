@@ -13,6 +13,7 @@ import math
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -196,6 +197,7 @@ class RewardModelRole:
         # Store seqs of the labels taken in (incomparable ones too), so a resume can tell
         # which stored labels arrived after its checkpoint.
         self._label_seqs: set[int] = set()
+        self._incoming: deque[ComparisonRecord] = deque()
         self.last_fit: FitStats | None = None
 
     # -- segments and queries -------------------------------------------------------------
@@ -218,11 +220,19 @@ class RewardModelRole:
         return len(pairs)
 
     def _on_label(self, record: ComparisonRecord) -> None:
-        with self._lock:
+        """Called by the queue's writer thread once a label is durable. Only queued here: the
+        fitting thread may hold the lock for a whole round, and the label's submitter is
+        waiting for its acknowledgement."""
+        self._incoming.append(record)
+
+    def _absorb(self) -> None:
+        """Take queued labels into the fitter (the caller holds ``self._lock``)."""
+        while self._incoming:
+            record = self._incoming.popleft()
             self._label_seqs.add(record.seq)
             if record.mu is None:  # incomparable: kept in the store, never trained on
                 self.fitter.skipped_incomparable += 1
-                return
+                continue
             for sid in (record.left_id, record.right_id):
                 if not self.fitter.data.has_segment(sid):
                     seg = self.store.get_segment(sid)
@@ -231,12 +241,15 @@ class RewardModelRole:
 
     @property
     def labels(self) -> int:
-        return len(self.fitter.data)
+        with self._lock:
+            self._absorb()
+            return len(self.fitter.data)
 
     # -- fitting and publishing -------------------------------------------------------------
     def fit_round(self, epochs: float = 1.0) -> FitStats | None:
         """One round of fitting over the current labels, then new normalised weights."""
         with self._lock:
+            self._absorb()
             if len(self.fitter.data) == 0:
                 return None
             stats = self.fitter.train(epochs)
@@ -312,6 +325,7 @@ class RewardModelRole:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
+        self.queue.close()
         self.store.close()
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -322,6 +336,7 @@ class RewardModelRole:
         unanswered, the pairs already asked and which stored labels are in. Segments are
         not copied: every labelled or offered segment is already durable in the store."""
         with self._lock:
+            self._absorb()
             oracle = self.labeller.oracle if self.labeller is not None else None
             return {
                 "model": self.model.get_weights(),
@@ -374,6 +389,8 @@ class RewardModelRole:
         for record in later:
             self._asked.add(frozenset((record.left_id, record.right_id)))
             self._on_label(record)
+        with self._lock:
+            self._absorb()
         return len(later)
 
 
@@ -385,12 +402,16 @@ class OracleLabeller:
         self.queue, self.oracle, self.store, self.labeller = queue, oracle, store, labeller
 
     def drain(self) -> int:
-        """Answer every pending query; returns how many were answered."""
-        answered = 0
-        while (query := self.queue.lease(self.labeller)) is not None:
+        """Answer every pending query; returns how many were answered. All the answers are
+        submitted before any is awaited, so they share one group commit."""
+        futures = []
+        while (lease := self.queue.lease(self.labeller)) is not None:
+            query = lease.query
             left = self.store.get_segment(query.left_id)
             right = self.store.get_segment(query.right_id)
             choice = self.oracle.label(left, right)
-            self.queue.submit(query.id, choice, self.labeller, uuid.uuid4().hex, "oracle")
-            answered += 1
-        return answered
+            futures.append(self.queue.submit_async(query.id, choice, self.labeller,
+                                                   uuid.uuid4().hex, "oracle"))
+        for future in futures:
+            future.result()
+        return len(futures)

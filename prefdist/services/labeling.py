@@ -1,0 +1,331 @@
+"""LabelingService: the public gRPC face of a run's query queue.
+
+It adds nothing to the queue's rules (:mod:`prefdist.queries.queue`): it authenticates the
+caller, turns requests into queue calls and queue refusals into precise status codes, and
+streams clips. Oracle-role callers get true returns and need no clips; labeller and admin
+callers are offered only queries whose clips are rendered, from a :class:`ClipSource`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import grpc
+from google.protobuf import duration_pb2, timestamp_pb2
+
+from prefdist.labels.choice import Choice
+from prefdist.labels.store import ComparisonRecord
+from prefdist.queries.queue import (
+    AlreadyLabelled,
+    Lease,
+    LeasedToOther,
+    QueryNotFound,
+    QueryQueue,
+)
+from prefdist.services.auth import Identity, Role, TokenTable, caller, requires
+from prefdist.v1 import labeling_pb2 as pb
+from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+CHUNK_BYTES = 64 * 1024
+MAX_REQUEST_ID = 128
+MAX_LEASE_WAIT_S = 30.0
+MAX_PAGE = 1000
+_RETRY_AFTER_S = 1.0
+_WATCH_COALESCE_S = 0.05
+_WATCH_TICK_S = 0.5  # also re-count this often: leases run out without any call
+
+
+@dataclass(frozen=True)
+class ClipMeta:
+    """A rendered clip of one segment."""
+
+    clip_id: str
+    segment_id: str
+    media_type: str
+    width: int
+    height: int
+    fps: float
+    frames: int
+    size_bytes: int
+    sha256: str
+
+
+class ClipSource(Protocol):
+    """Where rendered clips come from (the renderer's clip store)."""
+
+    def clip_for(self, segment_id: str) -> ClipMeta | None:
+        """The clip showing ``segment_id``, or None if it is not rendered."""
+
+    def read(self, clip_id: str) -> tuple[ClipMeta, bytes]:
+        """The clip's bytes, checked against its checksum. KeyError for an unknown clip,
+        ValueError for one whose stored bytes are corrupt."""
+
+
+@dataclass(frozen=True)
+class TaskDescription:
+    name: str
+    env_id: str
+    instructions: str
+
+
+def timestamp(seconds: float) -> timestamp_pb2.Timestamp:
+    ts = timestamp_pb2.Timestamp()
+    ts.FromNanoseconds(int(seconds * 1e9))
+    return ts
+
+
+def duration(seconds: float) -> duration_pb2.Duration:
+    d = duration_pb2.Duration()
+    d.FromNanoseconds(int(seconds * 1e9))
+    return d
+
+
+def label_message(record: ComparisonRecord) -> pb.Label:
+    return pb.Label(seq=record.seq, query_id=record.query_id or "",
+                    request_id=record.request_id, choice=int(record.choice),
+                    labeller_id=record.labeller, left_segment_id=record.left_id,
+                    right_segment_id=record.right_id,
+                    created_at=timestamp(record.created_at))
+
+
+class LabelingServicer(pb_grpc.LabelingServiceServicer):
+    name = pb.DESCRIPTOR.services_by_name["LabelingService"].full_name
+
+    def __init__(self, queue: QueryQueue, tokens: TokenTable, task: TaskDescription,
+                 clips: ClipSource | None = None, no_clips_reason: str = "") -> None:
+        self.queue = queue
+        self.tokens = tokens
+        self.task = pb.TaskInfo(name=task.name, env_id=task.env_id,
+                                instructions=task.instructions)
+        self.clips = clips
+        self.no_clips_reason = no_clips_reason or "this run renders no clips"
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._changed: asyncio.Event | None = None
+        self._closing = False
+
+    def add_to(self, server: grpc.aio.Server) -> None:
+        pb_grpc.add_LabelingServiceServicer_to_server(self, server)
+        self._loop = asyncio.get_running_loop()
+        self._changed = asyncio.Event()
+        self.queue.subscribe(self._on_change)
+
+    async def close(self) -> None:
+        self._closing = True
+        self.queue.unsubscribe(self._on_change)
+        self._wake()
+
+    # -- change notification -----------------------------------------------------------------
+    def _on_change(self) -> None:  # any thread
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(self._wake)
+
+    def _wake(self) -> None:
+        event = self._changed
+        self._changed = asyncio.Event()
+        if event is not None:
+            event.set()
+
+    async def _wait_for_change(self, timeout: float) -> None:
+        event = self._changed
+        assert event is not None
+        with contextlib.suppress(asyncio.TimeoutError):  # not builtin TimeoutError on 3.10
+            await asyncio.wait_for(event.wait(), timeout)
+
+    # -- helpers -----------------------------------------------------------------------------
+    @staticmethod
+    def _needs_clips(identity: Identity) -> bool:
+        return identity.role != Role.ORACLE
+
+    async def _refuse_without_clips(self, identity: Identity,
+                                    context: grpc.aio.ServicerContext) -> None:
+        if self._needs_clips(identity) and self.clips is None:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                f"clips are unavailable: {self.no_clips_reason}. Labellers "
+                                "need rendered clips; oracle-role tokens need none")
+
+    def _clip(self, segment_id: str, true_return: float | None, steps: int,
+              oracle: bool) -> pb.Clip:
+        clip = pb.Clip(segment_id=segment_id, steps=steps)
+        meta = self.clips.clip_for(segment_id) if self.clips is not None else None
+        if meta is not None:
+            clip.clip_id = meta.clip_id
+            clip.media_type = meta.media_type
+            clip.width, clip.height, clip.fps = meta.width, meta.height, meta.fps
+            clip.frames, clip.size_bytes, clip.sha256 = meta.frames, meta.size_bytes, meta.sha256
+        if oracle and true_return is not None:
+            clip.true_return = true_return
+        return clip
+
+    def _query_message(self, lease: Lease, identity: Identity) -> pb.LeaseQueryResponse:
+        q = lease.query
+        oracle = identity.role == Role.ORACLE
+        return pb.LeaseQueryResponse(
+            query=pb.Query(query_id=q.id,
+                           left=self._clip(q.left_id, q.left_return, q.steps, oracle),
+                           right=self._clip(q.right_id, q.right_return, q.steps, oracle),
+                           task=self.task, created_at=timestamp(q.created_at)),
+            lease_expires_at=timestamp(lease.expires_wall))
+
+    # -- RPCs --------------------------------------------------------------------------------
+    @requires()
+    async def LeaseQuery(self, request: pb.LeaseQueryRequest,
+                         context: grpc.aio.ServicerContext) -> pb.LeaseQueryResponse:
+        identity = caller()
+        await self._refuse_without_clips(identity, context)
+        wait = request.wait.ToNanoseconds() / 1e9 if request.HasField("wait") else 0.0
+        if wait < 0 or not math.isfinite(wait):
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                f"wait must be zero or positive, got {wait} s")
+        remaining = context.time_remaining()
+        wait = min(wait, MAX_LEASE_WAIT_S)
+        if remaining is not None:  # answer (with no query) just before the deadline
+            wait = max(0.0, min(wait, remaining - 0.05))
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + wait
+        ready_only = self._needs_clips(identity)
+        while True:
+            lease = self.queue.lease(identity.labeller, ready_only=ready_only)
+            if lease is not None:
+                return self._query_message(lease, identity)
+            left = deadline - loop.time()
+            if left <= 0 or self._closing:
+                return pb.LeaseQueryResponse(retry_after=duration(_RETRY_AFTER_S))
+            await self._wait_for_change(left)
+
+    @requires()
+    async def GetClip(self, request: pb.GetClipRequest, context: grpc.aio.ServicerContext):
+        if not request.clip_id:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "clip_id is empty")
+        if self.clips is None:
+            await context.abort(grpc.StatusCode.NOT_FOUND,
+                                f"clip {request.clip_id!r} does not exist: "
+                                f"{self.no_clips_reason}")
+        assert self.clips is not None
+        try:
+            meta, data = await asyncio.to_thread(self.clips.read, request.clip_id)
+        except KeyError:
+            await context.abort(grpc.StatusCode.NOT_FOUND,
+                                f"clip {request.clip_id!r} does not exist (never rendered, "
+                                "or pruned)")
+        except ValueError as e:
+            await context.abort(grpc.StatusCode.DATA_LOSS,
+                                f"clip {request.clip_id!r} is corrupt on the server ({e}); "
+                                "it will be re-rendered, lease again")
+        first = self._clip(meta.segment_id, None, 0, False)
+        for offset in range(0, max(1, len(data)), CHUNK_BYTES):
+            yield pb.GetClipResponse(clip=first if offset == 0 else None,
+                                     data=data[offset:offset + CHUNK_BYTES], offset=offset)
+
+    @requires()
+    async def SubmitLabel(self, request: pb.SubmitLabelRequest,
+                          context: grpc.aio.ServicerContext) -> pb.SubmitLabelResponse:
+        identity = caller()
+        code = grpc.StatusCode.INVALID_ARGUMENT
+        if not request.query_id:
+            await context.abort(code, "query_id is empty")
+        if not request.request_id:
+            await context.abort(code, "request_id is empty: give each label a unique id "
+                                "(a UUID) so that a retry cannot store it twice")
+        if len(request.request_id) > MAX_REQUEST_ID:
+            await context.abort(code, f"request_id is longer than {MAX_REQUEST_ID} characters")
+        if request.choice == pb.CHOICE_UNSPECIFIED:
+            await context.abort(code, "choice is CHOICE_UNSPECIFIED: send CHOICE_LEFT, "
+                                "CHOICE_RIGHT, CHOICE_TIE or CHOICE_INCOMPARABLE")
+        try:
+            choice = Choice(request.choice)
+        except ValueError:
+            await context.abort(code, f"choice {request.choice} is not a known Choice value")
+        source = "oracle" if identity.role == Role.ORACLE else "human"
+        try:
+            future = self.queue.submit_async(request.query_id, choice, identity.labeller,
+                                             request.request_id, source)
+            submitted = await asyncio.wrap_future(future)
+        except QueryNotFound as e:
+            await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+        except AlreadyLabelled as e:
+            await context.abort(grpc.StatusCode.ALREADY_EXISTS, str(e))
+        except LeasedToOther as e:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+        except ValueError as e:
+            await context.abort(code, str(e))
+        except RuntimeError as e:  # the queue closed: the server is going down
+            await context.abort(grpc.StatusCode.UNAVAILABLE, f"label not stored: {e}")
+        record = submitted.record
+        if submitted.duplicate and record.labeller != identity.labeller:
+            await context.abort(grpc.StatusCode.ALREADY_EXISTS,
+                                f"request id {request.request_id!r} was used by another "
+                                "labeller; use a fresh id for each label")
+        return pb.SubmitLabelResponse(label=label_message(record),
+                                      duplicate=submitted.duplicate)
+
+    @requires()
+    async def ReleaseLease(self, request: pb.ReleaseLeaseRequest,
+                           context: grpc.aio.ServicerContext) -> pb.ReleaseLeaseResponse:
+        if not request.query_id:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "query_id is empty")
+        try:
+            released = self.queue.release(request.query_id, caller().labeller)
+        except QueryNotFound as e:
+            await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+        except LeasedToOther as e:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+        return pb.ReleaseLeaseResponse(released=released)
+
+    @requires()
+    async def WatchQueries(self, request: pb.WatchQueriesRequest,
+                           context: grpc.aio.ServicerContext):
+        identity = caller()
+        await self._refuse_without_clips(identity, context)
+        ready_only = self._needs_clips(identity)
+        last = None
+        while not self._closing:
+            counts = self.queue.counts(identity.labeller, ready_only=ready_only)
+            if counts != last:
+                yield pb.WatchQueriesResponse(available=counts.available,
+                                              pending=counts.pending, leased=counts.leased)
+                last = counts
+            await self._wait_for_change(_WATCH_TICK_S)
+            await asyncio.sleep(_WATCH_COALESCE_S)
+        await context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
+
+    @requires()
+    async def GetStatistics(self, request: pb.GetStatisticsRequest,
+                            context: grpc.aio.ServicerContext) -> pb.GetStatisticsResponse:
+        identity = caller()
+        stats = self.queue.statistics()
+        counts = self.queue.counts()
+        leases = self.queue.leases_by_labeller()
+        names = set(stats.by_labeller) | set(leases)
+        if identity.role != Role.ADMIN:
+            names = {identity.labeller}
+        return pb.GetStatisticsResponse(
+            pending=counts.pending, leased=counts.leased, labelled=stats.labelled,
+            offered=stats.offered, labels_per_second=stats.labels_per_second,
+            labels_per_query=self.queue.labels_per_query, agreement=stats.agreement,
+            labellers=[pb.LabellerStatistics(labeller_id=n, labels=stats.by_labeller.get(n, 0),
+                                             leased=leases.get(n, 0)) for n in sorted(names)])
+
+    @requires()
+    async def GetIdentity(self, request: pb.GetIdentityRequest,
+                          context: grpc.aio.ServicerContext) -> pb.GetIdentityResponse:
+        identity = caller()
+        return pb.GetIdentityResponse(labeller_id=identity.labeller, role=int(identity.role))
+
+    @requires(Role.ADMIN)
+    async def ListLabels(self, request: pb.ListLabelsRequest,
+                         context: grpc.aio.ServicerContext) -> pb.ListLabelsResponse:
+        size = request.page_size or 100
+        if size > MAX_PAGE:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                f"page_size {size} is above the maximum of {MAX_PAGE}")
+        records = await asyncio.to_thread(self.queue.store.comparisons,
+                                          since_seq=request.after_seq, limit=size)
+        return pb.ListLabelsResponse(
+            labels=[label_message(r) for r in records],
+            next_after_seq=records[-1].seq if records else request.after_seq)

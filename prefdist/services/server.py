@@ -1,0 +1,163 @@
+"""One gRPC server for a run's public services, on an asyncio loop of its own thread.
+
+Every server gets standard health checking (``grpc.health.v1``), server reflection (on by
+default, ``reflection=False`` to turn it off), a message-size limit (larger requests end with
+RESOURCE_EXHAUSTED before reaching a handler), a cap on concurrent calls (RESOURCE_EXHAUSTED
+beyond it) and TLS when a certificate and key are given. The default listen address is
+127.0.0.1. :meth:`ServiceHost.stop` is graceful: health flips to NOT_SERVING, watch streams end
+with UNAVAILABLE, and calls in flight get ``grace_seconds`` to finish.
+
+The host runs in whatever process owns the state it serves (the reward-model role), so
+lease and submit never cross a process boundary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1._async import HealthServicer
+from grpc_reflection.v1alpha import reflection
+
+DEFAULT_HOST = "127.0.0.1"
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    listen: str = f"{DEFAULT_HOST}:0"  # port 0: any free port (see ServiceHost.port)
+    tls_cert: str | None = None  # PEM files; both or neither
+    tls_key: str | None = None
+    reflection: bool = True
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    max_concurrent_rpcs: int = 1024
+    grace_seconds: float = 5.0
+
+    def __post_init__(self) -> None:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("TLS needs both a certificate and a key (--tls-cert, --tls-key)")
+        host, sep, port = self.listen.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ValueError(f"listen address must be HOST:PORT, got {self.listen!r}")
+        if self.max_message_bytes <= 0 or self.max_concurrent_rpcs <= 0:
+            raise ValueError("max_message_bytes and max_concurrent_rpcs must be positive")
+
+
+class Service(Protocol):
+    """A servicer with its registration: ``add(server)`` and its full proto name."""
+
+    name: str
+
+    def add_to(self, server: grpc.aio.Server) -> None: ...
+
+    async def close(self) -> None:
+        """End long-lived streams (the server is shutting down)."""
+
+
+def _credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
+    if config.tls_cert is None:
+        return None
+    try:
+        cert = Path(config.tls_cert).read_bytes()
+        key = Path(config.tls_key or "").read_bytes()
+    except OSError as e:
+        raise ValueError(f"cannot read the TLS certificate or key: {e}") from None
+    return grpc.ssl_server_credentials([(key, cert)])
+
+
+class ServiceHost:
+    """Serve ``services`` until :meth:`stop`. Construction binds the port (so a busy port
+    or a bad certificate fails here, in the caller's thread); the loop runs in a daemon
+    thread."""
+
+    def __init__(self, services: Sequence[Service], config: ServerConfig | None = None) -> None:
+        self.config = config or ServerConfig()
+        self.services = list(services)
+        credentials = _credentials(self.config)
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, daemon=True,
+                                        name="grpc-services")
+        self._thread.start()
+        self._stopped = False
+        try:
+            self.port = self.call(self._start(credentials))
+        except BaseException:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join()
+            raise
+
+    @property
+    def address(self) -> str:
+        host = self.config.listen.rpartition(":")[0]
+        return f"{host}:{self.port}"
+
+    def call(self, coro: Any, timeout: float | None = None) -> Any:
+        """Run a coroutine on the server's loop from another thread and wait for it."""
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    def call_soon(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Schedule ``fn(*args)`` on the server's loop (thread-safe, non-blocking)."""
+        if not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(fn, *args)
+
+    async def _start(self, credentials: grpc.ServerCredentials | None) -> int:
+        cfg = self.config
+        options = [
+            ("grpc.max_receive_message_length", cfg.max_message_bytes),
+            ("grpc.max_send_message_length", cfg.max_message_bytes),
+            ("grpc.so_reuseport", 0),  # a second server on the same port must fail
+        ]
+        self.server = grpc.aio.server(options=options,
+                                      maximum_concurrent_rpcs=cfg.max_concurrent_rpcs)
+        self.health = HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        for service in self.services:
+            service.add_to(self.server)
+        names = [s.name for s in self.services]
+        if cfg.reflection:
+            reflection.enable_server_reflection(
+                [*names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+                 reflection.SERVICE_NAME], self.server)
+        try:
+            if credentials is None:
+                port = self.server.add_insecure_port(cfg.listen)
+            else:
+                port = self.server.add_secure_port(cfg.listen, credentials)
+        except RuntimeError as e:
+            raise ValueError(f"cannot listen on {cfg.listen}: {e}") from None
+        if port == 0:
+            raise ValueError(f"cannot listen on {cfg.listen} (in use, or not an address "
+                             "of this machine)")
+        await self.server.start()
+        await self.health.set("", health_pb2.HealthCheckResponse.SERVING)
+        for name in names:
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        return port
+
+    async def _stop(self, grace: float) -> None:
+        await self.health.enter_graceful_shutdown()  # NOT_SERVING for every service
+        for service in self.services:
+            await service.close()
+        await self.server.stop(grace)
+
+    def stop(self, grace: float | None = None) -> None:
+        """Drain and stop; idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        try:
+            self.call(self._stop(self.config.grace_seconds if grace is None else grace))
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join()
+            self.loop.close()
+
+    def wait(self) -> None:
+        """Block until the server terminates (for a process that only serves)."""
+        self._thread.join()

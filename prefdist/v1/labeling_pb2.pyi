@@ -1,0 +1,244 @@
+import datetime
+
+from google.protobuf import duration_pb2 as _duration_pb2
+from google.protobuf import timestamp_pb2 as _timestamp_pb2
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Role(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    ROLE_UNSPECIFIED: _ClassVar[Role]
+    ROLE_LABELLER: _ClassVar[Role]
+    ROLE_ORACLE: _ClassVar[Role]
+    ROLE_ADMIN: _ClassVar[Role]
+
+class Choice(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CHOICE_UNSPECIFIED: _ClassVar[Choice]
+    CHOICE_LEFT: _ClassVar[Choice]
+    CHOICE_RIGHT: _ClassVar[Choice]
+    CHOICE_TIE: _ClassVar[Choice]
+    CHOICE_INCOMPARABLE: _ClassVar[Choice]
+ROLE_UNSPECIFIED: Role
+ROLE_LABELLER: Role
+ROLE_ORACLE: Role
+ROLE_ADMIN: Role
+CHOICE_UNSPECIFIED: Choice
+CHOICE_LEFT: Choice
+CHOICE_RIGHT: Choice
+CHOICE_TIE: Choice
+CHOICE_INCOMPARABLE: Choice
+
+class Clip(_message.Message):
+    __slots__ = ("clip_id", "segment_id", "media_type", "width", "height", "fps", "frames", "size_bytes", "sha256", "steps", "true_return")
+    CLIP_ID_FIELD_NUMBER: _ClassVar[int]
+    SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
+    MEDIA_TYPE_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    FPS_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    SIZE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SHA256_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    TRUE_RETURN_FIELD_NUMBER: _ClassVar[int]
+    clip_id: str
+    segment_id: str
+    media_type: str
+    width: int
+    height: int
+    fps: float
+    frames: int
+    size_bytes: int
+    sha256: str
+    steps: int
+    true_return: float
+    def __init__(self, clip_id: _Optional[str] = ..., segment_id: _Optional[str] = ..., media_type: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., fps: _Optional[float] = ..., frames: _Optional[int] = ..., size_bytes: _Optional[int] = ..., sha256: _Optional[str] = ..., steps: _Optional[int] = ..., true_return: _Optional[float] = ...) -> None: ...
+
+class TaskInfo(_message.Message):
+    __slots__ = ("name", "env_id", "instructions")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    ENV_ID_FIELD_NUMBER: _ClassVar[int]
+    INSTRUCTIONS_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    env_id: str
+    instructions: str
+    def __init__(self, name: _Optional[str] = ..., env_id: _Optional[str] = ..., instructions: _Optional[str] = ...) -> None: ...
+
+class Query(_message.Message):
+    __slots__ = ("query_id", "left", "right", "task", "created_at")
+    QUERY_ID_FIELD_NUMBER: _ClassVar[int]
+    LEFT_FIELD_NUMBER: _ClassVar[int]
+    RIGHT_FIELD_NUMBER: _ClassVar[int]
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    CREATED_AT_FIELD_NUMBER: _ClassVar[int]
+    query_id: str
+    left: Clip
+    right: Clip
+    task: TaskInfo
+    created_at: _timestamp_pb2.Timestamp
+    def __init__(self, query_id: _Optional[str] = ..., left: _Optional[_Union[Clip, _Mapping]] = ..., right: _Optional[_Union[Clip, _Mapping]] = ..., task: _Optional[_Union[TaskInfo, _Mapping]] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+
+class LeaseQueryRequest(_message.Message):
+    __slots__ = ("wait",)
+    WAIT_FIELD_NUMBER: _ClassVar[int]
+    wait: _duration_pb2.Duration
+    def __init__(self, wait: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ...) -> None: ...
+
+class LeaseQueryResponse(_message.Message):
+    __slots__ = ("query", "lease_expires_at", "retry_after")
+    QUERY_FIELD_NUMBER: _ClassVar[int]
+    LEASE_EXPIRES_AT_FIELD_NUMBER: _ClassVar[int]
+    RETRY_AFTER_FIELD_NUMBER: _ClassVar[int]
+    query: Query
+    lease_expires_at: _timestamp_pb2.Timestamp
+    retry_after: _duration_pb2.Duration
+    def __init__(self, query: _Optional[_Union[Query, _Mapping]] = ..., lease_expires_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., retry_after: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ...) -> None: ...
+
+class GetClipRequest(_message.Message):
+    __slots__ = ("clip_id",)
+    CLIP_ID_FIELD_NUMBER: _ClassVar[int]
+    clip_id: str
+    def __init__(self, clip_id: _Optional[str] = ...) -> None: ...
+
+class GetClipResponse(_message.Message):
+    __slots__ = ("clip", "data", "offset")
+    CLIP_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    OFFSET_FIELD_NUMBER: _ClassVar[int]
+    clip: Clip
+    data: bytes
+    offset: int
+    def __init__(self, clip: _Optional[_Union[Clip, _Mapping]] = ..., data: _Optional[bytes] = ..., offset: _Optional[int] = ...) -> None: ...
+
+class SubmitLabelRequest(_message.Message):
+    __slots__ = ("query_id", "choice", "request_id")
+    QUERY_ID_FIELD_NUMBER: _ClassVar[int]
+    CHOICE_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    query_id: str
+    choice: Choice
+    request_id: str
+    def __init__(self, query_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., request_id: _Optional[str] = ...) -> None: ...
+
+class Label(_message.Message):
+    __slots__ = ("seq", "query_id", "request_id", "choice", "labeller_id", "left_segment_id", "right_segment_id", "created_at")
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    QUERY_ID_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    CHOICE_FIELD_NUMBER: _ClassVar[int]
+    LABELLER_ID_FIELD_NUMBER: _ClassVar[int]
+    LEFT_SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
+    RIGHT_SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
+    CREATED_AT_FIELD_NUMBER: _ClassVar[int]
+    seq: int
+    query_id: str
+    request_id: str
+    choice: Choice
+    labeller_id: str
+    left_segment_id: str
+    right_segment_id: str
+    created_at: _timestamp_pb2.Timestamp
+    def __init__(self, seq: _Optional[int] = ..., query_id: _Optional[str] = ..., request_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., labeller_id: _Optional[str] = ..., left_segment_id: _Optional[str] = ..., right_segment_id: _Optional[str] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+
+class SubmitLabelResponse(_message.Message):
+    __slots__ = ("label", "duplicate")
+    LABEL_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    label: Label
+    duplicate: bool
+    def __init__(self, label: _Optional[_Union[Label, _Mapping]] = ..., duplicate: _Optional[bool] = ...) -> None: ...
+
+class ReleaseLeaseRequest(_message.Message):
+    __slots__ = ("query_id",)
+    QUERY_ID_FIELD_NUMBER: _ClassVar[int]
+    query_id: str
+    def __init__(self, query_id: _Optional[str] = ...) -> None: ...
+
+class ReleaseLeaseResponse(_message.Message):
+    __slots__ = ("released",)
+    RELEASED_FIELD_NUMBER: _ClassVar[int]
+    released: bool
+    def __init__(self, released: _Optional[bool] = ...) -> None: ...
+
+class WatchQueriesRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class WatchQueriesResponse(_message.Message):
+    __slots__ = ("available", "pending", "leased")
+    AVAILABLE_FIELD_NUMBER: _ClassVar[int]
+    PENDING_FIELD_NUMBER: _ClassVar[int]
+    LEASED_FIELD_NUMBER: _ClassVar[int]
+    available: int
+    pending: int
+    leased: int
+    def __init__(self, available: _Optional[int] = ..., pending: _Optional[int] = ..., leased: _Optional[int] = ...) -> None: ...
+
+class GetStatisticsRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class LabellerStatistics(_message.Message):
+    __slots__ = ("labeller_id", "labels", "leased")
+    LABELLER_ID_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    LEASED_FIELD_NUMBER: _ClassVar[int]
+    labeller_id: str
+    labels: int
+    leased: int
+    def __init__(self, labeller_id: _Optional[str] = ..., labels: _Optional[int] = ..., leased: _Optional[int] = ...) -> None: ...
+
+class GetStatisticsResponse(_message.Message):
+    __slots__ = ("pending", "leased", "labelled", "offered", "labels_per_second", "labels_per_query", "labellers", "agreement")
+    PENDING_FIELD_NUMBER: _ClassVar[int]
+    LEASED_FIELD_NUMBER: _ClassVar[int]
+    LABELLED_FIELD_NUMBER: _ClassVar[int]
+    OFFERED_FIELD_NUMBER: _ClassVar[int]
+    LABELS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
+    LABELS_PER_QUERY_FIELD_NUMBER: _ClassVar[int]
+    LABELLERS_FIELD_NUMBER: _ClassVar[int]
+    AGREEMENT_FIELD_NUMBER: _ClassVar[int]
+    pending: int
+    leased: int
+    labelled: int
+    offered: int
+    labels_per_second: float
+    labels_per_query: int
+    labellers: _containers.RepeatedCompositeFieldContainer[LabellerStatistics]
+    agreement: float
+    def __init__(self, pending: _Optional[int] = ..., leased: _Optional[int] = ..., labelled: _Optional[int] = ..., offered: _Optional[int] = ..., labels_per_second: _Optional[float] = ..., labels_per_query: _Optional[int] = ..., labellers: _Optional[_Iterable[_Union[LabellerStatistics, _Mapping]]] = ..., agreement: _Optional[float] = ...) -> None: ...
+
+class GetIdentityRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class GetIdentityResponse(_message.Message):
+    __slots__ = ("labeller_id", "role")
+    LABELLER_ID_FIELD_NUMBER: _ClassVar[int]
+    ROLE_FIELD_NUMBER: _ClassVar[int]
+    labeller_id: str
+    role: Role
+    def __init__(self, labeller_id: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ...) -> None: ...
+
+class ListLabelsRequest(_message.Message):
+    __slots__ = ("after_seq", "page_size")
+    AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    PAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    after_seq: int
+    page_size: int
+    def __init__(self, after_seq: _Optional[int] = ..., page_size: _Optional[int] = ...) -> None: ...
+
+class ListLabelsResponse(_message.Message):
+    __slots__ = ("labels", "next_after_seq")
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    NEXT_AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    labels: _containers.RepeatedCompositeFieldContainer[Label]
+    next_after_seq: int
+    def __init__(self, labels: _Optional[_Iterable[_Union[Label, _Mapping]]] = ..., next_after_seq: _Optional[int] = ...) -> None: ...

@@ -1,0 +1,65 @@
+import datetime
+
+from google.protobuf import timestamp_pb2 as _timestamp_pb2
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class RunPhase(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    RUN_PHASE_UNSPECIFIED: _ClassVar[RunPhase]
+    RUN_PHASE_PRETRAINING: _ClassVar[RunPhase]
+    RUN_PHASE_TRAINING: _ClassVar[RunPhase]
+    RUN_PHASE_FINISHED: _ClassVar[RunPhase]
+RUN_PHASE_UNSPECIFIED: RunPhase
+RUN_PHASE_PRETRAINING: RunPhase
+RUN_PHASE_TRAINING: RunPhase
+RUN_PHASE_FINISHED: RunPhase
+
+class GetRunStatusRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class GetRunStatusResponse(_message.Message):
+    __slots__ = ("task", "feedback", "phase", "env_steps", "total_steps", "labels", "label_budget", "true_return", "predicted_reward_mean", "reward_pearson", "reward_model_version", "policy_version", "heldout_accuracy", "steps_per_second", "labels_per_second", "queries_pending", "started_at", "updated_at")
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    FEEDBACK_FIELD_NUMBER: _ClassVar[int]
+    PHASE_FIELD_NUMBER: _ClassVar[int]
+    ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_STEPS_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    LABEL_BUDGET_FIELD_NUMBER: _ClassVar[int]
+    TRUE_RETURN_FIELD_NUMBER: _ClassVar[int]
+    PREDICTED_REWARD_MEAN_FIELD_NUMBER: _ClassVar[int]
+    REWARD_PEARSON_FIELD_NUMBER: _ClassVar[int]
+    REWARD_MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
+    HELDOUT_ACCURACY_FIELD_NUMBER: _ClassVar[int]
+    STEPS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
+    LABELS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
+    QUERIES_PENDING_FIELD_NUMBER: _ClassVar[int]
+    STARTED_AT_FIELD_NUMBER: _ClassVar[int]
+    UPDATED_AT_FIELD_NUMBER: _ClassVar[int]
+    task: str
+    feedback: str
+    phase: RunPhase
+    env_steps: int
+    total_steps: int
+    labels: int
+    label_budget: int
+    true_return: float
+    predicted_reward_mean: float
+    reward_pearson: float
+    reward_model_version: int
+    policy_version: int
+    heldout_accuracy: float
+    steps_per_second: float
+    labels_per_second: float
+    queries_pending: int
+    started_at: _timestamp_pb2.Timestamp
+    updated_at: _timestamp_pb2.Timestamp
+    def __init__(self, task: _Optional[str] = ..., feedback: _Optional[str] = ..., phase: _Optional[_Union[RunPhase, str]] = ..., env_steps: _Optional[int] = ..., total_steps: _Optional[int] = ..., labels: _Optional[int] = ..., label_budget: _Optional[int] = ..., true_return: _Optional[float] = ..., predicted_reward_mean: _Optional[float] = ..., reward_pearson: _Optional[float] = ..., reward_model_version: _Optional[int] = ..., policy_version: _Optional[int] = ..., heldout_accuracy: _Optional[float] = ..., steps_per_second: _Optional[float] = ..., labels_per_second: _Optional[float] = ..., queries_pending: _Optional[int] = ..., started_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., updated_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...

@@ -1,0 +1,199 @@
+"""The query queue: leases, overlap, group commit, idempotency and refusals."""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prefdist.labels.choice import Choice
+from prefdist.labels.store import LabelStore
+from prefdist.queries.queue import (
+    AlreadyLabelled,
+    LeasedToOther,
+    QueryNotFound,
+    QueryQueue,
+    QueueCounts,
+)
+from prefdist.queries.segments import Segment, SegmentTruth
+
+
+def seg(sid: str) -> Segment:
+    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
+                   SegmentTruth(np.ones(3, np.float32)), id=sid)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def store(tmp_path: Path):
+    with LabelStore(tmp_path / "l.sqlite") as s:
+        yield s
+
+
+def make_queue(store: LabelStore, **kwargs) -> QueryQueue:
+    return QueryQueue(store, **kwargs)
+
+
+def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(store: LabelStore) -> None:
+    clock = Clock()
+    got = []
+    queue = make_queue(store, lease_seconds=10, on_label=got.append, clock=clock)
+    q = queue.offer(seg("a"), seg("b"))
+    assert store.has_segment("a") and store.has_segment("b")  # durable before labelling
+    lease = queue.lease("alice")
+    assert lease is not None and lease.query == q and lease.expires_at == 10
+    assert queue.lease("bob") is None  # leased to alice
+    assert queue.counts("bob") == QueueCounts(1, 1, 0)
+    clock.now = 11
+    assert queue.counts("bob").available == 1  # the expired lease is back in the pool
+    assert queue.lease("bob").query == q
+    with pytest.raises(LeasedToOther):
+        queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
+    rec = queue.submit(q.id, Choice.RIGHT, "bob", "r2", "human")
+    assert rec.mu == (0.0, 1.0) and queue.pending() == 0 and got == [rec]
+    again = queue.submit_async(q.id, Choice.LEFT, "bob", "r2", "human").result()
+    assert again.record == rec and again.duplicate
+    assert store.comparison_count() == 1 and len(got) == 1
+    with pytest.raises(AlreadyLabelled):  # answered, under another request id
+        queue.submit(q.id, Choice.LEFT, "carol", "r3", "human")
+    with pytest.raises(QueryNotFound, match="never offered"):
+        queue.submit("nope", Choice.LEFT, "bob", "r4", "human")
+    assert store.comparison_count() == 1
+    queue.close()
+
+
+def test_expired_but_not_reassigned_lease_still_accepts_the_label(store: LabelStore) -> None:
+    clock = Clock()
+    queue = make_queue(store, lease_seconds=5, clock=clock)
+    q = queue.offer(seg("a"), seg("b"))
+    queue.lease("alice")
+    clock.now = 100
+    assert queue.submit(q.id, Choice.TIE, "alice", "r1", "human").mu == (0.5, 0.5)
+    queue.close()
+
+
+def test_a_labeller_holds_several_leases_and_release_returns_one(store: LabelStore) -> None:
+    queue = make_queue(store)
+    q1 = queue.offer(seg("a"), seg("b"))
+    q2 = queue.offer(seg("c"), seg("d"))
+    assert queue.lease("alice").query == q1
+    assert queue.lease("alice").query == q2
+    assert queue.lease("alice") is None
+    with pytest.raises(LeasedToOther):
+        queue.release(q1.id, "bob")
+    assert queue.release(q1.id, "alice") and not queue.release(q1.id, "alice")
+    assert queue.lease("bob").query == q1  # released queries go to the front
+    with pytest.raises(QueryNotFound):
+        queue.release("nope", "alice")
+    queue.close()
+
+
+def test_ready_only_leases_skip_queries_without_clips(store: LabelStore) -> None:
+    queue = make_queue(store)
+    q1 = queue.offer(seg("a"), seg("b"))
+    q2 = queue.offer(seg("c"), seg("d"))
+    queue.mark_ready(q2.id)
+    assert queue.counts("x", ready_only=True).available == 1
+    assert queue.lease("human", ready_only=True).query == q2
+    assert queue.lease("human", ready_only=True) is None
+    assert queue.lease("oracle").query == q1
+    queue.close()
+
+
+def test_overlapping_labels_come_from_different_labellers(store: LabelStore) -> None:
+    queue = make_queue(store, labels_per_query=2)
+    q = queue.offer(seg("a"), seg("b"))
+    assert queue.lease("alice").query == q
+    assert queue.lease("bob") is None  # one labeller at a time
+    queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
+    assert queue.lease("alice") is None  # alice answered it already
+    with pytest.raises(AlreadyLabelled):
+        queue.submit(q.id, Choice.RIGHT, "alice", "r2", "human")
+    assert queue.lease("bob").query == q
+    queue.submit(q.id, Choice.LEFT, "bob", "r3", "human")
+    assert queue.pending() == 0
+    with pytest.raises(AlreadyLabelled):
+        queue.submit(q.id, Choice.LEFT, "carol", "r4", "human")
+    stats = queue.statistics()
+    assert stats.labelled == 2 and stats.agreement == 1.0
+    assert stats.by_labeller == {"alice": 1, "bob": 1}
+    queue.close()
+
+
+def test_concurrent_submissions_are_group_committed_exactly_once(store: LabelStore) -> None:
+    got = []
+    queue = make_queue(store, on_label=got.append)
+    queries = [queue.offer(seg(f"l{i}"), seg(f"r{i}")) for i in range(200)]
+    barrier = threading.Barrier(8)
+    results: dict[str, list] = {}
+
+    def client(k: int) -> None:
+        barrier.wait()
+        mine = queries[k::8]
+        # Every label twice, under the same request id: the second must change nothing.
+        futures = [queue.submit_async(q.id, Choice.LEFT, f"c{k}", f"req-{q.id}", "human")
+                   for q in mine for _ in range(2)]
+        results[str(k)] = [f.result() for f in futures]
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert store.comparison_count() == 200 and len(got) == 200 and queue.pending() == 0
+    flat = [r for rs in results.values() for r in rs]
+    assert sum(not r.duplicate for r in flat) == 200
+    for first, second in zip(flat[::2], flat[1::2], strict=True):
+        assert first.record == second.record
+    assert queue.statistics().labelled == 200
+    queue.close()
+
+
+def test_a_retry_after_restart_returns_the_original(tmp_path: Path) -> None:
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        queue = make_queue(store)
+        q = queue.offer(seg("a"), seg("b"))
+        original = queue.submit(q.id, Choice.RIGHT, "alice", "req", "human")
+        queue.close()
+    with LabelStore(path) as store:
+        queue = make_queue(store)  # a new process knows nothing of q
+        again = queue.submit_async(q.id, Choice.LEFT, "alice", "req", "human").result()
+        assert again.duplicate and again.record == original
+        assert store.comparison_count() == 1
+        assert queue.statistics().by_labeller == {"alice": 1}
+        queue.close()
+
+
+def test_malformed_submissions_raise_at_once(store: LabelStore) -> None:
+    queue = make_queue(store)
+    q = queue.offer(seg("a"), seg("b"))
+    with pytest.raises(ValueError, match="choice"):
+        queue.submit_async(q.id, 0, "alice", "r", "human")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="request_id"):
+        queue.submit_async(q.id, Choice.LEFT, "alice", "", "human")
+    assert queue.pending() == 1 and store.comparison_count() == 0
+    queue.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        queue.submit_async(q.id, Choice.LEFT, "alice", "r", "human")
+
+
+def test_statistics_rate_and_empty_agreement(store: LabelStore) -> None:
+    queue = make_queue(store)
+    for i in range(5):
+        q = queue.offer(seg(f"a{i}"), seg(f"b{i}"))
+        queue.submit(q.id, Choice.TIE, "alice", f"r{i}", "human")
+    stats = queue.statistics()
+    assert stats.labelled == 5 and stats.offered == 5 and stats.labels_per_second > 0
+    assert math.isnan(stats.agreement)
+    queue.close()
