@@ -37,8 +37,21 @@ def _progress(row: dict) -> None:
 
 
 def _address_changes(args: argparse.Namespace) -> list[str]:
-    """``--address A`` is ``--set placement=ray --set address=A``."""
-    return ["placement=ray", f"address={args.address}"] if args.address else []
+    """``--address A`` is ``--set placement=ray --set address=A``; the service flags are
+    ``--set listen=...`` and so on."""
+    changes = ["placement=ray", f"address={args.address}"] if args.address else []
+    for flag, key in (("listen", "listen"), ("tokens", "tokens_file"),
+                      ("tls_cert", "tls_cert"), ("tls_key", "tls_key")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            changes.append(f"{key}={value}")
+    if getattr(args, "no_reflection", False):
+        changes.append("reflection=false")
+    return changes
+
+
+def _notice(message: str) -> None:
+    print(message, flush=True)
 
 
 def _start(run: Run) -> dict[str, Any] | None:
@@ -70,7 +83,7 @@ def _resume(args: argparse.Namespace) -> int:
     changes += _address_changes(args)
     try:
         run = Run.resume(run_dir, changes + args.set,
-                         progress=None if args.quiet else _progress)
+                         progress=None if args.quiet else _progress, notice=_notice)
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
@@ -98,10 +111,6 @@ def _train(args: argparse.Namespace) -> int:
         return 2
     args.feedback = args.feedback or "oracle"
     args.seed = 0 if args.seed is None else args.seed
-    if args.feedback == "human":
-        print("prefdist: --feedback human needs the gRPC labelling service, which is not built "
-              "yet; use --feedback oracle or true-reward", file=sys.stderr)
-        return 2
     try:
         config = RunConfig(task=args.preset, feedback=args.feedback, seed=args.seed)
         if args.steps is not None:
@@ -110,7 +119,7 @@ def _train(args: argparse.Namespace) -> int:
             config = override(config, [f"labels={args.labels}"])
         config = override(config, _address_changes(args) + args.set)
         run_dir = Path(args.run_dir or f"runs/{args.preset}-{args.feedback}-s{args.seed}")
-        run = Run(config, run_dir, progress=None if args.quiet else _progress)
+        run = Run(config, run_dir, progress=None if args.quiet else _progress, notice=_notice)
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
@@ -157,6 +166,58 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _oracle(args: argparse.Namespace) -> int:
+    """``prefdist oracle``: the synthetic oracle as an external client of a running training."""
+    import os
+    import time
+
+    from prefdist.labels.oracle import SyntheticOracle
+    from prefdist.services.client import open_channel
+    from prefdist.services.oracle_client import OracleClientError, run_oracle
+
+    target, token = args.target, args.token or os.environ.get("PREFDIST_TOKEN")
+    if args.run_dir is not None:
+        try:
+            services = json.loads((args.run_dir / "services.json").read_text())
+            target = target or services["address"]
+            if token is None:
+                tokens = json.loads((args.run_dir / "tokens.json").read_text())["tokens"]
+                token = next(t["token"] for t in tokens if t["role"] == "oracle")
+        except (OSError, ValueError, KeyError, StopIteration) as e:
+            print(f"prefdist: {args.run_dir} has no usable services.json / tokens.json with an "
+                  f"oracle token ({type(e).__name__}: {e}); is a run with --feedback human "
+                  "serving there? Otherwise pass --target and --token", file=sys.stderr)
+            return 2
+    if not target or not token:
+        print("prefdist: oracle needs --target HOST:PORT and --token TOKEN (or $PREFDIST_TOKEN),"
+              " or --run-dir of a serving run", file=sys.stderr)
+        return 2
+    try:
+        oracle = SyntheticOracle(seed=args.seed, temperature=args.temperature,
+                                 error_rate=args.error_rate, cant_tell_rate=args.cant_tell_rate,
+                                 tie_tolerance=args.tie_tolerance)
+        channel = open_channel(target, tls_ca=args.tls_ca)
+    except (ValueError, OSError) as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return 2
+    log = (lambda line: None) if args.quiet else _notice
+    started = time.monotonic()
+    try:
+        report = run_oracle(channel, token, oracle, max_labels=args.max_labels,
+                            gone_after_s=args.gone_after, log=log)
+    except OracleClientError as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        channel.close()
+    seconds = time.monotonic() - started
+    print(json.dumps({"labels": report.labels, "duplicates": report.duplicates,
+                      "refused": report.refused, "seconds": round(seconds, 1)}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="prefdist",
@@ -182,6 +243,16 @@ def build_parser() -> argparse.ArgumentParser:
                        "the one `ray start` began on this machine, HOST:PORT names its head "
                        "(GCS, usually port 6379), ray://HOST:10001 goes through Ray Client. "
                        "Without it, placement=ray starts a private Ray on this machine")
+    train.add_argument("--listen", metavar="HOST:PORT",
+                       help="serve the labelling, reward-model and status gRPC services here "
+                       "(default 127.0.0.1:50051 with --feedback human; port 0 picks one)")
+    train.add_argument("--tokens", metavar="FILE",
+                       help="bearer tokens (JSON); default $PREFDIST_TOKENS, else fresh ones in "
+                       "RUN_DIR/tokens.json")
+    train.add_argument("--tls-cert", metavar="PEM", help="serve over TLS with this certificate")
+    train.add_argument("--tls-key", metavar="PEM", help="... and this private key")
+    train.add_argument("--no-reflection", action="store_true",
+                       help="turn gRPC server reflection off")
     train.add_argument("--quiet", action="store_true")
     train.add_argument("--resume", metavar="RUN_DIR",
                        help="continue the run in RUN_DIR from its latest checkpoint; "
@@ -194,6 +265,26 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--video", type=Path, metavar="PATH.webm",
                           help="record the first episode as a WebM video")
     evaluate.set_defaults(func=_eval)
+    oracle = sub.add_parser("oracle", help="label a running training's queries over gRPC with "
+                            "the synthetic oracle")
+    oracle.add_argument("--target", metavar="HOST:PORT", help="the run's LabelingService")
+    oracle.add_argument("--token", help="an oracle-role token (default $PREFDIST_TOKEN)")
+    oracle.add_argument("--run-dir", type=Path,
+                        help="take the address and oracle token from this serving run")
+    oracle.add_argument("--tls-ca", metavar="PEM", help="connect with TLS, trusting this CA")
+    oracle.add_argument("--seed", type=int, default=0)
+    oracle.add_argument("--temperature", type=float, default=0.0,
+                        help="Boltzmann-rational answers at this temperature (0: always the "
+                        "higher return)")
+    oracle.add_argument("--error-rate", type=float, default=0.0,
+                        help="fraction of answers given at random")
+    oracle.add_argument("--cant-tell-rate", type=float, default=0.0)
+    oracle.add_argument("--tie-tolerance", type=float, default=0.0)
+    oracle.add_argument("--max-labels", type=int, help="stop after this many labels")
+    oracle.add_argument("--gone-after", type=float, default=10.0, metavar="SECONDS",
+                        help="stop once the service has been unreachable this long")
+    oracle.add_argument("--quiet", action="store_true")
+    oracle.set_defaults(func=_oracle)
     report = sub.add_parser("report", help="plot a run's metrics as PNGs")
     report.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
     report.add_argument("--out", type=Path, help="where the PNGs go (default RUN_DIR/report)")

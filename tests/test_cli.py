@@ -52,6 +52,15 @@ def assert_refused(result: subprocess.CompletedProcess[str], *fragments: str) ->
     (["pendulum", "--address", "127.0.0.1:1"],
      ["cannot reach a Ray cluster at '127.0.0.1:1'", "ray start --head --port=1",
       "leave out --address"]),
+    (["pendulum", "--feedback", "human", "--listen", "nonsense"],
+     ["listen address must be HOST:PORT, got 'nonsense'"]),
+    (["pendulum", "--feedback", "human", "--tls-cert", "c.pem"],
+     ["TLS needs both a certificate and a key"]),
+    (["pendulum", "--feedback", "human", "--tokens", "missing.json"],
+     ["token file missing.json does not exist"]),
+    (["pendulum", "--feedback", "true-reward", "--listen", "127.0.0.1:0"],
+     ["no labels or reward model to serve"]),
+    (["pendulum", "--set", "labels_per_query=2"], ["overlapping labels", "--feedback human"]),
     (["pendulum", "--address", "ray://127.0.0.1:1"],
      ["cannot reach a Ray cluster at 'ray://127.0.0.1:1'", "--ray-client-server-port=1"]),
 ])
@@ -108,3 +117,15 @@ def test_train_with_three_local_workers(tmp_path: Path) -> None:
     assert summary["env_steps"] >= 3000 and summary["labels"] == 10
     assert json.loads((run_dir / "summary.json").read_text()) == summary
     assert json.loads((run_dir / "config.json").read_text())["run"]["workers"] == 3
+
+
+@pytest.mark.parametrize(("args", "fragments"), [
+    ([], ["oracle needs --target HOST:PORT and --token TOKEN"]),
+    (["--run-dir", "nope"], ["nope has no usable services.json", "--feedback human"]),
+    (["--target", "127.0.0.1:1", "--token", "t" * 20, "--gone-after", "1"],
+     ["no labelling service answered within 1 s"]),
+])
+def test_oracle_bad_input_is_one_line(tmp_path: Path, args: list[str],
+                                      fragments: list[str]) -> None:
+    assert_refused(prefdist("oracle", *args, cwd=tmp_path), *fragments)
+    assert list(tmp_path.iterdir()) == []

@@ -85,6 +85,8 @@ _COMPARISON_COLUMNS = (
 _INCOMPARABLE = int(Choice.INCOMPARABLE)
 _REQUIRED_FIELDS = frozenset({"left_id", "right_id", "choice", "labeller", "source", "request_id"})
 _OPTIONAL_FIELDS = frozenset({"query_id", "mu"})
+# Rows per multi-row INSERT: 10 parameters each, under the 999 of older SQLite builds.
+_INSERT_CHUNK = 99
 
 
 @dataclass(frozen=True)
@@ -408,10 +410,57 @@ class LabelStore:
         now = time.time()
         results: list[tuple[ComparisonRecord, bool]] = []
         with self._transaction() as conn:
+            # A few statements for the whole batch, not three lookups and an insert per item:
+            # each statement gives up the GIL and must win it back, which under a busy
+            # server costs far more than the statement. The write lock is held from BEGIN
+            # IMMEDIATE on, so what the lookups find stays true until COMMIT.
+            stored = self._comparisons_by_request(conn, [item.request_id for item in checked])
+            missing = self._missing_segment_ids(
+                conn, [sid for item in checked for sid in (item.left_id, item.right_id)])
+            new: dict[str, int] = {}  # request id -> index in `checked` of its first use
             for i, item in enumerate(checked):
-                with _item_context(i, item):
-                    results.append(self._insert_comparison(conn, item, now))
+                if item.request_id not in stored and item.request_id not in new:
+                    with _item_context(i, item):
+                        _check_segments(item, missing)
+                    new[item.request_id] = i
+            records = self._insert_new_comparisons(conn, [(i, checked[i]) for i in new.values()],
+                                                   now)
+            stored.update((record.request_id, record) for record in records)
+            for i, item in enumerate(checked):
+                created = new.get(item.request_id) == i
+                results.append((stored[item.request_id], created))
         return results
+
+    @staticmethod
+    def _comparisons_by_request(conn: sqlite3.Connection, request_ids: Sequence[str]
+                                ) -> dict[str, ComparisonRecord]:
+        found: dict[str, ComparisonRecord] = {}
+        unique = list(dict.fromkeys(request_ids))
+        for start in range(0, len(unique), 500):  # SQLite's bound-parameter limit
+            chunk = unique[start:start + 500]
+            rows = conn.execute(
+                f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id IN"
+                f" ({','.join('?' * len(chunk))})", chunk).fetchall()
+            for row in rows:
+                record = _record(row)
+                found[record.request_id] = record
+        return found
+
+    @staticmethod
+    def _missing_segment_ids(conn: sqlite3.Connection, segment_ids: Sequence[str]) -> set[str]:
+        """Those of ``segment_ids`` not in the store: one count when all are there."""
+        unique = list(dict.fromkeys(segment_ids))
+        chunks = [unique[start:start + 500] for start in range(0, len(unique), 500)]
+        found = sum(conn.execute(
+            f"SELECT count(*) FROM segments WHERE id IN ({','.join('?' * len(chunk))})",
+            chunk).fetchone()[0] for chunk in chunks)
+        if found == len(unique):
+            return set()
+        present: set[str] = set()
+        for chunk in chunks:
+            present.update(row[0] for row in conn.execute(
+                f"SELECT id FROM segments WHERE id IN ({','.join('?' * len(chunk))})", chunk))
+        return set(unique) - present
 
     def _insert_comparison(
         self, conn: sqlite3.Connection, item: _NewComparison, now: float
@@ -422,67 +471,64 @@ class LabelStore:
         ).fetchone()
         if existing is not None:
             return _record(existing), False
-        for field_name, segment_id in (("left_id", item.left_id), ("right_id", item.right_id)):
-            found = conn.execute("SELECT 1 FROM segments WHERE id = ?", (segment_id,)).fetchone()
-            if found is None:
-                raise KeyError(
-                    f"{field_name}: segment {segment_id!r} is not in the label store;"
-                    " store the segment before labelling it"
-                )
-        mu_left, mu_right = item.mu if item.mu is not None else (None, None)
-        try:
-            cursor = conn.execute(
-                "INSERT INTO comparisons (request_id, query_id, left_id, right_id, choice,"
-                " mu_left, mu_right, labeller, source, created_at)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    item.request_id,
-                    item.query_id,
-                    item.left_id,
-                    item.right_id,
-                    int(item.choice),
-                    mu_left,
-                    mu_right,
-                    item.labeller,
-                    item.source,
-                    now,
-                ),
-            )
-        except sqlite3.IntegrityError as e:  # the checks above should make this unreachable
-            raise ValueError(
-                f"comparison {item.request_id!r} violates the store's schema: {e}"
-            ) from None
-        seq = cursor.lastrowid
-        assert seq is not None
-        record = ComparisonRecord(
-            seq=seq,
-            request_id=item.request_id,
-            query_id=item.query_id,
-            left_id=item.left_id,
-            right_id=item.right_id,
-            choice=item.choice,
-            mu=item.mu,
-            labeller=item.labeller,
-            source=item.source,
-            created_at=now,
-        )
-        return record, True
+        _check_segments(item, self._missing_segment_ids(conn, [item.left_id, item.right_id]))
+        return self._insert_new_comparisons(conn, [(None, item)], now)[0], True
+
+    @staticmethod
+    def _insert_new_comparisons(conn: sqlite3.Connection,
+                                items: Sequence[tuple[int | None, _NewComparison]],
+                                now: float) -> list[ComparisonRecord]:
+        """Insert ``items`` (each with its index in the caller's batch for error messages, or
+        None), whose request ids are new and whose segments are stored, in order: one statement
+        per chunk of rows. AUTOINCREMENT gives the rows of one statement consecutive ids in
+        order, and the write lock is ours, so the last id says every row's."""
+        records: list[ComparisonRecord] = []
+        for start in range(0, len(items), _INSERT_CHUNK):
+            chunk = items[start:start + _INSERT_CHUNK]
+            values: list[object] = []
+            for _, item in chunk:
+                mu_left, mu_right = item.mu if item.mu is not None else (None, None)
+                values += (item.request_id, item.query_id, item.left_id, item.right_id,
+                           int(item.choice), mu_left, mu_right, item.labeller, item.source, now)
+            try:
+                cursor = conn.execute(
+                    "INSERT INTO comparisons (request_id, query_id, left_id, right_id, choice,"
+                    " mu_left, mu_right, labeller, source, created_at) VALUES "
+                    + ",".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(chunk)), values)
+            except sqlite3.IntegrityError as e:  # the checks before make this unreachable
+                if len(chunk) > 1:  # the statement changed nothing: find the row to blame
+                    for one in chunk:
+                        records += LabelStore._insert_new_comparisons(conn, [one], now)
+                    continue
+                index, item = chunk[0]
+                error = ValueError(
+                    f"comparison {item.request_id!r} violates the store's schema: {e}")
+                if index is None:
+                    raise error from None
+                with _item_context(index, item):
+                    raise error from None
+            last = cursor.lastrowid
+            assert last is not None
+            first = last - len(chunk) + 1
+            records += [ComparisonRecord(
+                seq=first + k,
+                request_id=item.request_id,
+                query_id=item.query_id,
+                left_id=item.left_id,
+                right_id=item.right_id,
+                choice=item.choice,
+                mu=item.mu,
+                labeller=item.labeller,
+                source=item.source,
+                created_at=now,
+            ) for k, (_, item) in enumerate(chunk)]
+        return records
 
     def get_comparisons_by_request(self, request_ids: Sequence[str]) -> dict[str, ComparisonRecord]:
         """The stored labels among ``request_ids``, by request id (absent ones left out): one
         lookup for a whole batch of submissions."""
-        found: dict[str, ComparisonRecord] = {}
-        unique = list(dict.fromkeys(request_ids))
         with self._connection() as conn:
-            for start in range(0, len(unique), 500):  # SQLite's bound-parameter limit
-                chunk = unique[start:start + 500]
-                rows = conn.execute(
-                    f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id IN"
-                    f" ({','.join('?' * len(chunk))})", chunk).fetchall()
-                for row in rows:
-                    record = _record(row)
-                    found[record.request_id] = record
-        return found
+            return self._comparisons_by_request(conn, request_ids)
 
     def has_labels_for_query(self, query_id: str) -> bool:
         """Whether any label answers ``query_id``."""
@@ -617,6 +663,16 @@ def _check_comparison(
         request_id=request_id,
         query_id=query_id,
     )
+
+
+def _check_segments(item: _NewComparison, missing: set[str]) -> None:
+    """KeyError naming the field if one of ``item``'s segments is among ``missing``."""
+    for field_name, segment_id in (("left_id", item.left_id), ("right_id", item.right_id)):
+        if segment_id in missing:
+            raise KeyError(
+                f"{field_name}: segment {segment_id!r} is not in the label store;"
+                " store the segment before labelling it"
+            )
 
 
 @contextmanager

@@ -181,6 +181,27 @@ class QueryQueue:
         self._notify()
         return query
 
+    def offer_many(self, pairs: list[tuple[Segment, Segment]],
+                   disagreement: float = float("nan"),
+                   segments_stored: bool = False) -> list[Query]:
+        """:meth:`offer` for many pairs, their segments stored in one transaction (one
+        fsync): a producer of many queries does not pay a disk flush per query. With
+        ``segments_stored`` the caller has already stored every segment (segments re-paired
+        into new queries) and they are not written or compared again."""
+        if not pairs:
+            return []
+        if not segments_stored:
+            self.store.put_segments([seg for pair in pairs for seg in pair])
+        now = time.time()
+        queries = [Query(uuid.uuid4().hex, left.id, right.id, now, disagreement,
+                         left.truth.ret, right.truth.ret, len(left)) for left, right in pairs]
+        with self._lock:
+            for query in queries:
+                self._add(query)
+            self.offered += len(queries)
+        self._notify()
+        return queries
+
     def restore(self, queries: list[Query]) -> None:
         """Queue again, under their old ids, queries a previous process offered and nobody
         answered, so a labeller's late answer still matches. Their segments are already in
@@ -256,6 +277,13 @@ class QueryQueue:
                                     time.time() + self.lease_seconds, token)
                 self._leases[chosen] = entry
                 heapq.heappush(self._expiry, (entry.expires_at, token, chosen))
+                if len(self._expiry) > 2 * len(self._leases) + 1024:
+                    # Most entries are of leases that ended early (labelled or released):
+                    # keep the live ones, so memory follows the leases held, not the lease
+                    # rate times lease_seconds. Amortised O(1) per lease.
+                    self._expiry = [(e.expires_at, e.token, qid)
+                                    for qid, e in self._leases.items()]
+                    heapq.heapify(self._expiry)
                 lease = Lease(self._pending[chosen], labeller, entry.expires_at,
                               entry.expires_wall)
         if lease is not None or reclaimed:
@@ -412,17 +440,19 @@ class QueryQueue:
                         results[id(sub)] = e
         for sub in batch:
             if sub.request_id in originals:
-                self._finish(sub, submitted=Submitted(originals[sub.request_id], True))
+                self._finish(sub, submitted=Submitted(originals[sub.request_id], True),
+                             notify=False)
             elif id(sub) in results:
                 result = results[id(sub)]
                 if isinstance(result, BaseException):
-                    self._finish(sub, error=result)
+                    self._finish(sub, error=result, notify=False)
                 else:
                     record, created = result
-                    self._finish(sub, submitted=Submitted(record, not created))
+                    self._finish(sub, submitted=Submitted(record, not created), notify=False)
             else:
                 assert sub.refusal is not None
-                self._finish(sub, error=self._refine(sub))
+                self._finish(sub, error=self._refine(sub), notify=False)
+        self._notify()  # once per batch, not once per label
 
     def _item(self, sub: _Submission) -> dict[str, object]:
         query = self._pending_or_none(sub.query_id)
@@ -446,7 +476,7 @@ class QueryQueue:
         return refusal
 
     def _finish(self, sub: _Submission, submitted: Submitted | None = None,
-                error: BaseException | None = None) -> None:
+                error: BaseException | None = None, notify: bool = True) -> None:
         created = submitted is not None and not submitted.duplicate
         record = submitted.record if submitted is not None else None
         with self._lock:
@@ -466,12 +496,19 @@ class QueryQueue:
         if created and record is not None and self.on_label is not None:
             self.on_label(record)
         for i, future in enumerate([sub.future, *followers]):
+            # A caller may have cancelled its future (a gRPC handler whose call was
+            # cancelled or ran past its deadline): setting a result on it would raise and
+            # kill the committer thread. A future already resolved (the commit loop's
+            # fallback after a failed batch) is left as it is.
+            if future.done() or not future.set_running_or_notify_cancel():
+                continue
             if submitted is not None:
                 future.set_result(submitted if i == 0 else Submitted(submitted.record, True))
             else:
                 assert error is not None
                 future.set_exception(error)
-        self._notify()
+        if notify:
+            self._notify()
 
     def _count_label(self, record: ComparisonRecord) -> None:
         qid = record.query_id

@@ -165,6 +165,10 @@ class RewardRoleConfig:
     selection: str = "disagreement"
     # r̂ normalisation is refreshed on this many of the buffer's most recent steps.
     norm_steps: int = 20_000
+    # How long a labeller holds a leased query, and how many labellers answer each query
+    # (more than 1 for agreement statistics).
+    lease_seconds: float = 60.0
+    labels_per_query: int = 1
 
 
 class RewardModelRole:
@@ -186,7 +190,9 @@ class RewardModelRole:
         self.fitter = RewardFitter(self.model, config.fit, seed=seed)
         self.buffer = SegmentBuffer(config.buffer_capacity)
         store = LabelStore(store_path)
-        self.queue = QueryQueue(store, on_label=self._on_label)
+        self.queue = QueryQueue(store, lease_seconds=config.lease_seconds,
+                                on_label=self._on_label,
+                                labels_per_query=config.labels_per_query)
         self.store = store
         self.labeller = OracleLabeller(self.queue, oracle, store) if oracle else None
         self._stop = threading.Event()
@@ -199,6 +205,58 @@ class RewardModelRole:
         self._label_seqs: set[int] = set()
         self._incoming: deque[ComparisonRecord] = deque()
         self.last_fit: FitStats | None = None
+        self.spec = spec
+        self._host: Any = None  # the gRPC services, once serve() started them
+        self._published: Any = None
+        self._board: Any = None
+
+    # -- public services ---------------------------------------------------------------------
+    def serve(self, server: Any, tokens: Any, task: Any, run_status: Mapping[str, Any]
+              ) -> str:
+        """Serve LabelingService, RewardModelService and TrainerService from this process,
+        which owns the queue and the model, so no call crosses a process boundary. Returns
+        the address bound. ``server`` is a ServerConfig, ``tokens`` a TokenTable and ``task``
+        a TaskDescription (:mod:`prefdist.services`)."""
+        from prefdist.services.labeling import LabelingServicer
+        from prefdist.services.reward_model import PublishedModel, RewardModelServicer
+        from prefdist.services.server import ServiceHost
+        from prefdist.services.trainer import RunStatusBoard, TrainerServicer
+
+        if self._host is not None:
+            return str(self._host.address)
+        self._published = PublishedModel(self.spec)
+        self._board = RunStatusBoard()
+        self._board.update(**run_status)
+        with self._lock:
+            if self.model.version > 0:
+                self._publish()
+        self._host = ServiceHost([
+            LabelingServicer(self.queue, tokens, task,
+                             no_clips_reason="clip rendering is not built yet (a labeller "
+                             "needs clips; use an oracle-role token with `prefdist oracle`)"),
+            RewardModelServicer(self._published, tokens),
+            TrainerServicer(self._board, tokens),
+        ], server)
+        return str(self._host.address)
+
+    def _publish(self) -> None:
+        """Hand the new weights to the RewardModelService (the caller holds the lock)."""
+        if self._published is None:
+            return
+        fit = self.last_fit
+        accuracy = float(np.mean(fit.val_accuracy)) if fit and fit.val_accuracy else math.nan
+        self._published.publish(self.model.get_weights(), len(self.fitter.data), accuracy)
+
+    def report(self, run_status: Mapping[str, Any]) -> None:
+        """The driver's view of the run, for TrainerService."""
+        if self._board is None:
+            return
+        own = self.status()
+        self._board.update(**run_status, labels=own["labels"],
+                           reward_model_version=own["reward_version"],
+                           heldout_accuracy=own["heldout_accuracy"],
+                           labels_per_second=own["labels_per_second"],
+                           queries_pending=own["queries_pending"])
 
     # -- segments and queries -------------------------------------------------------------
     def add_segments(self, segments: list[Segment]) -> None:
@@ -262,6 +320,7 @@ class RewardModelRole:
                 self.model.update_normalisation(flat_obs, flat_acts, reset=True)
             self.model.version += 1
             self.last_fit = stats
+            self._publish()
             return stats
 
     def weights(self) -> dict[str, Any]:
@@ -269,10 +328,14 @@ class RewardModelRole:
             return self.model.get_weights()
 
     def ingest(self, segments: list[Segment], env_steps: int, fit_rounds: int = 0,
-               epochs: float = 1.0) -> dict[str, Any]:
-        """After a rollout, in order: keep its segments, offer the queries now owed, let the
-        in-process oracle answer them, optionally fit; returns :meth:`status`. One call, so
-        a remote reward model sees the steps in this order (actor calls may interleave)."""
+               epochs: float = 1.0, run_status: Mapping[str, Any] | None = None
+               ) -> dict[str, Any]:
+        """After a rollout, in order: take the driver's run status (for TrainerService),
+        keep the rollout's segments, offer the queries now owed, let the in-process oracle
+        answer them, optionally fit; returns :meth:`status`. One call, so a remote reward
+        model sees the steps in this order (actor calls may interleave)."""
+        if run_status is not None:
+            self.report(run_status)
         self.add_segments(segments)
         self.request_labels(env_steps)
         self.drain_oracle()
@@ -291,9 +354,13 @@ class RewardModelRole:
             xs = [x for x in xs if not math.isnan(x)]
             return float(np.mean(xs)) if xs else math.nan
 
+        answered = self.queue.statistics()
         return {
             "labels": self.labels,
             "queries_pending": self.queue.pending(),
+            "queries_offered": self.queue.offered,
+            "labels_answered": answered.labelled,  # incomparable answers too
+            "labels_per_second": round(answered.labels_per_second, 3),
             "reward_version": self.model.version,
             "fit_rounds": self.fitter.rounds,
             "heldout_accuracy": mean(fit.val_accuracy) if fit else math.nan,
@@ -321,6 +388,9 @@ class RewardModelRole:
         self._thread.start()
 
     def close(self) -> None:
+        if self._host is not None:
+            self._host.stop()
+            self._host = None
         self._stop.set()
         if self._thread is not None:
             self._thread.join()

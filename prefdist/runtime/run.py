@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -51,11 +52,15 @@ from prefdist.runtime.checkpoint import (
 from prefdist.runtime.metrics import MetricsLog
 from prefdist.runtime.placement import LocalPlacement, Placement, RayPlacement, WorkerLost
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RewardModelRole, RewardRoleConfig
+from prefdist.services.server import DEFAULT_HOST, ServerConfig
 
 FEEDBACK = ("oracle", "true-reward", "human")
 PLACEMENTS = ("local", "ray")
 # How long the driver keeps asking a lost env worker again while its placement restarts it.
 WORKER_RESTART_SECONDS = 120.0
+DEFAULT_LISTEN = f"{DEFAULT_HOST}:50051"
+SERVICES_FILE = "services.json"
+TOKENS_FILE = "tokens.json"
 
 
 @dataclass
@@ -84,6 +89,21 @@ class RunConfig:
     # Write checkpoint.pt every this many policy updates (and always at the end); 0: only
     # at the end. A killed run resumes from its latest checkpoint (`train --resume`).
     checkpoint_every: int = 10
+    # The public gRPC services (LabelingService, RewardModelService, TrainerService), served
+    # from the reward model's process. "": none with oracle feedback, DEFAULT_LISTEN with
+    # human feedback. Port 0 picks a free port (see RUN_DIR/services.json).
+    listen: str = ""
+    # Bearer tokens: a JSON token file; "" uses $PREFDIST_TOKENS when set, else writes
+    # RUN_DIR/tokens.json with fresh tokens (kept across resumes).
+    tokens_file: str = ""
+    tls_cert: str = ""  # PEM certificate and key: serve over TLS
+    tls_key: str = ""
+    reflection: bool = True  # gRPC server reflection
+    lease_seconds: float = 60.0  # how long a labeller holds a query
+    labels_per_query: int = 1  # >1: overlapping labels from different labellers (human only)
+    # With human feedback, RL starts only once the initial queries are answered (the paper's
+    # pretraining); False starts at once and fits on labels as they come.
+    wait_for_initial_labels: bool = True
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -97,8 +117,29 @@ class RunConfig:
             raise ValueError(f"workers must be at least 1, got {self.workers}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
-        if self.labels < 2 and self.feedback == "oracle":
+        if self.labels < 2 and self.feedback != "true-reward":
             raise ValueError(f"labels must be >= 2 with preference feedback, got {self.labels}")
+        if self.labels_per_query < 1:
+            raise ValueError(f"labels_per_query must be >= 1, got {self.labels_per_query}")
+        if self.labels_per_query > 1 and self.feedback != "human":
+            raise ValueError("labels_per_query > 1 (overlapping labels) needs --feedback human")
+        if self.lease_seconds <= 0:
+            raise ValueError(f"lease_seconds must be positive, got {self.lease_seconds}")
+        if self.listen and self.feedback == "true-reward":
+            raise ValueError("--feedback true-reward has no labels or reward model to serve; "
+                             "drop --listen")
+        self.server_config()  # a malformed address or half a TLS pair fails here
+
+    @property
+    def serves(self) -> bool:
+        return self.feedback == "human" or bool(self.listen)
+
+    def server_config(self) -> ServerConfig:
+        return ServerConfig(listen=self.listen or DEFAULT_LISTEN,
+                            tls_cert=self.tls_cert or None, tls_key=self.tls_key or None,
+                            reflection=self.reflection,
+                            # Health checkers get a second to see NOT_SERVING at shutdown.
+                            drain_seconds=1.0)
 
 
 def override(config: RunConfig, pairs: list[str]) -> RunConfig:
@@ -141,7 +182,9 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
 # Settings a resume may change: how long, how many labels, and where and how the work runs.
 # The others fix what the checkpointed state means (task, seed, nets, selection, ...).
 RESUME_SETTINGS = ("steps", "labels", "checkpoint_every", "fit_rounds_per_update",
-                   "fit_epochs_per_round", "placement", "address", "workers", "worker_cpus")
+                   "fit_epochs_per_round", "placement", "address", "workers", "worker_cpus",
+                   "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
+                   "lease_seconds", "wait_for_initial_labels")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:
@@ -151,6 +194,12 @@ def rl_preset_for(task: TaskSpec) -> RLPreset:
     learner = replace(preset.learner, gamma=task.gamma, gae_lambda=task.lam,
                       ent_coef=task.entropy_coef)
     return replace(preset, learner=learner)
+
+
+def load_tokens(path: str) -> Any:
+    from prefdist.services.auth import TokenTable
+
+    return TokenTable.from_file(path)
 
 
 def make_placement(config: RunConfig) -> Placement:
@@ -167,10 +216,16 @@ class Run:
     """One training run. ``run()`` returns the summary it writes to ``summary.json``."""
 
     def __init__(self, config: RunConfig, run_dir: Path,
-                 progress: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 progress: Callable[[dict[str, Any]], None] | None = None,
+                 notice: Callable[[str], None] | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
         self.progress = progress
+        self.notice = notice or (lambda message: None)
+        self.started_at = time.time()
+        self.services: dict[str, Any] | None = None  # address and tokens, once serving
+        if config.tokens_file:  # a broken token file fails before anything starts
+            load_tokens(config.tokens_file)
         self.task = resolve_task(config.task, **config.task_overrides)
         self.rl = rl_preset_for(self.task)
         self.worker_identities: list[dict[str, Any]] = []
@@ -189,7 +244,8 @@ class Run:
 
     @classmethod
     def resume(cls, run_dir: Path | str, changes: list[str] | None = None,
-               progress: Callable[[dict[str, Any]], None] | None = None) -> Run:
+               progress: Callable[[dict[str, Any]], None] | None = None,
+               notice: Callable[[str], None] | None = None) -> Run:
         """The run in ``run_dir``, to continue from its latest checkpoint when :meth:`run`
         is called. ``changes`` are ``key=value`` overrides, limited to :data:`RESUME_SETTINGS`
         (e.g. ``steps=...`` to train a finished run further). Every problem (no such
@@ -218,7 +274,7 @@ class Run:
         if done >= changed.steps:
             raise ValueError(f"{run_dir} already finished ({done} of {changed.steps} steps); to "
                              f"train on, resume with a larger target, e.g. --set steps={2 * done}")
-        run = cls(changed, run_dir, progress)
+        run = cls(changed, run_dir, progress, notice)
         run.resume_from = state
         return run
 
@@ -314,9 +370,12 @@ class Run:
             schedule = LabelSchedule(budget=cfg.labels, total_steps=cfg.steps,
                                      mode=cfg.schedule,  # type: ignore[arg-type]
                                      initial_fraction=cfg.initial_fraction)
-            role = placement.spawn(
-                RewardModelRole, spec, RewardRoleConfig(selection=cfg.selection), schedule,
-                str(self.run_dir / "labels.sqlite"), cfg.seed, SyntheticOracle(seed=cfg.seed))
+            role_config = RewardRoleConfig(selection=cfg.selection,
+                                           lease_seconds=cfg.lease_seconds,
+                                           labels_per_query=cfg.labels_per_query)
+            oracle = SyntheticOracle(seed=cfg.seed) if cfg.feedback == "oracle" else None
+            role = placement.spawn(RewardModelRole, spec, role_config, schedule,
+                                   str(self.run_dir / "labels.sqlite"), cfg.seed, oracle)
         self.worker_identities = placement.get([w.call("identity") for w in workers])
         # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
         # truncate_metrics did for metrics.jsonl.
@@ -329,6 +388,8 @@ class Run:
         try:
             if resumed is not None:
                 self._restore(placement, learner, role)
+            if role is not None and cfg.serves:
+                self._serve(placement, role, resumed)
             policy_weights = placement.get([learner.call("weights")])[0]
             reward_weights = None
             if role is not None and resumed is None:
@@ -365,20 +426,21 @@ class Run:
                     "worker_restarts": self.worker_restarts,
                     **{f"rl/{k}": v for k, v in stats.items()},
                 }
+                row["steps_per_second"] = round(
+                    (steps - first_steps) / (time.perf_counter() - rl_start), 1)
                 if role is not None:
                     segments = [s for r in rollouts for s in r.segments]
-                    status = placement.get([role.call(
-                        "ingest", segments, steps, cfg.fit_rounds_per_update,
-                        cfg.fit_epochs_per_round)])[0]
                     pred = batch.rewards.ravel()
                     true = np.concatenate([r.true_rewards for r in rollouts], axis=1).ravel()
-                    row.update(status)
                     row["reward_version_used"] = min(r.reward_version for r in rollouts)
                     row["predicted_reward_mean"] = float(pred.mean())
                     row["reward_pearson"] = (float(np.corrcoef(pred, true)[0, 1])
                                              if pred.std() > 0 and true.std() > 0 else math.nan)
-                row["steps_per_second"] = round(
-                    (steps - first_steps) / (time.perf_counter() - rl_start), 1)
+                    status = placement.get([role.call(
+                        "ingest", segments, steps, cfg.fit_rounds_per_update,
+                        cfg.fit_epochs_per_round,
+                        self._run_status(row, "training") if cfg.serves else None)])[0]
+                    row.update(status)
                 metrics.write(row)
                 if self.progress is not None:
                     self.progress(row)
@@ -406,6 +468,8 @@ class Run:
                 "worker_nodes": sorted({w["node"] for w in self.worker_identities}),
             }
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            if role is not None and cfg.serves:
+                placement.get([role.call("report", self._run_status(row, "finished"))])
             return summary
         finally:
             metrics.close()
@@ -415,6 +479,72 @@ class Run:
                 # One that died at the very end comes back as a fresh process: nothing to close.
                 with contextlib.suppress(WorkerLost):
                     placement.get([w.call("close")])
+
+    def _serve(self, placement: Placement, role: Any, resumed: dict[str, Any] | None) -> None:
+        """Start the public services in the reward model's process; write services.json
+        (address, where the tokens are) and say how to connect."""
+        from prefdist.envs.instructions import instructions_for
+        from prefdist.services.auth import TOKENS_ENV, TokenTable, generate_tokens
+        from prefdist.services.labeling import TaskDescription
+
+        cfg = self.config
+        generated: dict[str, str] = {}
+        if cfg.tokens_file:
+            tokens, where = load_tokens(cfg.tokens_file), cfg.tokens_file
+        elif os.environ.get(TOKENS_ENV):
+            tokens, where = TokenTable.from_env(), f"${TOKENS_ENV}"
+        else:
+            path = self.run_dir / TOKENS_FILE
+            generated = generate_tokens(path)
+            tokens, where = TokenTable.from_file(path), str(path)
+        task = TaskDescription(self.task.name, self.task.env_id,
+                               instructions_for(self.task.env_id))
+        status = self._run_status({"env_steps": int(resumed["env_steps"]) if resumed else 0},
+                                  "pretraining" if resumed is None else "training")
+        address = placement.get([role.call("serve", cfg.server_config(), tokens, task,
+                                           status)])[0]
+        self.services = {"address": address, "tokens": where, "tls": bool(cfg.tls_cert)}
+        atomic_write_bytes(self.run_dir / SERVICES_FILE,
+                           lambda f: f.write(json.dumps(self.services, indent=2).encode()))
+        lines = [f"serving LabelingService, RewardModelService and TrainerService on {address}"
+                 f" (tokens: {where})"]
+        if "oracle" in generated:
+            lines.append(f"  synthetic oracle: prefdist oracle --target {address} "
+                         f"--token {generated['oracle']}")
+        if "local" in generated:
+            lines.append(f"  your admin token: {generated['local']}")
+        if cfg.feedback == "human":
+            lines.append("  clips are not rendered yet, so only oracle-role clients can label")
+        self.notice("\n".join(lines))
+
+    def _run_status(self, row: dict[str, Any], phase: str) -> dict[str, Any]:
+        """TrainerService's view of the run, from a metrics row."""
+        cfg = self.config
+        status: dict[str, Any] = {
+            "task": self.task.name, "feedback": cfg.feedback, "phase": phase,
+            "total_steps": cfg.steps, "label_budget": cfg.labels,
+            "started_at": self.started_at, "updated_at": time.time(),
+        }
+        for key in ("env_steps", "true_return", "predicted_reward_mean", "reward_pearson",
+                    "steps_per_second"):
+            if key in row:
+                status[key] = row[key]
+        if "update" in row:
+            status["policy_version"] = row["update"]
+        return status
+
+    def _wait_for_labels(self, placement: Placement, role: Any) -> None:
+        """Until every query offered so far is answered (human feedback's pretraining)."""
+        said = -1
+        while True:
+            status = placement.get([role.call("status")])[0]
+            pending, offered = status["queries_pending"], status["queries_offered"]
+            if pending == 0:
+                return
+            if offered - pending != said:
+                said = offered - pending
+                self.notice(f"waiting for the initial labels: {said} of {offered} answered")
+            time.sleep(0.5)
 
     def _pretrain(self, placement: Placement, workers: list[Any], role: Any,
                   schedule: LabelSchedule, policy_weights: dict[str, Any]) -> dict[str, Any]:
@@ -427,8 +557,13 @@ class Run:
             segments = [s for r in rollouts for s in r.segments]
             placement.get([role.call("add_segments", segments)])
             have += len(segments)
-        placement.get([role.call("ingest", [], 0, cfg.pretrain_epochs,
+        human = cfg.feedback == "human"
+        placement.get([role.call("ingest", [], 0, 0 if human else cfg.pretrain_epochs,
                                  cfg.fit_epochs_per_round)])
+        if human and cfg.wait_for_initial_labels:
+            self._wait_for_labels(placement, role)
+            placement.get([role.call("ingest", [], 0, cfg.pretrain_epochs,
+                                     cfg.fit_epochs_per_round)])
         if cfg.fit_rounds_per_update == 0:
             placement.get([role.call("start_fitting")])
         return placement.get([role.call("weights")])[0]

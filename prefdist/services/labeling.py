@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
+import threading
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -25,6 +28,7 @@ from prefdist.queries.queue import (
     LeasedToOther,
     QueryNotFound,
     QueryQueue,
+    Submitted,
 )
 from prefdist.services.auth import Identity, Role, TokenTable, caller, requires
 from prefdist.v1 import labeling_pb2 as pb
@@ -106,6 +110,17 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._changed: asyncio.Event | None = None
         self._closing = False
+        # Calls that may wait for a change (LeaseQuery with a wait, WatchQueries), counted on
+        # the loop's thread; and whether a wake-up is already scheduled. With nobody waiting
+        # a change costs the loop nothing (under load most leases do not wait).
+        self._waiters = 0
+        self._wake_scheduled = False
+        # Commit outcomes waiting to be handed to their handlers on the loop: the queue
+        # resolves a whole group commit at once on its thread, and one wake-up of the loop
+        # hands over all of them (one per label would cost a syscall and a GIL hand-off each).
+        self._outcomes: list[tuple[asyncio.Future[Submitted], Future[Submitted]]] = []
+        self._outcomes_lock = threading.Lock()
+        self._outcomes_scheduled = False
 
     def add_to(self, server: grpc.aio.Server) -> None:
         pb_grpc.add_LabelingServiceServicer_to_server(self, server)
@@ -120,16 +135,56 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
 
     # -- change notification -----------------------------------------------------------------
     def _on_change(self) -> None:  # any thread
+        # A waiter counts itself before it looks at the queue, so a change it could miss
+        # sees it counted; a change while a wake-up is scheduled is seen by that wake-up.
+        if not self._waiters or self._wake_scheduled:
+            return
         loop = self._loop
         if loop is not None and not loop.is_closed():
+            self._wake_scheduled = True
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
                 loop.call_soon_threadsafe(self._wake)
 
     def _wake(self) -> None:
+        self._wake_scheduled = False
         event = self._changed
         self._changed = asyncio.Event()
         if event is not None:
             event.set()
+
+    # -- commit outcomes -----------------------------------------------------------------------
+    def _outcome_of(self, future: Future[Submitted]) -> asyncio.Future[Submitted]:
+        """An asyncio future with ``future``'s outcome (like asyncio.wrap_future, batched)."""
+        assert self._loop is not None
+        waiter: asyncio.Future[Submitted] = self._loop.create_future()
+        future.add_done_callback(functools.partial(self._on_outcome, waiter))
+        return waiter
+
+    def _on_outcome(self, waiter: asyncio.Future[Submitted],
+                    future: Future[Submitted]) -> None:  # the queue's commit thread
+        with self._outcomes_lock:
+            self._outcomes.append((waiter, future))
+            if self._outcomes_scheduled:
+                return
+            self._outcomes_scheduled = True
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(self._hand_over_outcomes)
+
+    def _hand_over_outcomes(self) -> None:  # the loop's thread
+        with self._outcomes_lock:
+            outcomes, self._outcomes = self._outcomes, []
+            self._outcomes_scheduled = False
+        for waiter, future in outcomes:
+            if waiter.done():  # the handler was cancelled (deadline, client gone)
+                continue
+            if future.cancelled():
+                waiter.cancel()
+            elif (error := future.exception()) is not None:
+                waiter.set_exception(error)
+            else:
+                waiter.set_result(future.result())
 
     async def _wait_for_change(self, timeout: float) -> None:
         event = self._changed
@@ -189,14 +244,21 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait
         ready_only = self._needs_clips(identity)
-        while True:
-            lease = self.queue.lease(identity.labeller, ready_only=ready_only)
-            if lease is not None:
-                return self._query_message(lease, identity)
-            left = deadline - loop.time()
-            if left <= 0 or self._closing:
-                return pb.LeaseQueryResponse(retry_after=duration(_RETRY_AFTER_S))
-            await self._wait_for_change(left)
+        may_wait = wait > 0
+        if may_wait:
+            self._waiters += 1  # before the first try: see _on_change
+        try:
+            while True:
+                lease = self.queue.lease(identity.labeller, ready_only=ready_only)
+                if lease is not None:
+                    return self._query_message(lease, identity)
+                left = deadline - loop.time()
+                if left <= 0 or self._closing:
+                    return pb.LeaseQueryResponse(retry_after=duration(_RETRY_AFTER_S))
+                await self._wait_for_change(left)
+        finally:
+            if may_wait:
+                self._waiters -= 1
 
     @requires()
     async def GetClip(self, request: pb.GetClipRequest, context: grpc.aio.ServicerContext):
@@ -217,7 +279,12 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             await context.abort(grpc.StatusCode.DATA_LOSS,
                                 f"clip {request.clip_id!r} is corrupt on the server ({e}); "
                                 "it will be re-rendered, lease again")
-        first = self._clip(meta.segment_id, None, 0, False)
+        # The metadata of the bytes read (their checksum), not a second clip_for lookup that
+        # may since have changed or gone.
+        first = pb.Clip(clip_id=meta.clip_id, segment_id=meta.segment_id,
+                        media_type=meta.media_type, width=meta.width, height=meta.height,
+                        fps=meta.fps, frames=meta.frames, size_bytes=meta.size_bytes,
+                        sha256=meta.sha256)
         for offset in range(0, max(1, len(data)), CHUNK_BYTES):
             yield pb.GetClipResponse(clip=first if offset == 0 else None,
                                      data=data[offset:offset + CHUNK_BYTES], offset=offset)
@@ -245,7 +312,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         try:
             future = self.queue.submit_async(request.query_id, choice, identity.labeller,
                                              request.request_id, source)
-            submitted = await asyncio.wrap_future(future)
+            submitted = await self._outcome_of(future)
         except QueryNotFound as e:
             await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
         except AlreadyLabelled as e:
@@ -284,14 +351,18 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         await self._refuse_without_clips(identity, context)
         ready_only = self._needs_clips(identity)
         last = None
-        while not self._closing:
-            counts = self.queue.counts(identity.labeller, ready_only=ready_only)
-            if counts != last:
-                yield pb.WatchQueriesResponse(available=counts.available,
-                                              pending=counts.pending, leased=counts.leased)
-                last = counts
-            await self._wait_for_change(_WATCH_TICK_S)
-            await asyncio.sleep(_WATCH_COALESCE_S)
+        self._waiters += 1  # for the stream's life: see _on_change
+        try:
+            while not self._closing:
+                counts = self.queue.counts(identity.labeller, ready_only=ready_only)
+                if counts != last:
+                    yield pb.WatchQueriesResponse(available=counts.available,
+                                                  pending=counts.pending, leased=counts.leased)
+                    last = counts
+                await self._wait_for_change(_WATCH_TICK_S)
+                await asyncio.sleep(_WATCH_COALESCE_S)
+        finally:
+            self._waiters -= 1
         await context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
 
     @requires()

@@ -5,7 +5,8 @@ default, ``reflection=False`` to turn it off), a message-size limit (larger requ
 RESOURCE_EXHAUSTED before reaching a handler), a cap on concurrent calls (RESOURCE_EXHAUSTED
 beyond it) and TLS when a certificate and key are given. The default listen address is
 127.0.0.1. :meth:`ServiceHost.stop` is graceful: health flips to NOT_SERVING, watch streams end
-with UNAVAILABLE, and calls in flight get ``grace_seconds`` to finish.
+with UNAVAILABLE, new calls are still taken for ``drain_seconds`` (so that health checkers
+polling Check see NOT_SERVING), and then calls in flight get ``grace_seconds`` to finish.
 
 The host runs in whatever process owns the state it serves (the reward-model role), so
 lease and submit never cross a process boundary.
@@ -14,6 +15,7 @@ lease and submit never cross a process boundary.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -27,6 +29,7 @@ from grpc_reflection.v1alpha import reflection
 
 DEFAULT_HOST = "127.0.0.1"
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+MIN_MESSAGE_BYTES = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,10 @@ class ServerConfig:
     max_message_bytes: int = MAX_MESSAGE_BYTES
     max_concurrent_rpcs: int = 1024
     grace_seconds: float = 5.0
+    # How long stop() keeps taking calls after health turns NOT_SERVING, before the grace
+    # begins: health checkers polling Check (load balancers, probes) see NOT_SERVING and
+    # move traffic away. From the grace on, the server takes no new call at all.
+    drain_seconds: float = 0.0
 
     def __post_init__(self) -> None:
         if (self.tls_cert is None) != (self.tls_key is None):
@@ -45,8 +52,14 @@ class ServerConfig:
         host, sep, port = self.listen.rpartition(":")
         if not sep or not host or not port.isdigit() or int(port) > 65535:
             raise ValueError(f"listen address must be HOST:PORT, got {self.listen!r}")
-        if self.max_message_bytes <= 0 or self.max_concurrent_rpcs <= 0:
-            raise ValueError("max_message_bytes and max_concurrent_rpcs must be positive")
+        if self.max_message_bytes < MIN_MESSAGE_BYTES:
+            # Replies are capped too: below a clip chunk plus its metadata GetClip would fail.
+            raise ValueError(f"max_message_bytes must be at least {MIN_MESSAGE_BYTES} (one "
+                             f"clip chunk and its metadata), got {self.max_message_bytes}")
+        if self.max_concurrent_rpcs <= 0:
+            raise ValueError("max_concurrent_rpcs must be positive")
+        if not (self.grace_seconds >= 0 and self.drain_seconds >= 0):
+            raise ValueError("grace_seconds and drain_seconds must be zero or positive")
 
 
 class Service(Protocol):
@@ -68,6 +81,11 @@ def _credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
         key = Path(config.tls_key or "").read_bytes()
     except OSError as e:
         raise ValueError(f"cannot read the TLS certificate or key: {e}") from None
+    # grpc only says "Failed to bind to address" for a bad PEM file: name the file instead.
+    if b"-----BEGIN CERTIFICATE-----" not in cert:
+        raise ValueError(f"TLS certificate {config.tls_cert} is not a PEM certificate")
+    if b"PRIVATE KEY-----" not in key:
+        raise ValueError(f"TLS key {config.tls_key} is not a PEM private key")
     return grpc.ssl_server_credentials([(key, cert)])
 
 
@@ -88,8 +106,12 @@ class ServiceHost:
         try:
             self.port = self.call(self._start(credentials))
         except BaseException:
+            for service in self.services:  # unsubscribe from the state they were given
+                with contextlib.suppress(Exception):
+                    self.call(service.close(), timeout=5)
             self.loop.call_soon_threadsafe(self.loop.stop)
             self._thread.join()
+            self.loop.close()
             raise
 
     @property
@@ -130,6 +152,10 @@ class ServiceHost:
             else:
                 port = self.server.add_secure_port(cfg.listen, credentials)
         except RuntimeError as e:
+            if credentials is not None:  # a malformed or mismatched certificate fails here too
+                raise ValueError(f"cannot listen on {cfg.listen} with TLS (port in use, or "
+                                 f"certificate {cfg.tls_cert} and key {cfg.tls_key} are not a "
+                                 f"valid matching pair): {e}") from None
             raise ValueError(f"cannot listen on {cfg.listen}: {e}") from None
         if port == 0:
             raise ValueError(f"cannot listen on {cfg.listen} (in use, or not an address "
@@ -144,6 +170,8 @@ class ServiceHost:
         await self.health.enter_graceful_shutdown()  # NOT_SERVING for every service
         for service in self.services:
             await service.close()
+        if self.config.drain_seconds > 0:  # still serving: Check answers NOT_SERVING
+            await asyncio.sleep(self.config.drain_seconds)
         await self.server.stop(grace)
 
     def stop(self, grace: float | None = None) -> None:

@@ -98,7 +98,8 @@ class LabelingServiceServicer:
 
     def GetClip(self, request, context):
         """Stream a clip's bytes in order, in chunks of at most 64 KiB. Concatenate the `data` of
-        every message; the first message also carries the clip's metadata.
+        every message; the first message also carries the clip's metadata. Clip ids are the
+        SHA-256 of the clip's bytes; any authenticated caller may fetch a clip it knows the id of.
         Errors: INVALID_ARGUMENT for an empty `clip_id`; NOT_FOUND for a clip id the server
         does not hold (never rendered, or pruned by the retention policy); DATA_LOSS when the
         stored clip fails its checksum (the server re-renders it; lease again).
@@ -115,10 +116,11 @@ class LabelingServiceServicer:
         Errors: INVALID_ARGUMENT for an empty `query_id` or `request_id`, a request id longer
         than 128 characters, or CHOICE_UNSPECIFIED / an unknown choice value; NOT_FOUND for a
         query id the server never offered; ALREADY_EXISTS when the query already has its labels
-        (from another labeller, or from the caller under another request id); FAILED_PRECONDITION
-        when another labeller holds a live lease on the query, or the request id was already
-        used by another labeller. A call that ends with DEADLINE_EXCEEDED or UNAVAILABLE may
-        still have stored the label: retry with the same request id to learn the outcome.
+        (from another labeller, or from the caller under another request id) or the request id
+        was already used by another labeller; FAILED_PRECONDITION when another labeller holds a
+        live lease on the query. A lease is not required (it only reserves a query): a label for
+        a query nobody holds is accepted. A call that ends with DEADLINE_EXCEEDED or UNAVAILABLE
+        may still have stored the label: retry with the same request id to learn the outcome.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -139,6 +141,7 @@ class LabelingServiceServicer:
         """A server stream that sends the pool's counts at once and again whenever they change
         (coalesced, at most every 50 ms), so clients can wait for work without polling. It
         runs until the client cancels or the server shuts down (then UNAVAILABLE).
+        Errors: FAILED_PRECONDITION when the caller needs clips and this run renders none.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

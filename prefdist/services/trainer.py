@@ -1,0 +1,125 @@
+"""TrainerService: the run's progress, as the driver last reported it.
+
+The driver (or whichever role owns the figures) writes into a :class:`RunStatusBoard` after
+each policy update; the servicer only reads it. Field names are those of
+``GetRunStatusResponse``, so a misspelt one is an error at the ``update`` call rather than a
+figure that silently never changes.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import threading
+import time
+from typing import Any
+
+import grpc
+
+from prefdist.services.auth import TokenTable, requires
+from prefdist.services.labeling import timestamp
+from prefdist.v1 import trainer_pb2 as pb
+from prefdist.v1 import trainer_pb2_grpc as pb_grpc
+
+PHASES: dict[str, int] = {
+    "pretraining": pb.RUN_PHASE_PRETRAINING,
+    "training": pb.RUN_PHASE_TRAINING,
+    "finished": pb.RUN_PHASE_FINISHED,
+}
+
+_STRINGS = ("task", "feedback")
+_COUNTS = ("env_steps", "total_steps", "labels", "label_budget", "reward_model_version",
+           "policy_version", "queries_pending")
+# NaN until first reported: "no figure yet" must not read as a measured 0.
+_FIGURES_NAN = ("true_return", "predicted_reward_mean", "reward_pearson", "heldout_accuracy")
+_FIGURES_ZERO = ("steps_per_second", "labels_per_second")
+_TIMES = ("started_at", "updated_at")
+FIELDS = frozenset((*_STRINGS, *_COUNTS, *_FIGURES_NAN, *_FIGURES_ZERO, *_TIMES, "phase"))
+
+
+def _check(name: str, value: Any) -> Any:
+    if name == "phase":
+        if value is not None and value not in PHASES:
+            raise ValueError(f"phase must be one of {', '.join(PHASES)} (or None), got "
+                             f"{value!r}")
+        return value
+    if name in _STRINGS:
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r}")
+        return value
+    if name in _COUNTS:
+        if isinstance(value, bool):
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        try:
+            count = operator.index(value)  # numpy integers too, but not 3.7
+        except TypeError:
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}") from None
+        if count < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {count}")
+        return count
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if name in _TIMES and not math.isfinite(number):
+        raise ValueError(f"{name} must be a finite Unix time in seconds, got {value!r}")
+    return number
+
+
+class RunStatusBoard:
+    """Thread-safe run status. Times are Unix seconds; ``updated_at`` is stamped on each
+    :meth:`update` unless given."""
+
+    def __init__(self, **fields: Any) -> None:
+        now = time.time()
+        self._lock = threading.Lock()
+        self._fields: dict[str, Any] = {
+            **dict.fromkeys(_STRINGS, ""), **dict.fromkeys(_COUNTS, 0),
+            **dict.fromkeys(_FIGURES_NAN, math.nan), **dict.fromkeys(_FIGURES_ZERO, 0.0),
+            "phase": None, "started_at": now, "updated_at": now,
+        }
+        if fields:
+            self.update(**fields)
+
+    def update(self, **fields: Any) -> None:
+        """Set the given fields (all or none: a bad one raises ValueError, changing nothing)."""
+        unknown = sorted(set(fields) - FIELDS)
+        if unknown:
+            raise ValueError(f"unknown run status field(s) {', '.join(unknown)}; known: "
+                             f"{', '.join(sorted(FIELDS))}")
+        checked = {name: _check(name, value) for name, value in fields.items()}
+        checked.setdefault("updated_at", time.time())
+        with self._lock:
+            self._fields.update(checked)
+
+    def snapshot(self) -> dict[str, Any]:
+        """All fields, as one consistent copy."""
+        with self._lock:
+            return dict(self._fields)
+
+    def to_proto(self) -> pb.GetRunStatusResponse:
+        fields = self.snapshot()
+        phase = fields.pop("phase")
+        times = {name: timestamp(fields.pop(name)) for name in _TIMES}
+        return pb.GetRunStatusResponse(
+            phase=pb.RUN_PHASE_UNSPECIFIED if phase is None else PHASES[phase],
+            **fields, **times)
+
+
+class TrainerServicer(pb_grpc.TrainerServiceServicer):
+    name = pb.DESCRIPTOR.services_by_name["TrainerService"].full_name
+
+    def __init__(self, board: RunStatusBoard, tokens: TokenTable) -> None:
+        self.board = board
+        self.tokens = tokens
+
+    def add_to(self, server: grpc.aio.Server) -> None:
+        pb_grpc.add_TrainerServiceServicer_to_server(self, server)
+
+    async def close(self) -> None:
+        """No long-lived calls to end."""
+
+    @requires()
+    async def GetRunStatus(self, request: pb.GetRunStatusRequest,
+                           context: grpc.aio.ServicerContext) -> pb.GetRunStatusResponse:
+        return self.board.to_proto()

@@ -1,0 +1,79 @@
+"""End to end over the public API: `prefdist train --feedback human` serves the labelling
+service, and `prefdist oracle` — the synthetic oracle as an external gRPC client — labels its
+queries. It must learn the quick preset as well as the in-process oracle on the same budget."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from prefdist.envs.tasks import resolve_task
+from prefdist.labels.store import LabelStore
+from prefdist.runtime.evaluate import random_policy_return
+
+pytestmark = pytest.mark.slow
+
+# The in-process oracle test's settings (tests/test_runtime.py): 40k steps, 100 labels.
+SETTINGS = ["--steps", "40000", "--labels", "100", "--set", "pretrain_epochs=30",
+            "--set", "fit_rounds_per_update=3", "--quiet"]
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "prefdist.cli", *args]
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            raise AssertionError(f"training exited early ({proc.returncode}): {out}\n{err}")
+        assert time.monotonic() < deadline, f"{path} never appeared"
+        time.sleep(0.1)
+
+
+def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) -> None:
+    human_dir, local_dir = tmp_path / "human", tmp_path / "local"
+    train = subprocess.Popen(
+        cli("train", "pendulum", "--feedback", "human", "--listen", "127.0.0.1:0",
+            "--run-dir", str(human_dir), *SETTINGS),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(human_dir / "services.json", train)
+        services = json.loads((human_dir / "services.json").read_text())
+        assert services["address"].startswith("127.0.0.1:")
+        oracle = subprocess.Popen(cli("oracle", "--run-dir", str(human_dir), "--gone-after",
+                                      "3", "--quiet"),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        train_out, train_err = train.communicate(timeout=400)
+        oracle_out, oracle_err = oracle.communicate(timeout=60)
+    finally:
+        for proc in (train, locals().get("oracle")):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    assert train.returncode == 0, train_err
+    assert oracle.returncode == 0, oracle_err
+    assert "serving LabelingService" in train_out and "prefdist oracle --target" in train_out
+    human = json.loads(train_out.strip().splitlines()[-1])
+    done = json.loads(oracle_out.strip().splitlines()[-1])
+    assert human["labels"] == 100 and done["labels"] == 100, (human, done)
+    with LabelStore(human_dir / "labels.sqlite") as store:
+        assert store.comparison_count() == 100
+        assert {r.source for r in store.comparisons()} == {"oracle"}
+
+    local = subprocess.run(cli("train", "pendulum", "--run-dir", str(local_dir), *SETTINGS),
+                           capture_output=True, text=True, timeout=400)
+    assert local.returncode == 0, local.stderr
+    in_process = json.loads(local.stdout.strip().splitlines()[-1])
+    random_return = random_policy_return(resolve_task("pendulum"), episodes=8, seed=123)
+    gap = in_process["true_return_final"] - random_return
+    assert gap > 400, (in_process, random_return)
+    # As well as: within a fifth of the in-process oracle's improvement over random.
+    assert human["true_return_final"] > in_process["true_return_final"] - 0.2 * gap, (
+        human, in_process, random_return)
+    assert human["heldout_accuracy"] > 0.75
