@@ -15,20 +15,15 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-# Headless MuJoCo rendering; must be set before gymnasium's MuJoCo renderer (and PyOpenGL)
-# are imported, which happens lazily, on the first rgb_array env.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import gymnasium as gym
 import numpy as np
 
 from prefdist.envs import TRUE_REWARD_KEY
 from prefdist.envs.tasks import TaskSpec, make_env, resolve_task
+from prefdist.render.encode import WebmWriter
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
-# WebM codecs in order of preference; OpenCV's FFmpeg build may lack VP9.
-WEBM_FOURCCS = ("VP90", "VP80")
 
 
 @dataclass
@@ -141,41 +136,6 @@ def build_policy(task: TaskSpec, weights: dict[str, Any]) -> Any:
     return policy.eval()
 
 
-class _WebmWriter:
-    def __init__(self, path: Path, fps: float, size: tuple[int, int]) -> None:
-        import cv2
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._cv2 = cv2
-        level = cv2.utils.logging.getLogLevel()
-        # FFmpeg warns that the WebM muxer does not know the tag, then encodes fine.
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
-        try:
-            for code in WEBM_FOURCCS:
-                self._writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*code), fps,
-                                               size)
-                if self._writer.isOpened():
-                    break
-            else:
-                raise RuntimeError(f"OpenCV cannot write WebM ({'/'.join(WEBM_FOURCCS)}) here;"
-                                   " its FFmpeg build lacks libvpx")
-        finally:
-            cv2.utils.logging.setLogLevel(level)
-        self.size = size
-        self.frames = 0
-
-    def write(self, rgb: np.ndarray) -> None:
-        frame = np.ascontiguousarray(rgb[..., :3][..., ::-1])  # RGB -> OpenCV's BGR
-        if (frame.shape[1], frame.shape[0]) != self.size:
-            raise ValueError(f"frame size changed mid-episode: {frame.shape[1::-1]} vs "
-                             f"{self.size}")
-        self._writer.write(frame)
-        self.frames += 1
-
-    def close(self) -> None:
-        self._writer.release()
-
-
 def _render(env: gym.Env, task: TaskSpec) -> np.ndarray:
     try:
         frame = env.render()
@@ -209,8 +169,16 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
     task = load_task(run_dir)
     weights = load_policy_weights(run_dir)
     policy = build_policy(task, weights)
+    if video_path is not None:
+        from prefdist.render.gl import GLUnavailable, ensure_gl
+
+        try:
+            ensure_gl()  # EGL, else OSMesa (a MUJOCO_GL you set wins)
+        except GLUnavailable as e:
+            raise RuntimeError(str(e)) from None
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame (classic control)
     env = make_env(task, seed=seed, render_mode="rgb_array" if video_path else None)
-    writer: _WebmWriter | None = None
+    writer: WebmWriter | None = None
     returns: list[float] = []
     lengths: list[int] = []
     try:
@@ -218,7 +186,7 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
             obs, _ = env.reset()
             if episode == 0 and video_path is not None:
                 frame = _render(env, task)
-                writer = _WebmWriter(video_path, _fps(env, task), (frame.shape[1], frame.shape[0]))
+                writer = WebmWriter(video_path, _fps(env, task), (frame.shape[1], frame.shape[0]))
                 writer.write(frame)
             total, steps, done = 0.0, 0, False
             while not done:

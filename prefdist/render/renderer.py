@@ -1,0 +1,350 @@
+"""The clip renderer role: clips for the queries labellers are about to see, and no others.
+
+Selection considers many candidate pairs and offers a few (:mod:`prefdist.queries.queue`);
+rendering a clip costs a second or more of CPU, so the renderer draws clips only for offered
+queries, oldest first (the order labellers lease them in), and only as many as keep
+``depth`` queries ready and unleased ahead of the labellers. When both clips of a query are
+in the clip store it calls :meth:`QueryQueue.mark_ready`, which lets labeller-role callers
+lease it. A clip the store later finds corrupt is dropped there, and the renderer draws it
+again on its next pass (the store's listener wakes it).
+
+A plain class: :meth:`ClipRenderer.start` runs it on a background thread, which wakes on
+every queue change; :meth:`ClipRenderer.render_pending` does one pass synchronously (tests,
+or a caller with its own loop, such as a Ray actor). If rendering cannot work here (no
+headless GL for a MuJoCo task) the renderer does not raise into the run: it records the
+reason in :attr:`ClipRenderer.error` and :attr:`ClipRenderer.state` becomes ``"failed"``, for
+the labelling service to show; oracle-role labellers need no clips and carry on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from prefdist.render.encode import DEFAULT_DISPLAY_FPS, WEBM_FOURCCS, encode_webm, plan_steps
+from prefdist.render.frames import (
+    DEFAULT_RENDER_SETTINGS,
+    FrameRenderer,
+    RenderSettings,
+    is_mujoco_task,
+)
+from prefdist.render.gl import GLUnavailable, ensure_gl
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from prefdist.envs.tasks import TaskSpec
+    from prefdist.labels.store import LabelStore
+    from prefdist.queries.queue import Query, QueryQueue
+    from prefdist.render.clip_store import ClipStore
+
+log = logging.getLogger(__name__)
+
+# Steps per second for tasks whose env has no dt: Atari v5 steps 4 frames of 60 Hz.
+DEFAULT_STEP_RATE = 15.0
+DEFAULT_DEPTH = 4
+# A query whose clips fail this many times in a row is skipped (a segment missing from the
+# label store, render state from another task): one bad query must not stall the others.
+MAX_ATTEMPTS = 3
+
+
+@dataclass(frozen=True)
+class RendererStatus:
+    """A snapshot for the service's status page."""
+
+    state: str  # "idle" (not started), "running", "stopped" or "failed"
+    error: str | None  # why it failed, or the last per-query error
+    gl: str | None  # the GL backend in use, for MuJoCo tasks
+    clips_rendered: int
+    queries_ready: int  # marked ready by this renderer, still pending
+    queries_skipped: int  # given up after MAX_ATTEMPTS
+    mean_ms_per_clip: float  # render + encode + store, nan before the first clip
+
+
+class ClipRenderer:
+    """Renders clips for offered queries and marks them ready (see the module docstring).
+
+    ``labels`` is the run's label store (offered queries' segments are stored there, render
+    state included), ``clips`` the clip store the labelling service reads, ``spec`` the task
+    (None for tasks whose segments carry recorded frames), ``queue`` the run's query queue.
+    ``depth`` is how many ready, unleased queries to keep ahead of the labellers.
+    ``step_rate`` overrides the task's steps per second (``1 / spec.dt``).
+    """
+
+    def __init__(self, labels: LabelStore, clips: ClipStore, spec: TaskSpec | None,
+                 queue: QueryQueue, *, depth: int = DEFAULT_DEPTH,
+                 settings: RenderSettings = DEFAULT_RENDER_SETTINGS,
+                 display_fps: float = DEFAULT_DISPLAY_FPS, step_rate: float | None = None,
+                 codecs: Sequence[str] = WEBM_FOURCCS, poll_seconds: float = 1.0) -> None:
+        if depth < 1:
+            raise ValueError(f"render-ahead depth must be at least 1, got {depth}")
+        if not display_fps > 0:
+            raise ValueError(f"display_fps must be positive, got {display_fps}")
+        if step_rate is not None and not step_rate > 0:
+            raise ValueError(f"step_rate must be positive or None, got {step_rate}")
+        self.labels = labels
+        self.clips = clips
+        self.spec = spec
+        self.queue = queue
+        self.depth = depth
+        self.settings = settings
+        self.display_fps = display_fps
+        self.codecs = tuple(codecs)
+        self.poll_seconds = poll_seconds
+        self._step_rate = step_rate
+        self._checked = False
+        self._gl: str | None = None
+        self._state = "idle"
+        self._error: str | None = None
+        self._check_lock = threading.Lock()
+        self._pass_lock = threading.Lock()  # one pass (or segment render) at a time
+        self._lock = threading.Lock()  # the bookkeeping below, held briefly (status reads it)
+        self._ready: dict[str, tuple[str, str]] = {}  # query id -> its segment ids
+        self._attempts: dict[str, int] = {}
+        self._skipped: set[str] = set()
+        self._rendered = 0
+        self._render_seconds = 0.0
+        self._local = threading.local()  # one FrameRenderer per thread (GL contexts)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        clips.add_listener(self._on_corrupt)
+
+    # -- status ----------------------------------------------------------------------------
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @property
+    def error(self) -> str | None:
+        return self._error
+
+    @property
+    def available(self) -> bool:
+        """False once the renderer found it cannot render here (see :attr:`error`)."""
+        return self._state != "failed"
+
+    def status(self) -> RendererStatus:
+        pending = {q.id for q in self.queue.pending_queries()}
+        with self._lock:
+            ready = sum(1 for q in self._ready if q in pending)
+            mean = (1000 * self._render_seconds / self._rendered if self._rendered
+                    else float("nan"))
+            return RendererStatus(self._state, self._error, self._gl, self._rendered, ready,
+                                  len(self._skipped), mean)
+
+    def check(self) -> bool:
+        """Make sure rendering can work here (headless GL for MuJoCo tasks); False, with
+        :attr:`error` set, if not. Cheap after the first call."""
+        with self._check_lock:
+            if not self._checked:
+                self._checked = True
+                self._first_check()
+        return self._state != "failed"
+
+    def _first_check(self) -> None:
+        try:
+            if self.spec is not None and is_mujoco_task(self.spec):
+                self._gl = ensure_gl().describe()
+            if self._step_rate is None and self.spec is not None:
+                dt = self.spec.dt  # makes the env once: after ensure_gl, which must be first
+                self._step_rate = 1.0 / dt if dt else None
+        except GLUnavailable as e:
+            self._fail(f"clips cannot be rendered: {e}")
+        except Exception as e:  # the task's env cannot even be made: same outcome
+            name = self.spec.name if self.spec is not None else "?"
+            self._fail(f"clips cannot be rendered for task {name!r}: {type(e).__name__}: {e}")
+        if self._step_rate is None:
+            self._step_rate = DEFAULT_STEP_RATE
+
+    def _fail(self, message: str) -> None:
+        self._state = "failed"
+        self._error = message
+        log.error("clip renderer: %s", message)
+
+    # -- one pass --------------------------------------------------------------------------
+    def render_pending(self, max_queries: int | None = None) -> int:
+        """Render clips for offered queries until ``depth`` are ready ahead (or
+        ``max_queries`` have been made ready); returns how many queries were marked ready.
+        Also re-renders clips of ready queries that the store dropped as corrupt. Never
+        raises for rendering problems: see :attr:`state` and :attr:`error`."""
+        if not self.check():
+            return 0
+        with self._pass_lock:
+            pending = self.queue.pending_queries()
+            self._settle(pending)
+            self._repair()
+            # Ready queries nobody holds: what labellers can lease without waiting.
+            ahead = self.queue.counts(ready_only=True).available
+            budget = self.depth - ahead
+            if max_queries is not None:
+                budget = min(budget, max_queries)
+            made_ready = 0
+            for query in pending:
+                if budget <= 0 or self._stop.is_set() or self._state == "failed":
+                    break
+                with self._lock:
+                    if query.id in self._ready or query.id in self._skipped:
+                        continue
+                if self._render_query(query):
+                    made_ready += 1
+                    budget -= 1
+            return made_ready
+
+    def _settle(self, pending: list[Query]) -> None:
+        """Tell the clip store which clips are needed, and which queries were answered."""
+        live = {q.id for q in pending}
+        needed = {sid for q in pending for sid in (q.left_id, q.right_id)}
+        with self._lock:
+            # A query leaves the queue's pending set only when it has all its labels.
+            done = [qid for qid in self._ready if qid not in live]
+            labelled = {sid for qid in done for sid in self._ready.pop(qid)} - needed
+            for qid in [q for q in self._attempts if q not in live]:
+                del self._attempts[qid]
+            self._skipped &= live
+        # Before any put of this pass, so its pruning keeps every pending query's clips.
+        self.clips.set_needed(needed)
+        if labelled:
+            self.clips.mark_labelled(labelled)
+
+    def _repair(self) -> None:
+        """Ready queries whose clip the store dropped (corrupt, or deleted by hand): draw it
+        again. They stay leasable meanwhile (the queue cannot un-ready a query), so this
+        comes before rendering ahead."""
+        with self._lock:
+            ready = [(q, s) for q, s in self._ready.items() if q not in self._skipped]
+        for qid, segments in ready:
+            if any(self.clips.clip_for(sid) is None for sid in segments):
+                log.info("clip renderer: re-rendering a dropped clip of ready query %s", qid)
+                self._render_missing(qid, segments)
+
+    def _render_query(self, query: Query) -> bool:
+        if not self._render_missing(query.id, (query.left_id, query.right_id)):
+            return False
+        with self._lock:
+            self._ready[query.id] = (query.left_id, query.right_id)
+        self.queue.mark_ready(query.id)
+        return True
+
+    def _render_missing(self, query_id: str, segments: tuple[str, str]) -> bool:
+        """Render whichever of the query's clips the store lacks; False if that failed."""
+        try:
+            for sid in segments:
+                if self.clips.clip_for(sid) is None:
+                    self._render_segment(sid)
+        except GLUnavailable as e:
+            self._fail(f"clips cannot be rendered: {e}")
+            return False
+        except Exception as e:
+            with self._lock:
+                attempts = self._attempts.get(query_id, 0) + 1
+                self._attempts[query_id] = attempts
+                self._error = f"query {query_id}: {type(e).__name__}: {e}"
+                if attempts >= MAX_ATTEMPTS:
+                    self._skipped.add(query_id)
+            if attempts >= MAX_ATTEMPTS:
+                log.error("clip renderer: giving up on query %s after %d attempts: %s",
+                          query_id, attempts, e)
+            else:
+                log.warning("clip renderer: query %s failed (attempt %d): %s", query_id,
+                            attempts, e)
+            return False
+        with self._lock:
+            self._attempts.pop(query_id, None)
+        return True
+
+    def _frame_renderer(self) -> FrameRenderer:
+        renderer = getattr(self._local, "renderer", None)
+        if renderer is None:
+            renderer = FrameRenderer(self.spec, self.settings)
+            self._local.renderer = renderer
+        return renderer
+
+    def render_segment(self, segment_id: str) -> None:
+        """Render one stored segment's clip into the clip store (replacing any)."""
+        if not self.check():
+            raise RuntimeError(self._error or "the clip renderer cannot render")
+        with self._pass_lock:
+            self._render_segment(segment_id)
+
+    def _render_segment(self, segment_id: str) -> None:
+        started = time.perf_counter()
+        segment = self.labels.get_segment(segment_id)
+        state = segment.truth.render_state
+        if not state:
+            raise ValueError(f"segment {segment_id} has no render state; its task cannot be "
+                             "shown as a clip")
+        steps, fps = plan_steps(len(segment), self._step_rate, self.display_fps)
+        frames = self._frame_renderer().frames(state, steps)
+        clip = encode_webm(frames, fps, codecs=self.codecs)
+        self.clips.put(segment_id, clip.data, width=clip.width, height=clip.height,
+                       fps=clip.fps, frames=clip.frames, media_type=clip.media_type)
+        with self._lock:
+            self._rendered += 1
+            self._render_seconds += time.perf_counter() - started
+
+    def _on_corrupt(self, segment_ids: list[str]) -> None:  # any thread; must be quick
+        self._wake.set()  # the next pass's _repair finds the missing clips
+
+    def _on_queue_change(self) -> None:  # any thread; must be quick
+        self._wake.set()
+
+    # -- background thread -----------------------------------------------------------------
+    def start(self) -> None:
+        """Render on a background thread until :meth:`stop`. If rendering cannot work here
+        the thread is not started and :attr:`state` is ``"failed"``."""
+        if self._thread is not None:
+            return
+        if not self.check():
+            return
+        self._stop.clear()
+        self._state = "running"
+        self.queue.subscribe(self._on_queue_change)
+        self._thread = threading.Thread(target=self._run, daemon=True, name="clip-renderer")
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self._wake.clear()
+                try:
+                    self.render_pending()
+                except Exception as e:  # a bug, or the stores closed under us
+                    self._error = f"{type(e).__name__}: {e}"
+                    log.exception("clip renderer pass failed")
+                if self._state == "failed":
+                    return
+                # Our own mark_ready wakes us once more; that pass finds nothing to do.
+                self._wake.wait(self.poll_seconds)
+        finally:
+            self._close_local()  # its GL context is current on this thread only
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop the background thread (after the clip it is drawing, if any)."""
+        thread = self._thread
+        if thread is None:
+            return
+        self._stop.set()
+        self._wake.set()
+        self.queue.unsubscribe(self._on_queue_change)
+        thread.join(timeout)
+        self._thread = None
+        self._stop.clear()  # a later synchronous render_pending works again
+        if self._state == "running":
+            self._state = "stopped"
+
+    def close(self) -> None:
+        """Stop, and free this thread's renderer. Other threads' renderers are freed by
+        those threads (their GL contexts are current there)."""
+        self.stop()
+        self.clips.remove_listener(self._on_corrupt)
+        self._close_local()
+
+    def _close_local(self) -> None:
+        renderer = getattr(self._local, "renderer", None)
+        if renderer is not None:
+            self._local.renderer = None
+            renderer.close()
