@@ -1,0 +1,686 @@
+"""The web labeller (tools/labeller) end to end: a real LabelingService on loopback, with real
+WebM clips from an in-test ClipSource, the labeller's HTTP server, and Debian's chromium
+(headless, driven by Selenium) as the labeller.
+
+The browser tests skip when /usr/bin/chromium, /usr/bin/chromedriver or selenium is missing
+(``apt-get install chromium chromium-driver``, ``pip install selenium``); Selenium is pointed
+at both explicitly, so it never downloads a browser or a driver. The HTTP-level test needs no
+browser. Set ``PREFDIST_LABELLER_SCREENSHOT=docs/labeller.png`` to save a screenshot of the
+page with two clips playing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import ssl
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from http.client import HTTPConnection
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from prefdist.envs.instructions import instructions_for
+from prefdist.labels.choice import Choice
+from prefdist.labels.store import ComparisonRecord, LabelStore
+from prefdist.queries.queue import QueryQueue, QueueCounts
+from prefdist.queries.segments import Segment, SegmentTruth
+from prefdist.services.auth import Identity, Role, TokenTable
+from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription
+from prefdist.services.server import ServerConfig, ServiceHost
+
+ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+ALICE = "alice-web-token-0123456789"
+BOB = "bob-web-token-0123456789ab"
+ORACLE = "oracle-web-token-012345678"
+TOKENS = TokenTable({ALICE: Identity("alice", Role.LABELLER),
+                     BOB: Identity("bob", Role.LABELLER),
+                     ORACLE: Identity("oracle", Role.ORACLE)})
+TASK = TaskDescription("pendulum", "Pendulum-v1", instructions_for("Pendulum-v1"))
+FPS = 20.0
+FRAMES = (30, 40)  # left and right: 1.5 s and 2 s, so the pair restarts when the right ends
+
+
+def _load_serve() -> Any:
+    spec = importlib.util.spec_from_file_location("labeller_serve",
+                                                  ROOT / "tools" / "labeller" / "serve.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+serve = _load_serve()
+
+
+# -- clips -------------------------------------------------------------------------------------
+
+def make_webm(path: Path, seed: int, frames: int) -> bytes:
+    """A real WebM clip (VP8, or VP9) of a ball moving over a floor, 160x120 at 20 fps."""
+    w, h = 160, 120
+    rng = np.random.default_rng(seed)
+    colour = tuple(int(c) for c in rng.integers(80, 256, 3))
+    speed = float(rng.uniform(0.5, 1.5))
+    for fourcc in ("VP80", "VP90"):
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), FPS, (w, h))
+        if writer.isOpened():
+            break
+    else:
+        pytest.skip("this OpenCV build cannot write WebM (VP8 or VP9)")
+    for i in range(frames):
+        img = np.full((h, w, 3), (48, 36, 30), np.uint8)
+        cv2.rectangle(img, (0, h - 18), (w, h), (70, 110, 70), -1)
+        x = int(12 + (w - 24) * ((speed * i / frames) % 1.0))
+        y = int(h - 30 - 50 * abs(np.sin(np.pi * 2.5 * i / frames)))
+        cv2.circle(img, (x, y), 10, colour, -1)
+        cv2.putText(img, f"{seed}:{i}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (255, 255, 255), 1)
+        writer.write(img)
+    writer.release()
+    return path.read_bytes()
+
+
+class WebmClips:
+    """A ClipSource of real WebM clips held in memory, checked by SHA-256 on read.
+    ``forget`` makes a clip unreadable (NOT_FOUND) while its query stays offered."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.workdir = workdir
+        self._meta: dict[str, ClipMeta] = {}
+        self._data: dict[str, tuple[ClipMeta, bytes]] = {}
+        self._forgotten: dict[str, tuple[ClipMeta, bytes]] = {}
+        self._lock = threading.Lock()
+        self._n = 0
+
+    def render(self, segment_id: str, frames: int) -> ClipMeta:
+        with self._lock:
+            self._n += 1
+            n = self._n
+        data = make_webm(self.workdir / f"clip{n}.webm", n, frames)
+        digest = hashlib.sha256(data).hexdigest()
+        meta = ClipMeta(clip_id=digest, segment_id=segment_id, media_type="video/webm",
+                        width=160, height=120, fps=FPS, frames=frames, size_bytes=len(data),
+                        sha256=digest)
+        with self._lock:
+            self._meta[segment_id] = meta
+            self._data[digest] = (meta, data)
+        return meta
+
+    def forget(self, clip_id: str) -> None:
+        with self._lock:
+            self._forgotten[clip_id] = self._data.pop(clip_id)
+
+    def restore(self, clip_id: str) -> None:
+        with self._lock:
+            self._data[clip_id] = self._forgotten.pop(clip_id)
+
+    def clip_for(self, segment_id: str) -> ClipMeta | None:
+        with self._lock:
+            return self._meta.get(segment_id)
+
+    def read(self, clip_id: str) -> tuple[ClipMeta, bytes]:
+        with self._lock:
+            meta, data = self._data[clip_id]  # KeyError: NOT_FOUND
+        if hashlib.sha256(data).hexdigest() != meta.sha256:
+            raise ValueError(f"sha256 mismatch for {clip_id}")
+        return meta, data
+
+
+# -- the service and the labeller's HTTP server --------------------------------------------------
+
+class QuietHandler(serve.Handler):
+    """The labeller's handler, silent, and able to lose the replies of SubmitLabel calls it
+    has forwarded: the label is stored, and the browser sees the connection close before
+    the reply ("empty") or in the middle of it ("cut")."""
+
+    lose_label_replies: list[str] = []  # noqa: RUF012 (one list for the module's server)
+    label_requests: list[dict[str, Any]] = []  # noqa: RUF012
+
+    def log_message(self, format: str, *args: Any) -> None:
+        pass
+
+    def _body(self) -> dict[str, Any]:
+        body = super()._body()
+        if self.path == "/api/label":
+            QuietHandler.label_requests.append(body)
+        return body
+
+    def api_label(self) -> None:
+        if QuietHandler.lose_label_replies:
+            how = QuietHandler.lose_label_replies.pop(0)
+
+            def lose(status: int, obj: Any) -> None:
+                self.close_connection = True
+                if how == "cut":
+                    self.wfile.write(b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                                     b"Content-Length: 500\r\n\r\n{\"label\": {")
+
+            self._json = lose  # type: ignore[method-assign]
+        super().api_label()
+
+
+@dataclass
+class Env:
+    store: LabelStore
+    queue: QueryQueue
+    clips: WebmClips
+    host: ServiceHost
+    web: Any
+    n: int = 0
+    offered: list[str] = field(default_factory=list)
+
+    @property
+    def url(self) -> str:
+        return self.web.url
+
+    def offer(self, k: int = 1) -> list[str]:
+        """Offer ``k`` queries with both clips rendered (so labellers may lease them)."""
+        ids = []
+        for _ in range(k):
+            self.n += 1
+            left, right = f"L{self.n}", f"R{self.n}"
+            for sid, frames in ((left, FRAMES[0]), (right, FRAMES[1])):
+                self.clips.render(sid, frames)
+            query = self.queue.offer(segment(left, 0.1 * self.n), segment(right, -0.1 * self.n))
+            self.queue.mark_ready(query.id)
+            ids.append(query.id)
+        self.offered += ids
+        return ids
+
+    def labels(self) -> dict[str, ComparisonRecord]:
+        return {r.query_id: r for r in self.store.comparisons() if r.query_id}
+
+    def wait_labelled(self, query_ids: list[str], timeout: float = 10.0
+                      ) -> dict[str, ComparisonRecord]:
+        wait_for(lambda: set(query_ids) <= set(self.labels()), timeout,
+                 f"labels for {query_ids}")
+        labels = self.labels()
+        return {q: labels[q] for q in query_ids}
+
+
+def segment(sid: str, value: float) -> Segment:
+    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
+                   SegmentTruth(np.full(3, value, np.float32)), id=sid)
+
+
+def wait_for(condition: Callable[[], Any], timeout: float = 10.0, what: str = "it") -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
+    tmp = tmp_path_factory.mktemp("web_labeller")
+    store = LabelStore(tmp / "labels.sqlite")
+    queue = QueryQueue(store, lease_seconds=60.0)
+    clips = WebmClips(tmp)
+    servicer = LabelingServicer(queue, TOKENS, TASK, clips)
+    host = ServiceHost([servicer], ServerConfig(listen="127.0.0.1:0"))
+    web = serve.make_server(host.address, "127.0.0.1:0", handler=QuietHandler)
+    thread = threading.Thread(target=web.serve_forever, daemon=True)
+    thread.start()
+    yield Env(store, queue, clips, host, web)
+    web.shutdown()
+    web.server_close()
+    host.stop(grace=0.5)
+    queue.close()
+    store.close()
+
+
+# -- the HTTP API, without a browser ---------------------------------------------------------------
+
+def http(url: str, method: str = "GET", token: str | None = None,
+         body: dict[str, Any] | None = None, context: ssl.SSLContext | None = None
+         ) -> tuple[int, dict[str, str], bytes]:
+    headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+    data = None
+    if body is not None:
+        headers["Content-Type"] = "application/json"
+        data = json.dumps(body).encode()
+    request = urllib.request.Request(url, data=data, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(request, timeout=15, context=context) as r:
+            return r.status, dict(r.headers), r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, dict(e.headers), e.read()
+
+
+def error_of(reply: tuple[int, dict[str, str], bytes]) -> tuple[int, str, str]:
+    status, _, body = reply
+    err = json.loads(body)["error"]
+    return status, err["code"], err["message"]
+
+
+def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
+    base = env.url.rstrip("/")
+    status, headers, page = http(base + "/")
+    assert status == 200 and b"prefdist labeller" in page
+    assert "default-src 'self'" in headers["Content-Security-Policy"]
+    assert http(base + "/static/app.js")[0] == 200
+    assert http(base + "/static/../serve.py")[0] == 404
+
+    # The service's answers, with its messages: the server itself knows no token.
+    assert error_of(http(base + "/api/identity")) == (
+        401, "UNAUTHENTICATED",
+        "GetIdentity: no bearer token: send metadata 'authorization: Bearer <token>'")
+    assert error_of(http(base + "/api/identity", token="x" * 20))[:2] == (401, "UNAUTHENTICATED")
+    status, _, body = http(base + "/api/identity", token=ALICE)
+    assert (status, json.loads(body)) == (200, {"labeller_id": "alice", "role": "labeller"})
+    status, _, body = http(base + "/api/identity", token=ORACLE)
+    assert json.loads(body)["role"] == "oracle"
+
+    code = error_of(http(base + "/api/clip/" + "0" * 64, token=ALICE))
+    assert code[:2] == (404, "NOT_FOUND") and "does not exist" in code[2]
+    assert error_of(http(base + "/api/label", "POST", ALICE,
+                         {"query_id": "q", "choice": "best", "request_id": "r"}))[:2] == (
+        400, "INVALID_ARGUMENT")
+    assert error_of(http(base + "/api/label", "POST", ALICE,
+                         {"query_id": "nope", "choice": "left", "request_id": "r1"}))[:2] == (
+        404, "NOT_FOUND")
+    assert error_of(http(base + "/api/release", "POST", ALICE, {"query_id": ""}))[:2] == (
+        400, "INVALID_ARGUMENT")
+    assert error_of(http(base + "/api/lease", "POST", ALICE, {"wait_s": -1}))[:2] == (
+        400, "INVALID_ARGUMENT")
+    status, _, body = http(base + "/api/lease", "POST", ALICE, {"wait_s": 0})
+    assert status == 200 and json.loads(body)["query"] is None
+    status, _, body = http(base + "/api/stats", token=ALICE)
+    stats = json.loads(body)
+    assert status == 200 and stats["available"] == 0
+    assert stats["labellers"] == [{"labeller_id": "alice", "labels": 0, "leased": 0}]
+
+    # The whole cycle over HTTP, and a retried label with the same request id.
+    (qid,) = env.offer(1)
+    status, _, body = http(base + "/api/lease", "POST", ALICE, {"wait_s": 1})
+    query = json.loads(body)["query"]
+    assert query["query_id"] == qid and query["task"]["instructions"] == TASK.instructions
+    status, headers, clip = http(base + "/api/clip/" + query["left"]["clip_id"], token=ALICE)
+    assert status == 200 and headers["Content-Type"] == "video/webm"
+    assert hashlib.sha256(clip).hexdigest() == query["left"]["sha256"]
+    assert clip[:4] == b"\x1a\x45\xdf\xa3"  # EBML: a Matroska/WebM file
+    assert error_of(http(base + "/api/label", "POST", BOB,
+                         {"query_id": qid, "choice": "left", "request_id": "bob-1"}))[:2] == (
+        400, "FAILED_PRECONDITION")  # alice holds the lease
+    for duplicate in (False, True):
+        status, _, body = http(base + "/api/label", "POST", ALICE,
+                               {"query_id": qid, "choice": "tie", "request_id": "alice-1"})
+        reply = json.loads(body)
+        assert status == 200 and reply["duplicate"] is duplicate
+        assert reply["label"]["choice"] == "tie" and reply["label"]["labeller_id"] == "alice"
+    assert env.labels()[qid].choice == Choice.TIE
+
+    # A long poll whose browser went away is cancelled: nothing is leased to nobody.
+    host, port = env.url.removeprefix("http://").rstrip("/").split(":")
+    gone = HTTPConnection(host, int(port), timeout=5)
+    gone.request("POST", "/api/lease", body=json.dumps({"wait_s": 20}),
+                 headers={"Authorization": f"Bearer {ALICE}",
+                          "Content-Type": "application/json"})
+    time.sleep(0.3)
+    gone.close()
+    time.sleep(0.5)
+    (qid,) = env.offer(1)
+    time.sleep(0.5)
+    assert env.queue.counts() == QueueCounts(pending=1, leased=0, available=1)
+    status, _, body = http(base + "/api/lease", "POST", BOB, {"wait_s": 1})
+    assert json.loads(body)["query"]["query_id"] == qid
+    assert http(base + "/api/label", "POST", BOB,
+                {"query_id": qid, "choice": "left", "request_id": "bob-2"})[0] == 200
+
+    # No service behind it: UNAVAILABLE, as 503, saying where it looked.
+    dead = serve.make_server("127.0.0.1:1", "127.0.0.1:0", handler=QuietHandler)
+    threading.Thread(target=dead.serve_forever, daemon=True).start()
+    try:
+        status, code, message = error_of(http(dead.url + "api/identity", token=ALICE))
+        assert (status, code) == (503, "UNAVAILABLE") and "127.0.0.1:1" in message
+    finally:
+        dead.shutdown()
+        dead.server_close()
+
+
+def test_tls_to_the_service_and_https_to_the_browser(tmp_path: Path) -> None:
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+         "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "2", "-subj",
+         "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True, capture_output=True, timeout=30)
+    store = LabelStore(tmp_path / "labels.sqlite")
+    queue = QueryQueue(store)
+    host = ServiceHost([LabelingServicer(queue, TOKENS, TASK, WebmClips(tmp_path))],
+                       ServerConfig(listen="127.0.0.1:0", tls_cert=str(cert), tls_key=str(key)))
+    web = serve.make_server(host.address, "127.0.0.1:0", tls_ca=str(cert), tls_cert=str(cert),
+                            tls_key=str(key), handler=QuietHandler)
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    try:
+        assert web.url.startswith("https://127.0.0.1:")
+        trusted = ssl.create_default_context(cafile=str(cert))
+        status, _, body = http(web.url + "api/identity", token=BOB, context=trusted)
+        assert (status, json.loads(body)["labeller_id"]) == (200, "bob")
+        with pytest.raises(OSError):  # plain HTTP is not served
+            urllib.request.urlopen(web.url.replace("https", "http") + "api/identity", timeout=5)
+        with pytest.raises(ValueError, match="both"):
+            serve.make_server(host.address, "127.0.0.1:0", tls_cert=str(cert))
+    finally:
+        web.shutdown()
+        web.server_close()
+        host.stop(grace=0.5)
+        queue.close()
+        store.close()
+
+
+# -- the page, in chromium -------------------------------------------------------------------------
+
+def make_driver() -> Any:
+    if not (CHROMIUM.is_file() and CHROMEDRIVER.is_file()):
+        pytest.skip(f"the browser tests need Debian's chromium: {CHROMIUM} or {CHROMEDRIVER} "
+                    "is missing (apt-get install chromium chromium-driver)")
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.options import Options
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        pytest.skip("the browser tests need selenium (pip install selenium)")
+    options = Options()
+    options.binary_location = str(CHROMIUM)  # never Selenium Manager's download
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                "--autoplay-policy=no-user-gesture-required", "--mute-audio",
+                "--window-size=1280,960", "--no-first-run", "--disable-extensions",
+                "--disable-background-networking", "--disable-component-update",
+                "--disable-sync", "--disable-default-apps",
+                "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+                "--disable-backgrounding-occluded-windows"):
+        options.add_argument(arg)
+    service = Service(executable_path=str(CHROMEDRIVER), log_output=subprocess.DEVNULL)
+    return webdriver.Chrome(service=service, options=options)
+
+
+class Page:
+    """One browser signed in (or not) to the labeller."""
+
+    def __init__(self, driver: Any, url: str) -> None:
+        self.driver = driver
+        self.url = url
+        self.shown: list[str] = []  # every query id this page presented
+
+    def js(self, script: str, *args: Any) -> Any:
+        return self.driver.execute_script(script, *args)
+
+    def el(self, element_id: str) -> Any:
+        from selenium.webdriver.common.by import By
+
+        return self.driver.find_element(By.ID, element_id)
+
+    def text(self, element_id: str) -> str:
+        return self.js("return document.getElementById(arguments[0]).textContent",
+                       element_id)
+
+    def visible(self, element_id: str) -> bool:
+        return bool(self.el(element_id).is_displayed())
+
+    @property
+    def state(self) -> str:
+        return self.js("return document.body.dataset.state")
+
+    def ready_query(self) -> str | None:
+        """The query shown with both clips loaded, or None."""
+        q = self.js("return document.body.dataset.state === 'ready' ? "
+                    "document.body.dataset.queryId : null")
+        if q and q not in self.shown:
+            self.shown.append(q)
+        return q
+
+    def wait_query(self, timeout: float = 10.0, other_than: str | None = None) -> str:
+        return wait_for(lambda: (q := self.ready_query()) and q != other_than and q,
+                        timeout, "a pair of clips to be shown")
+
+    def times(self) -> list[float]:
+        return self.js("return [...document.querySelectorAll('#pair video')]"
+                       ".map(v => v.currentTime)")
+
+    def assert_playing(self, timeout: float = 8.0) -> None:
+        """Both videos' currentTime advances (they play, not just show a frame)."""
+        seen: list[set[float]] = [set(), set()]
+
+        def advanced() -> bool:
+            for s, t in zip(seen, self.times(), strict=True):
+                s.add(round(t, 3))
+            return all(len(s) >= 4 and max(s) > 0.2 for s in seen)
+
+        wait_for(advanced, timeout, "both videos to play")
+
+    def press(self, key: str) -> None:
+        from selenium.webdriver.common.action_chains import ActionChains
+
+        ActionChains(self.driver).send_keys(key).perform()
+
+    def sign_in(self, token: str) -> None:
+        self.driver.get(self.url)
+        wait_for(lambda: self.visible("signin"), 10, "the sign-in form")
+        box = self.el("token")
+        box.clear()
+        box.send_keys(token)
+        self.el("signin-button").click()
+
+
+def keys() -> dict[str, tuple[str, Choice]]:
+    from selenium.webdriver.common.keys import Keys
+
+    return {"left": (Keys.ARROW_LEFT, Choice.LEFT), "right": (Keys.ARROW_RIGHT, Choice.RIGHT),
+            "up": (Keys.ARROW_UP, Choice.TIE), "down": (Keys.ARROW_DOWN, Choice.INCOMPARABLE)}
+
+
+@pytest.fixture(scope="module")
+def browsers() -> Iterator[Callable[[], Any]]:
+    made: list[Any] = []
+
+    def make() -> Any:
+        made.append(make_driver())
+        return made[-1]
+
+    yield make
+    for driver in made:
+        driver.quit()
+
+
+@pytest.fixture(scope="module")
+def alice(env: Env, browsers: Callable[[], Any]) -> Page:
+    return Page(browsers(), env.url)
+
+
+def signed_in(page: Page, token: str, name: str) -> Page:
+    if page.state in (None, "signin") or name not in page.text("who"):
+        page.sign_in(token)
+        wait_for(lambda: name in page.text("who"), 10, f"{name} to be signed in")
+    return page
+
+
+def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
+    alice.sign_in("not-a-token-of-this-run")
+    wait_for(lambda: alice.visible("signin-error"), 10, "the sign-in error")
+    assert "UNAUTHENTICATED" in alice.text("signin-error")
+    assert "unknown token" in alice.text("signin-error")
+    alice.sign_in(ORACLE)
+    wait_for(lambda: "oracle-role" in alice.text("signin-error"), 10, "the oracle refusal")
+
+    alice.sign_in(ALICE)
+    wait_for(lambda: "alice" in alice.text("who"), 10, "alice to be signed in")
+    assert alice.js("return sessionStorage.getItem('prefdist.labeller.token')") == ALICE
+    offered = env.offer(4)
+    expected: dict[str, Choice] = {}
+    for i, (key, choice) in enumerate(keys().values()):
+        qid = alice.wait_query()
+        assert qid == offered[i]  # oldest first
+        assert alice.text("task-text") == TASK.instructions
+        assert "pendulum" in alice.text("task-name")
+        alice.assert_playing()
+        if i == 0:
+            # Both start together and restart together once the longer clip has ended.
+            wait_for(lambda: int(alice.js("return document.body.dataset.loops") or 0) >= 1,
+                     8, "the pair to loop")
+            alice.assert_playing()
+            if shot := os.environ.get("PREFDIST_LABELLER_SCREENSHOT"):
+                alice.driver.save_screenshot(shot)
+        alice.press(key)
+        expected[qid] = choice
+        env.wait_labelled([qid])
+        wait_for(lambda: "Saved" in alice.text("message"), 5, "the confirmation")
+    labels = env.wait_labelled(offered)
+    assert {q: r.choice for q, r in labels.items()} == expected
+    assert {r.labeller for r in labels.values()} == {"alice"}
+    assert {r.source for r in labels.values()} == {"human"}
+    assert len({r.request_id for r in labels.values()}) == 4
+    # Progress: this session's labels, and the service's count of hers.
+    assert alice.text("session-count") == "4"
+    wait_for(lambda: alice.text("my-count") == str(sum(
+        r.labeller == "alice" for r in env.store.comparisons())), 5, "her label count")
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+
+
+def test_a_lost_reply_is_retried_with_the_same_request_id(env: Env, alice: Page) -> None:
+    signed_in(alice, ALICE, "alice")
+    QuietHandler.label_requests.clear()
+    # Chromium itself may resend a request whose reused connection closed with no reply,
+    # but never one with a reply cut short: the page must retry at least once.
+    QuietHandler.lose_label_replies[:] = ["empty", "cut"]
+    (qid,) = env.offer(1)
+    assert alice.wait_query() == qid
+    alice.press(keys()["right"][0])
+    wait_for(lambda: "already stored" in alice.text("message"), 15, "the retried label")
+    label = env.wait_labelled([qid])[qid]
+    assert label.choice == Choice.RIGHT
+    sent = [r for r in QuietHandler.label_requests if r["query_id"] == qid]
+    assert len(sent) == 3 and not QuietHandler.lose_label_replies
+    assert {r["request_id"] for r in sent} == {label.request_id}
+    assert sum(r.query_id == qid for r in env.store.comparisons()) == 1
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+
+
+def test_waiting_state_clears_by_itself_when_a_query_is_offered(env: Env, alice: Page) -> None:
+    signed_in(alice, ALICE, "alice")
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+    assert alice.visible("waiting") and not alice.visible("pair")
+    assert "waiting for the agent" in alice.text("waiting")
+    alice.js("window.__noReload = true")
+    time.sleep(0.5)
+    assert alice.state == "waiting"
+    (qid,) = env.offer(1)
+    assert alice.wait_query(timeout=5) == qid  # the long poll wakes up
+    assert not alice.visible("waiting") and alice.visible("pair")
+    assert alice.js("return window.__noReload") is True
+    alice.assert_playing()
+    alice.press(keys()["down"][0])
+    assert env.wait_labelled([qid])[qid].choice == Choice.INCOMPARABLE
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+
+
+def test_a_reload_keeps_the_sign_in_and_gives_the_pair_back(env: Env, alice: Page) -> None:
+    signed_in(alice, ALICE, "alice")
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+    (qid,) = env.offer(1)
+    assert alice.wait_query(timeout=5) == qid
+    alice.driver.refresh()
+    # Signed in still, and shown the same pair: its lease went back when the page went away.
+    assert alice.wait_query(timeout=10) == qid
+    assert "alice" in alice.text("who")
+    alice.press(keys()["left"][0])
+    assert env.wait_labelled([qid])[qid].choice == Choice.LEFT
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+
+
+def test_a_clip_that_cannot_be_fetched_is_shown_released_and_skipped(env: Env,
+                                                                    alice: Page) -> None:
+    signed_in(alice, ALICE, "alice")
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+    # Offered while the page waits: the page leases the broken one (the oldest) first.
+    broken_clip = None
+
+    def offer_broken() -> str:
+        nonlocal broken_clip
+        env.n += 1
+        left, right = f"L{env.n}", f"R{env.n}"
+        broken_clip = env.clips.render(left, FRAMES[0]).clip_id
+        env.clips.render(right, FRAMES[1])
+        env.clips.forget(broken_clip)
+        query = env.queue.offer(segment(left, 0.0), segment(right, 0.0))
+        env.queue.mark_ready(query.id)
+        return query.id
+
+    broken = offer_broken()
+    wait_for(lambda: "NOT_FOUND" in alice.text("error"), 10, "the clip error")
+    assert broken[:12] in alice.text("error") and "does not exist" in alice.text("error")
+    (good,) = env.offer(1)
+    assert alice.wait_query(timeout=15) == good
+    # The broken query went back to the pool: only the shown one is leased.
+    wait_for(lambda: env.queue.counts().leased == 1, 5, "the broken query to be released")
+    env.clips.restore(broken_clip)
+    alice.press(keys()["left"][0])
+    env.wait_labelled([good])
+    # Once its clip is back, the skipped query comes round again.
+    assert alice.wait_query(timeout=15, other_than=good) == broken
+    alice.press(keys()["up"][0])
+    assert env.wait_labelled([broken])[broken].labeller == "alice"
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+
+
+def test_two_labellers_never_get_the_same_query(env: Env, alice: Page,
+                                                browsers: Callable[[], Any]) -> None:
+    signed_in(alice, ALICE, "alice")
+    bob = signed_in(Page(browsers(), env.url), BOB, "bob")
+    for page in (alice, bob):
+        wait_for(lambda p=page: p.state == "waiting", 10, "the waiting state")
+        page.shown.clear()
+    offered = env.offer(8)
+    errors: list[BaseException] = []
+
+    def label(page: Page, key: str) -> None:
+        try:
+            pressed: set[str] = set()
+            deadline = time.monotonic() + 40
+            while not set(offered) <= set(env.labels()) and time.monotonic() < deadline:
+                q = page.ready_query()
+                if q and q not in pressed:
+                    pressed.add(q)
+                    page.press(key)
+                time.sleep(0.05)
+        except BaseException as e:  # reported by the test's thread
+            errors.append(e)
+
+    k = keys()
+    threads = [threading.Thread(target=label, args=(alice, k["left"][0])),
+               threading.Thread(target=label, args=(bob, k["right"][0]))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    labels = env.wait_labelled(offered, timeout=1)
+    by = {name: {q for q, r in labels.items() if r.labeller == name} for name in ("alice", "bob")}
+    assert by["alice"] and by["bob"], by
+    assert by["alice"].isdisjoint(by["bob"]) and by["alice"] | by["bob"] == set(offered)
+    assert set(alice.shown).isdisjoint(bob.shown)  # never even shown to both
+    assert all(labels[q].choice == Choice.LEFT for q in by["alice"])
+    assert all(labels[q].choice == Choice.RIGHT for q in by["bob"])
+    assert sum(r.query_id in offered for r in env.store.comparisons()) == len(offered)

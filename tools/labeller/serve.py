@@ -1,0 +1,504 @@
+"""The web labeller: a page for people to compare two clips, served over a LabelingService.
+
+::
+
+    python tools/labeller/serve.py --target HOST:PORT [--listen 127.0.0.1:8080] \\
+        [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem]
+
+It is a plain gRPC client of the public API (``proto/prefdist/v1/labeling.proto``) and holds
+nothing of its own: every browser request carries the labeller's token in an
+``Authorization: Bearer <token>`` header, and is forwarded as one LabelingService call with
+that token as the call's bearer token. The server never stores a token and has none of its
+own, so it can do exactly what the token's owner may do, and runs anywhere that can reach
+the service (another machine than training). gRPC status codes become HTTP status codes,
+with the service's message in the JSON body ``{"error": {"code": "NOT_FOUND", "message":
+...}}``.
+
+Endpoints (all but the static files need the header):
+
+=======================  ==================  =================================================
+``GET /``                                    the page (``static/``)
+``GET /api/identity``    GetIdentity         ``{"labeller_id", "role"}``
+``POST /api/lease``      LeaseQuery          body ``{"wait_s": 20}`` (a long poll, capped at
+                                             25 s); ``{"query": {...} | null, ...}``
+``GET /api/clip/ID``     GetClip             the clip's bytes, checked against its SHA-256
+``POST /api/label``      SubmitLabel         body ``{"query_id", "choice", "request_id"}``,
+                                             choice ``left|right|tie|incomparable``
+``POST /api/release``    ReleaseLease        body ``{"query_id"}``
+``GET /api/stats``       GetStatistics and   counts of the pool and of the caller's labels;
+                         WatchQueries        ``available``: what the caller could lease now
+=======================  ==================  =================================================
+
+Only the Python standard library's ``http.server`` and ``grpcio``/``protobuf`` are needed,
+with the generated code in ``prefdist/v1`` (imported from this checkout when ``prefdist`` is
+not installed; it pulls in nothing else of prefdist).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import re
+import select
+import signal
+import socket
+import ssl
+import sys
+import threading
+from collections.abc import Callable
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+from urllib.parse import unquote, urlsplit
+
+import grpc
+from google.protobuf import duration_pb2
+
+try:
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+except ImportError:  # run from a checkout without installing prefdist
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+STATIC = Path(__file__).resolve().parent / "static"
+PAGES = {"/": ("index.html", "text/html; charset=utf-8"),
+         "/index.html": ("index.html", "text/html; charset=utf-8"),
+         "/static/app.js": ("app.js", "text/javascript; charset=utf-8"),
+         "/static/style.css": ("style.css", "text/css; charset=utf-8")}
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024  # the service's own limit
+MAX_BODY_BYTES = 64 * 1024
+MAX_LEASE_WAIT_S = 25.0  # below the service's 30 s cap and most proxies' idle timeouts
+CALL_TIMEOUT_S = 15.0
+CLIP_TIMEOUT_S = 60.0
+_SECURITY_HEADERS = {
+    "Content-Security-Policy": ("default-src 'self'; media-src 'self' blob:; img-src 'self' "
+                                "data:; object-src 'none'; base-uri 'none'; "
+                                "frame-ancestors 'none'; form-action 'none'"),
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+    "X-Frame-Options": "DENY",
+}
+CHOICES = {"left": pb.CHOICE_LEFT, "right": pb.CHOICE_RIGHT, "tie": pb.CHOICE_TIE,
+           "incomparable": pb.CHOICE_INCOMPARABLE}
+CHOICE_NAMES = {v: k for k, v in CHOICES.items()}
+ROLE_NAMES = {pb.ROLE_LABELLER: "labeller", pb.ROLE_ORACLE: "oracle", pb.ROLE_ADMIN: "admin"}
+
+# gRPC status -> HTTP status, as grpc-gateway maps them (google.rpc.Code's documented
+# HTTP equivalents). The page decides on the gRPC code, which the body always carries.
+HTTP_STATUS = {
+    grpc.StatusCode.INVALID_ARGUMENT: 400,
+    grpc.StatusCode.FAILED_PRECONDITION: 400,
+    grpc.StatusCode.OUT_OF_RANGE: 400,
+    grpc.StatusCode.UNAUTHENTICATED: 401,
+    grpc.StatusCode.PERMISSION_DENIED: 403,
+    grpc.StatusCode.NOT_FOUND: 404,
+    grpc.StatusCode.ALREADY_EXISTS: 409,
+    grpc.StatusCode.ABORTED: 409,
+    grpc.StatusCode.RESOURCE_EXHAUSTED: 429,
+    grpc.StatusCode.CANCELLED: 499,
+    grpc.StatusCode.UNKNOWN: 500,
+    grpc.StatusCode.INTERNAL: 500,
+    grpc.StatusCode.DATA_LOSS: 500,
+    grpc.StatusCode.UNIMPLEMENTED: 501,
+    grpc.StatusCode.UNAVAILABLE: 503,
+    grpc.StatusCode.DEADLINE_EXCEEDED: 504,
+}
+_PRINTABLE = re.compile(r"[\x20-\x7e]*")
+RPC_OF = {"/api/identity": "GetIdentity", "/api/lease": "LeaseQuery", "/api/clip": "GetClip",
+          "/api/label": "SubmitLabel", "/api/release": "ReleaseLease",
+          "/api/stats": "GetStatistics"}
+
+
+class HttpError(Exception):
+    """An answer of this server's own (bad HTTP request, bad upstream reply)."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(message)
+        self.status, self.code, self.message = status, code, message
+
+
+def open_channel(target: str, tls_ca: str | None = None) -> grpc.Channel:
+    """A channel to the LabelingService: plaintext, or TLS checked against the CA in the
+    PEM file ``tls_ca``. It carries no credentials of its own: tokens go on each call."""
+    options = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+               ("grpc.max_send_message_length", MAX_MESSAGE_BYTES)]
+    if tls_ca is None:
+        return grpc.insecure_channel(target, options=options)
+    try:
+        ca = Path(tls_ca).read_bytes()
+    except OSError as e:
+        raise ValueError(f"cannot read the TLS CA certificate {tls_ca}: {e}") from None
+    return grpc.secure_channel(target, grpc.ssl_channel_credentials(root_certificates=ca),
+                               options=options)
+
+
+def _seconds(d: duration_pb2.Duration) -> float:
+    return d.ToNanoseconds() / 1e9
+
+
+def clip_json(c: pb.Clip) -> dict[str, Any]:
+    return {"clip_id": c.clip_id, "segment_id": c.segment_id, "media_type": c.media_type,
+            "width": c.width, "height": c.height, "fps": c.fps, "frames": c.frames,
+            "size_bytes": c.size_bytes, "sha256": c.sha256, "steps": c.steps}
+
+
+def lease_json(r: pb.LeaseQueryResponse) -> dict[str, Any]:
+    if not r.HasField("query"):
+        return {"query": None, "retry_after_s": _seconds(r.retry_after)}
+    q = r.query
+    return {"query": {"query_id": q.query_id, "left": clip_json(q.left),
+                      "right": clip_json(q.right),
+                      "task": {"name": q.task.name, "env_id": q.task.env_id,
+                               "instructions": q.task.instructions},
+                      "created_at": q.created_at.ToNanoseconds() / 1e9},
+            "lease_expires_at": r.lease_expires_at.ToNanoseconds() / 1e9}
+
+
+def label_json(r: pb.SubmitLabelResponse) -> dict[str, Any]:
+    lab = r.label
+    return {"label": {"seq": lab.seq, "query_id": lab.query_id, "request_id": lab.request_id,
+                      "choice": CHOICE_NAMES.get(lab.choice, str(lab.choice)),
+                      "labeller_id": lab.labeller_id,
+                      "created_at": lab.created_at.ToNanoseconds() / 1e9},
+            "duplicate": r.duplicate}
+
+
+class LabellerServer(ThreadingHTTPServer):
+    """The HTTP server; ``stub`` is its only link to the service."""
+
+    daemon_threads = True
+
+    def __init__(self, listen: tuple[str, int], channel: grpc.Channel, target: str,
+                 handler: type[BaseHTTPRequestHandler] | None = None,
+                 ssl_context: ssl.SSLContext | None = None) -> None:
+        self.channel = channel
+        self.target = target
+        self.stub = pb_grpc.LabelingServiceStub(channel)
+        self.ssl_context = ssl_context
+        super().__init__(listen, handler or Handler)
+
+    @property
+    def url(self) -> str:
+        host, port = self.server_address[:2]
+        return f"{'https' if self.ssl_context else 'http'}://{host}:{port}/"
+
+    def finish_request(self, request: Any, client_address: Any) -> None:
+        # In the connection's own thread: a slow TLS handshake holds up nobody else.
+        if self.ssl_context is not None:
+            request.settimeout(Handler.timeout)
+            request = self.ssl_context.wrap_socket(request, server_side=True)
+        super().finish_request(request, client_address)
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        error = sys.exc_info()[1]
+        if isinstance(error, (ssl.SSLError, ConnectionError, TimeoutError)):
+            # A failed handshake (e.g. plain HTTP sent to HTTPS), a client gone: one line.
+            sys.stderr.write(f"{client_address[0]} - connection dropped: {error}\n")
+            return
+        super().handle_error(request, client_address)
+
+    def server_close(self) -> None:
+        super().server_close()
+        self.channel.close()
+
+
+class Handler(BaseHTTPRequestHandler):
+    server: LabellerServer
+    protocol_version = "HTTP/1.1"
+    server_version = "prefdist-labeller"
+    sys_version = ""
+    timeout = 120  # idle keep-alive connections close after this
+
+    # -- plumbing ------------------------------------------------------------------------
+    def log_message(self, format: str, *args: Any) -> None:
+        # The request line and status only: never headers, so never a token.
+        sys.stderr.write(f"{self.address_string()} - {format % args}\n")
+
+    def _send(self, status: int, body: bytes, content_type: str,
+              headers: dict[str, str] | None = None) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", content_type)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        for k, v in {**_SECURITY_HEADERS, **(headers or {})}.items():
+            self.send_header(k, v)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _json(self, status: int, obj: Any) -> None:
+        self._send(status, json.dumps(obj).encode(), "application/json")
+
+    def _error(self, status: int, code: str, message: str) -> None:
+        self._json(status, {"error": {"code": code, "message": message}})
+
+    def _rpc_error(self, method: str, e: grpc.RpcError) -> None:
+        code = e.code() if hasattr(e, "code") else grpc.StatusCode.UNKNOWN
+        details = (e.details() if hasattr(e, "details") else None) or "(no message)"
+        if code == grpc.StatusCode.UNAVAILABLE:
+            details = (f"the labelling service at {self.server.target} is unavailable "
+                       f"(shutting down or unreachable): {details}")
+        self._error(HTTP_STATUS.get(code, 500), code.name, f"{method}: {details}")
+
+    def _metadata(self) -> tuple[tuple[str, str], ...]:
+        """The browser's Authorization header, forwarded as is (the service judges it)."""
+        header = self.headers.get("Authorization")
+        if header is None:
+            return ()
+        if not _PRINTABLE.fullmatch(header):
+            raise HttpError(400, "INVALID_ARGUMENT",
+                            "the Authorization header must be printable ASCII")
+        return (("authorization", header),)
+
+    def _body(self) -> dict[str, Any]:
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            raise HttpError(400, "INVALID_ARGUMENT", "bad Content-Length") from None
+        if length > MAX_BODY_BYTES:
+            raise HttpError(413, "RESOURCE_EXHAUSTED", "request body too large")
+        raw = self.rfile.read(length) if length > 0 else b"{}"
+        try:
+            body = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise HttpError(400, "INVALID_ARGUMENT", "the request body is not JSON") from None
+        if not isinstance(body, dict):
+            raise HttpError(400, "INVALID_ARGUMENT", "the request body must be a JSON object")
+        return body
+
+    def _client_gone(self) -> bool:
+        """Whether the browser closed the connection (during a long poll). While a request
+        is outstanding a browser sends nothing more on its connection, so anything readable
+        is the end of it."""
+        sock = self.connection
+        try:
+            readable, _, _ = select.select([sock], [], [], 0)
+            if not readable:
+                return False
+            if isinstance(sock, ssl.SSLSocket):
+                return True
+            return sock.recv(1, socket.MSG_PEEK) == b""
+        except (OSError, ValueError):
+            return True
+
+    def _dispatch(self, routes: dict[str, Callable[..., None]]) -> None:
+        path = urlsplit(self.path).path
+        try:
+            if path in PAGES and self.command in ("GET", "HEAD"):
+                self.static(*PAGES[path])
+                return
+            if self.command == "GET" and path.startswith("/api/clip/"):
+                path = "/api/clip"
+                self.api_clip(unquote(urlsplit(self.path).path.removeprefix("/api/clip/")))
+                return
+            route = routes.get(path)
+            if route is None:
+                self.close_connection = True  # whatever body it has is unread
+                self._error(404, "NOT_FOUND", f"no {self.command} {path} here")
+                return
+            route()
+        except HttpError as e:
+            self.close_connection = True  # its body may be unread
+            self._error(e.status, e.code, e.message)
+        except grpc.RpcError as e:
+            self._rpc_error(RPC_OF.get(path, path), e)
+        except (BrokenPipeError, ConnectionResetError):
+            self.close_connection = True
+
+    def do_GET(self) -> None:
+        self._dispatch({"/api/identity": self.api_identity, "/api/stats": self.api_stats})
+
+    def do_HEAD(self) -> None:
+        self._dispatch({})
+
+    def do_POST(self) -> None:
+        self._dispatch({"/api/lease": self.api_lease, "/api/label": self.api_label,
+                        "/api/release": self.api_release})
+
+    # -- static files ----------------------------------------------------------------------
+    def static(self, name: str, content_type: str) -> None:
+        self._send(200, (STATIC / name).read_bytes(), content_type)
+
+    # -- API -------------------------------------------------------------------------------
+    def api_identity(self) -> None:
+        r = self.server.stub.GetIdentity(pb.GetIdentityRequest(), metadata=self._metadata(),
+                                         timeout=CALL_TIMEOUT_S)
+        self._json(200, {"labeller_id": r.labeller_id,
+                         "role": ROLE_NAMES.get(r.role, str(r.role))})
+
+    def api_lease(self) -> None:
+        body = self._body()
+        try:
+            wait = float(body.get("wait_s", 0))
+        except (TypeError, ValueError):
+            raise HttpError(400, "INVALID_ARGUMENT", "wait_s must be a number") from None
+        if not 0 <= wait < float("inf"):
+            raise HttpError(400, "INVALID_ARGUMENT", "wait_s must be zero or positive")
+        wait = min(wait, MAX_LEASE_WAIT_S)
+        request = pb.LeaseQueryRequest()
+        request.wait.FromNanoseconds(int(wait * 1e9))
+        md = self._metadata()
+        future = self.server.stub.LeaseQuery.future(request, metadata=md,
+                                                    timeout=wait + CALL_TIMEOUT_S)
+        # A long poll: if the browser goes away (a closed tab, a sign-out), cancel the call so
+        # that no query is leased to nobody; one that was leased all the same goes back.
+        while True:
+            try:
+                response = future.result(timeout=0.25)
+                break
+            except grpc.FutureTimeoutError:
+                if self._client_gone():
+                    if not future.cancel() and future.exception() is None:
+                        self._release_quietly(future.result(), md)
+                    self.close_connection = True
+                    return
+        self._json(200, lease_json(response))
+
+    def _release_quietly(self, response: pb.LeaseQueryResponse,
+                         md: tuple[tuple[str, str], ...]) -> None:
+        if response.HasField("query"):
+            with contextlib.suppress(grpc.RpcError):
+                self.server.stub.ReleaseLease(
+                    pb.ReleaseLeaseRequest(query_id=response.query.query_id), metadata=md,
+                    timeout=CALL_TIMEOUT_S)
+
+    def api_clip(self, clip_id: str) -> None:
+        chunks: list[bytes] = []
+        first: pb.Clip | None = None
+        stream = self.server.stub.GetClip(pb.GetClipRequest(clip_id=clip_id),
+                                          metadata=self._metadata(), timeout=CLIP_TIMEOUT_S)
+        for message in stream:
+            if first is None:
+                first = message.clip
+            chunks.append(message.data)
+        data = b"".join(chunks)
+        if first is None:
+            raise HttpError(502, "DATA_LOSS", f"GetClip: the service sent nothing for clip "
+                            f"{clip_id!r}")
+        if first.sha256 and hashlib.sha256(data).hexdigest() != first.sha256.lower():
+            raise HttpError(502, "DATA_LOSS", f"GetClip: clip {clip_id!r} arrived corrupt "
+                            "(its bytes do not match its SHA-256); lease again")
+        media = first.media_type or "application/octet-stream"
+        if not media.startswith("video/"):  # never let a reply be taken for a page
+            media = "application/octet-stream"
+        self._send(200, data, media, {"X-Clip-Sha256": first.sha256})
+
+    def api_label(self) -> None:
+        body = self._body()
+        choice = CHOICES.get(str(body.get("choice", "")))
+        if choice is None:
+            raise HttpError(400, "INVALID_ARGUMENT",
+                            f"choice must be one of {', '.join(CHOICES)}, got "
+                            f"{body.get('choice')!r}")
+        request = pb.SubmitLabelRequest(query_id=str(body.get("query_id", "")), choice=choice,
+                                        request_id=str(body.get("request_id", "")))
+        r = self.server.stub.SubmitLabel(request, metadata=self._metadata(),
+                                         timeout=CALL_TIMEOUT_S)
+        self._json(200, label_json(r))
+
+    def api_release(self) -> None:
+        body = self._body()
+        r = self.server.stub.ReleaseLease(
+            pb.ReleaseLeaseRequest(query_id=str(body.get("query_id", ""))),
+            metadata=self._metadata(), timeout=CALL_TIMEOUT_S)
+        self._json(200, {"released": r.released})
+
+    def api_stats(self) -> None:
+        md = self._metadata()
+        s = self.server.stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md,
+                                           timeout=CALL_TIMEOUT_S)
+        # WatchQueries' first message: the pool's counts as the caller sees them now (for a
+        # labeller, `available` counts only queries with rendered clips).
+        available = None
+        watch = self.server.stub.WatchQueries(pb.WatchQueriesRequest(), metadata=md,
+                                              timeout=CALL_TIMEOUT_S)
+        try:
+            first = next(watch, None)
+            if first is not None:
+                available = first.available
+        except grpc.RpcError as e:
+            if e.code() != grpc.StatusCode.FAILED_PRECONDITION:  # no clips: leave it out
+                raise
+        finally:
+            watch.cancel()
+        self._json(200, {"pending": s.pending, "leased": s.leased, "labelled": s.labelled,
+                         "offered": s.offered, "labels_per_second": s.labels_per_second,
+                         "available": available,
+                         "labellers": [{"labeller_id": x.labeller_id, "labels": x.labels,
+                                        "leased": x.leased} for x in s.labellers]})
+
+
+def parse_listen(listen: str) -> tuple[str, int]:
+    host, sep, port = listen.rpartition(":")
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ValueError(f"listen address must be HOST:PORT, got {listen!r}")
+    return host.strip("[]"), int(port)
+
+
+def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None = None,
+                tls_cert: str | None = None, tls_key: str | None = None,
+                handler: type[BaseHTTPRequestHandler] | None = None) -> LabellerServer:
+    """Bind the HTTP server (port 0: any free port; see ``server.url``)."""
+    if (tls_cert is None) != (tls_key is None):
+        raise ValueError("HTTPS needs both --tls-cert and --tls-key")
+    context = None
+    if tls_cert is not None:
+        context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        try:
+            context.load_cert_chain(tls_cert, tls_key)
+        except (OSError, ssl.SSLError) as e:
+            raise ValueError(f"cannot load the HTTPS certificate {tls_cert} and key "
+                             f"{tls_key}: {e}") from None
+    address = parse_listen(listen)
+    channel = open_channel(target, tls_ca)
+    try:
+        return LabellerServer(address, channel, target, handler, context)
+    except OSError as e:
+        channel.close()
+        raise ValueError(f"cannot listen on {listen}: {e}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description="Serve the web labeller: a page where people compare pairs of clips, "
+                    "backed by a run's LabelingService (gRPC).")
+    p.add_argument("--target", required=True,
+                   help="HOST:PORT of the run's LabelingService, e.g. 127.0.0.1:50051")
+    p.add_argument("--listen", default="127.0.0.1:8080",
+                   help="HOST:PORT for the page (default 127.0.0.1:8080; port 0: any)")
+    p.add_argument("--tls-ca", help="PEM CA certificate: talk TLS to the service, checked "
+                                    "against it (default: plaintext)")
+    p.add_argument("--tls-cert", help="PEM certificate to serve the page over HTTPS")
+    p.add_argument("--tls-key", help="PEM private key for --tls-cert")
+    args = p.parse_args(argv)
+    try:
+        server = make_server(args.target, args.listen, args.tls_ca, args.tls_cert,
+                             args.tls_key)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    print(f"web labeller on {server.url} for the LabelingService at {args.target}; "
+          "sign in with your labeller token", flush=True)
+    while not stop.wait(1.0):
+        pass
+    server.shutdown()
+    server.server_close()
+    thread.join(timeout=5)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

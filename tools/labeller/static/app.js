@@ -1,0 +1,472 @@
+// The web labeller's page: sign in with a token, then compare pairs of clips.
+//
+// Every request carries the token in an Authorization header; tools/labeller/serve.py
+// forwards it to the run's LabelingService as the call's bearer token. The cycle is the
+// API's: LeaseQuery (a long poll while there is nothing to label) -> GetClip twice ->
+// SubmitLabel with a fresh request id, retried with the same id after a network failure.
+'use strict';
+
+(() => {
+  const TOKEN_KEY = 'prefdist.labeller.token';
+  const COUNT_KEY = 'prefdist.labeller.session-labels';
+  const HELD_KEY = 'prefdist.labeller.held';
+  const LEASE_WAIT_S = 20;
+  const STATS_EVERY_MS = 2000;
+  const ERROR_SHOWN_MS = 15000;
+  const KEYS = {ArrowLeft: 'left', ArrowRight: 'right', ArrowUp: 'tie', ArrowDown: 'incomparable'};
+  const NAMES = {
+    left: 'left is better', right: 'right is better', tie: 'tie', incomparable: "can't tell",
+  };
+
+  const $ = (id) => document.getElementById(id);
+  const videos = [$('left-video'), $('right-video')];
+  const buttons = [...document.querySelectorAll('#controls button')];
+
+  let token = sessionStorage.getItem(TOKEN_KEY);
+  let me = null; // {labeller_id, role}
+  let generation = 0; // bumped at sign-in and sign-out: loops of an older one stop
+  let current = null; // {query, urls}
+  let leaseAbort = null;
+  let statsTimer = null;
+  let loops = 0;
+  let sessionLabels = Number(sessionStorage.getItem(COUNT_KEY) || 0);
+  // Queries this tab holds a lease on, released when the tab goes away or reloads.
+  const held = new Set(JSON.parse(sessionStorage.getItem(HELD_KEY) || '[]'));
+
+  class ApiError extends Error {
+    constructor(status, code, message) {
+      super(message);
+      this.status = status; // 0: no answer (network)
+      this.code = code; // the gRPC status code name, or NETWORK
+    }
+
+    get retryable() {
+      return this.status === 0 || [429, 502, 503, 504].includes(this.status);
+    }
+
+    toString() {
+      return `${this.code}: ${this.message}`;
+    }
+  }
+
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+  const backoff = (n) => Math.min(1000 * 2 ** Math.max(0, n - 1), 10000);
+  const short = (id) => (id.length > 12 ? `${id.slice(0, 12)}…` : id);
+
+  async function api(method, path, body, opts = {}) {
+    const headers = {Authorization: `Bearer ${opts.token || token}`};
+    const init = {method, headers, cache: 'no-store', signal: opts.signal, keepalive: !!opts.keepalive};
+    if (body !== undefined) {
+      headers['Content-Type'] = 'application/json';
+      init.body = JSON.stringify(body);
+    }
+    let resp;
+    try {
+      resp = await fetch(path, init);
+    } catch (e) {
+      if (e.name === 'AbortError') throw e;
+      throw new ApiError(0, 'NETWORK', `no answer from the labeller server (${e.message})`);
+    }
+    if (!resp.ok) {
+      let code = `HTTP_${resp.status}`;
+      let message = resp.statusText || 'the request failed';
+      try {
+        const j = await resp.json();
+        code = j.error.code;
+        message = j.error.message;
+      } catch (_) { /* not one of our JSON errors */ }
+      throw new ApiError(resp.status, code, message);
+    }
+    try {
+      return opts.blob ? await resp.blob() : await resp.json();
+    } catch (e) {
+      if (e.name === 'AbortError') throw e;
+      throw new ApiError(0, 'NETWORK', `the answer was cut off (${e.message})`);
+    }
+  }
+
+  function requestId() {
+    if (crypto.randomUUID) return crypto.randomUUID(); // secure contexts (https, localhost)
+    const b = crypto.getRandomValues(new Uint8Array(16));
+    b[6] = (b[6] & 0x0f) | 0x40;
+    b[8] = (b[8] & 0x3f) | 0x80;
+    const h = [...b].map((x) => x.toString(16).padStart(2, '0')).join('');
+    return `${h.slice(0, 8)}-${h.slice(8, 12)}-${h.slice(12, 16)}-${h.slice(16, 20)}-${h.slice(20)}`;
+  }
+
+  // -- what is shown ----------------------------------------------------------------------
+  function setState(state) {
+    document.body.dataset.state = state;
+    $('waiting').hidden = state !== 'waiting';
+    $('pair').hidden = !['loading', 'ready', 'submitting'].includes(state);
+    $('pair').style.opacity = state === 'loading' ? '0.4' : '';
+    for (const b of buttons) {
+      b.disabled = state !== 'ready';
+      if (state === 'ready') b.classList.remove('chosen');
+    }
+  }
+
+  let messageTimer = null;
+  function showMessage(text, kind = '') {
+    const m = $('message');
+    m.textContent = text;
+    m.className = kind;
+    m.hidden = false;
+    clearTimeout(messageTimer);
+    if (kind !== 'warn') messageTimer = setTimeout(() => { m.hidden = true; }, 5000);
+  }
+
+  let errorTimer = null;
+  function showError(text) {
+    const e = $('error');
+    e.textContent = text;
+    e.hidden = false;
+    clearTimeout(errorTimer);
+    errorTimer = setTimeout(() => { e.hidden = true; }, ERROR_SHOWN_MS);
+  }
+
+  function showTask(task) {
+    $('task-name').textContent = task && task.name ? `— ${task.name} (${task.env_id})` : '';
+    $('task-text').textContent = (task && task.instructions) || '(The run gives no instructions.)';
+  }
+
+  function saveHeld() {
+    sessionStorage.setItem(HELD_KEY, JSON.stringify([...held]));
+  }
+
+  function release(queryId, keepalive = false) {
+    held.delete(queryId);
+    saveHeld();
+    return api('POST', '/api/release', {query_id: queryId}, {keepalive}).catch(() => {});
+  }
+
+  function clearCurrent() {
+    if (current) for (const url of current.urls) URL.revokeObjectURL(url);
+    current = null;
+    for (const v of videos) {
+      v.pause();
+      v.removeAttribute('src');
+      v.load();
+    }
+    delete document.body.dataset.queryId;
+    $('query-id').textContent = '';
+  }
+
+  // -- playing the pair in step -----------------------------------------------------------
+  // Both start together; the shorter clip holds its last frame until the longer one ends,
+  // then both start again.
+  function playBoth() {
+    for (const v of videos) {
+      v.dataset.ended = '';
+      v.currentTime = 0;
+    }
+    Promise.all(videos.map((v) => v.play())).catch((e) => {
+      if (e.name === 'NotAllowedError') {
+        showMessage('Your browser blocked autoplay: click a clip to play both.', 'warn');
+      }
+    });
+  }
+
+  for (const v of videos) {
+    v.addEventListener('ended', () => {
+      v.dataset.ended = '1';
+      if (current && videos.every((x) => x.dataset.ended === '1')) {
+        loops += 1;
+        document.body.dataset.loops = String(loops);
+        playBoth();
+      }
+    });
+    v.addEventListener('click', () => { if (current) playBoth(); });
+  }
+
+  function loadVideo(video, url, side) {
+    return new Promise((resolve, reject) => {
+      const done = (ok, why) => {
+        clearTimeout(timer);
+        video.removeEventListener('loadeddata', onData);
+        video.removeEventListener('error', onError);
+        if (ok) resolve(); else reject(new ApiError(0, 'MEDIA_ERROR', `the ${side} clip cannot be played here (${why})`));
+      };
+      const onData = () => done(true);
+      const onError = () => done(false, video.error ? `media error ${video.error.code}${video.error.message ? `: ${video.error.message}` : ''}` : 'unknown error');
+      const timer = setTimeout(() => done(false, 'it did not load within 15 s'), 15000);
+      video.addEventListener('loadeddata', onData);
+      video.addEventListener('error', onError);
+      video.src = url;
+      video.load();
+    });
+  }
+
+  // -- the labelling cycle ----------------------------------------------------------------
+  async function fetchClip(clip, side) {
+    if (!clip.clip_id) throw new ApiError(0, 'NO_CLIP', `the ${side} clip is not rendered`);
+    try {
+      return await api('GET', `/api/clip/${encodeURIComponent(clip.clip_id)}`, undefined, {blob: true});
+    } catch (e) {
+      if (e instanceof ApiError) e.message = `the ${side} clip: ${e.message}`;
+      throw e;
+    }
+  }
+
+  // Show a leased query; false when its clips cannot be fetched or played.
+  async function present(query, expiresAt, gen) {
+    current = {query, urls: []};
+    document.body.dataset.queryId = query.query_id;
+    $('query-id').textContent = `query ${query.query_id}`;
+    showTask(query.task);
+    setState('loading');
+    try {
+      const blobs = await Promise.all([fetchClip(query.left, 'left'), fetchClip(query.right, 'right')]);
+      if (gen !== generation) return false;
+      current.urls = blobs.map((b) => URL.createObjectURL(b));
+      [query.left, query.right].forEach((clip, i) => {
+        videos[i].style.aspectRatio = clip.width && clip.height ? `${clip.width} / ${clip.height}` : '';
+      });
+      await Promise.all(videos.map((v, i) => loadVideo(v, current.urls[i], i ? 'right' : 'left')));
+    } catch (e) {
+      if (gen !== generation) return false;
+      if (e.code === 'UNAUTHENTICATED') {
+        signOut(`Signed out: ${e}`);
+        return false;
+      }
+      showError(`Could not show query ${short(query.query_id)}: ${e}. Skipped it (it goes back `
+        + 'to the pool for now); carrying on with the next pair.');
+      clearCurrent();
+      return false;
+    }
+    if (gen !== generation) return false;
+    loops = 0;
+    document.body.dataset.loops = '0';
+    setState('ready');
+    playBoth();
+    if (expiresAt) {
+      const ms = Math.max(0, expiresAt * 1000 - Date.now());
+      setTimeout(() => {
+        if (current && current.query === query && gen === generation) {
+          showMessage('This pair has been open a while: its lease ran out. Your answer still '
+            + 'counts unless someone else has taken the pair meanwhile.', 'warn');
+        }
+      }, ms);
+    }
+    return true;
+  }
+
+  async function labelLoop(gen) {
+    let broken = null; // a query that could not be shown: released once the next is leased
+    let failures = 0; // in a row, for backing off
+    while (gen === generation) {
+      let r;
+      const asked = Date.now();
+      try {
+        leaseAbort = new AbortController();
+        // Ask at once first, and long-poll only once the page shows that it is waiting;
+        // while holding a broken query, never wait: the next one, if any, comes first.
+        const waiting = document.body.dataset.state === 'waiting';
+        const wait = !broken && waiting ? LEASE_WAIT_S : 0;
+        r = await api('POST', '/api/lease', {wait_s: wait}, {signal: leaseAbort.signal});
+      } catch (e) {
+        if (gen !== generation) return;
+        if (e.code === 'UNAUTHENTICATED' || e.code === 'PERMISSION_DENIED') {
+          signOut(`Signed out: ${e}`);
+          return;
+        }
+        failures += 1;
+        showError(`Could not ask for a pair of clips: ${e}. Trying again…`);
+        await sleep(backoff(failures));
+        continue;
+      }
+      if (gen !== generation) {
+        if (r.query) release(r.query.query_id);
+        return;
+      }
+      if (r.query) {
+        held.add(r.query.query_id);
+        saveHeld();
+      }
+      if (broken) {
+        release(broken);
+        broken = null;
+      }
+      if (!r.query) {
+        const longPoll = document.body.dataset.state === 'waiting';
+        setState('waiting');
+        if (failures) await sleep(backoff(failures)); // after a broken query: not at once
+        else if (longPoll && Date.now() - asked < 1000) {
+          await sleep(1000 * Math.max(1, r.retry_after_s || 1)); // it answered without waiting
+        }
+        continue;
+      }
+      if (await present(r.query, r.lease_expires_at, gen)) return; // a label (choose) starts the next round
+      if (gen !== generation) return;
+      broken = r.query.query_id;
+      failures += 1;
+    }
+  }
+
+  async function choose(choice) {
+    if (!current || document.body.dataset.state !== 'ready') return;
+    const gen = generation;
+    const query = current.query;
+    const id = requestId(); // one per label; every retry of it sends the same
+    setState('submitting');
+    const button = buttons.find((b) => b.dataset.choice === choice);
+    if (button) button.classList.add('chosen');
+    let result = null;
+    let failure = null;
+    for (let attempt = 1; ; attempt += 1) {
+      try {
+        result = await api('POST', '/api/label', {query_id: query.query_id, choice, request_id: id});
+        break;
+      } catch (e) {
+        if (gen !== generation) return;
+        if (!e.retryable) {
+          failure = e;
+          break;
+        }
+        showMessage(`Saving your label (${NAMES[choice]}) failed (${e}); retrying with the same `
+          + `request id, attempt ${attempt + 1}…`, 'warn');
+        await sleep(backoff(attempt));
+        if (gen !== generation) return;
+      }
+    }
+    held.delete(query.query_id);
+    saveHeld();
+    if (failure) {
+      if (failure.code === 'UNAUTHENTICATED') {
+        signOut(`Signed out: ${failure}`);
+        return;
+      }
+      showError(`Your label for query ${short(query.query_id)} was not stored: ${failure}. `
+        + 'Moving on to the next pair.');
+      release(query.query_id);
+    } else {
+      sessionLabels += 1;
+      sessionStorage.setItem(COUNT_KEY, String(sessionLabels));
+      $('session-count').textContent = String(sessionLabels);
+      document.body.dataset.lastLabel = `${query.query_id} ${choice}`;
+      showMessage(`✓ Saved: ${NAMES[choice]} (query ${short(query.query_id)}`
+        + `${result.duplicate ? ', already stored' : ''}).`);
+    }
+    clearCurrent();
+    refreshStats();
+    labelLoop(gen);
+  }
+
+  // -- progress -----------------------------------------------------------------------------
+  async function refreshStats() {
+    if (!token || !me) return;
+    try {
+      const s = await api('GET', '/api/stats');
+      const mine = (s.labellers || []).find((l) => l.labeller_id === me.labeller_id);
+      $('my-count').textContent = String(mine ? mine.labels : 0);
+      $('waiting-count').textContent = String(s.pending);
+      $('available-count').textContent = s.available === null ? '–' : String(s.available);
+    } catch (e) {
+      if (e.code === 'UNAUTHENTICATED') signOut(`Signed out: ${e}`);
+      // Anything else shows up in the labelling cycle too; counts just go stale meanwhile.
+    }
+  }
+
+  function statsLoop(gen) {
+    if (gen !== generation) return;
+    refreshStats().finally(() => {
+      statsTimer = setTimeout(() => statsLoop(gen), STATS_EVERY_MS);
+    });
+  }
+
+  // -- signing in and out -------------------------------------------------------------------
+  async function signIn(t) {
+    const who = await api('GET', '/api/identity', undefined, {token: t});
+    if (who.role === 'oracle') {
+      throw new ApiError(403, 'PERMISSION_DENIED', `${who.labeller_id} has an oracle-role token, `
+        + 'which is for programs; sign in with a labeller token');
+    }
+    token = t;
+    me = who;
+    sessionStorage.setItem(TOKEN_KEY, t);
+    generation += 1;
+    $('who').textContent = `Signed in as ${who.labeller_id} (${who.role})`;
+    $('session-count').textContent = String(sessionLabels);
+    $('signin').hidden = true;
+    $('account').hidden = false;
+    $('app').hidden = false;
+    $('signin-error').hidden = true;
+    setState('loading');
+    $('pair').hidden = true;
+    statsLoop(generation);
+    labelLoop(generation);
+  }
+
+  function signOut(why) {
+    generation += 1;
+    if (leaseAbort) leaseAbort.abort();
+    clearTimeout(statsTimer);
+    for (const id of [...held]) release(id);
+    clearCurrent();
+    token = null;
+    me = null;
+    sessionStorage.removeItem(TOKEN_KEY);
+    sessionLabels = 0; // a new sign-in is a new session (a reload is not)
+    sessionStorage.removeItem(COUNT_KEY);
+    setState('signin');
+    $('app').hidden = true;
+    $('account').hidden = true;
+    $('signin').hidden = false;
+    const err = $('signin-error');
+    err.textContent = why || '';
+    err.hidden = !why;
+    $('token').value = '';
+    $('token').focus();
+  }
+
+  $('signin-form').addEventListener('submit', async (ev) => {
+    ev.preventDefault();
+    const t = $('token').value.trim();
+    if (!t) return;
+    $('signin-button').disabled = true;
+    try {
+      await signIn(t);
+    } catch (e) {
+      const err = $('signin-error');
+      err.textContent = `Sign-in failed: ${e}`;
+      err.hidden = false;
+    } finally {
+      $('signin-button').disabled = false;
+    }
+  });
+  $('signout').addEventListener('click', () => signOut(''));
+
+  for (const b of buttons) b.addEventListener('click', () => choose(b.dataset.choice));
+  document.addEventListener('keydown', (ev) => {
+    const choice = KEYS[ev.key];
+    if (!choice || ev.altKey || ev.ctrlKey || ev.metaKey || ev.shiftKey) return;
+    if (ev.target instanceof HTMLInputElement || $('app').hidden) return;
+    ev.preventDefault();
+    if (!ev.repeat) choose(choice);
+  });
+
+  // A closed or reloaded tab gives its leases back (a lease would otherwise keep the query
+  // from everyone, this labeller included, until it runs out).
+  window.addEventListener('pagehide', () => {
+    if (!token) return;
+    for (const id of held) {
+      api('POST', '/api/release', {query_id: id}, {keepalive: true}).catch(() => {});
+    }
+  });
+
+  async function start() {
+    if (!token) {
+      signOut('');
+      return;
+    }
+    const t = token;
+    await Promise.all([...held].map((id) => release(id)));
+    try {
+      await signIn(t);
+    } catch (e) {
+      signOut(`Sign-in failed: ${e}`);
+    }
+  }
+
+  start();
+})();
