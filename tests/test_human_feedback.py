@@ -77,3 +77,63 @@ def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) ->
     assert human["true_return_final"] > in_process["true_return_final"] - 0.2 * gap, (
         human, in_process, random_return)
     assert human["heldout_accuracy"] > 0.75
+
+
+def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) -> None:
+    """The human path without the oracle: a labeller-role token leases queries whose clips
+    the run rendered, fetches both WebM clips, and answers; RL starts once it has."""
+    import threading
+
+    import grpc
+
+    from prefdist.render.encode import decode_webm
+    from prefdist.runtime.run import Run, RunConfig
+    from prefdist.services.auth import metadata
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+    tokens = tmp_path / "tokens.json"
+    tokens.write_text(json.dumps({"tokens": [
+        {"token": "h" * 32, "labeller": "hana", "role": "labeller"}]}))
+    config = RunConfig(task="pendulum", feedback="human", steps=6000, labels=12,
+                       listen="127.0.0.1:0", tokens_file=str(tokens), pretrain_epochs=5)
+    run = Run(config, tmp_path / "run")
+    summary: dict = {}
+    # A daemon: a failed assertion must not leave pytest waiting on a run that waits for labels.
+    thread = threading.Thread(target=lambda: summary.update(run.run()), daemon=True)
+    thread.start()
+    try:
+        wait_for_services = time.monotonic() + 60
+        while run.services is None:
+            assert time.monotonic() < wait_for_services and thread.is_alive()
+            time.sleep(0.1)
+        channel = grpc.insecure_channel(run.services["address"])
+        stub = pb_grpc.LabelingServiceStub(channel)
+        md = metadata("h" * 32)
+        answered = 0
+        while thread.is_alive() and answered < 12:
+            reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait={"seconds": 2}), metadata=md,
+                                    timeout=10)
+            if not reply.HasField("query"):
+                continue
+            query = reply.query
+            assert "pendulum should be pointing approximately up" in query.task.instructions
+            for clip in (query.left, query.right):
+                assert not clip.HasField("true_return")  # people never see the true reward
+                data = b"".join(c.data for c in stub.GetClip(
+                    pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=10))
+                decoded = decode_webm(data)
+                assert len(data) == clip.size_bytes and len(decoded.frames) == clip.frames > 0
+            stub.SubmitLabel(pb.SubmitLabelRequest(query_id=query.query_id,
+                                                   choice=pb.CHOICE_LEFT,
+                                                   request_id=f"hana-{answered}"),
+                             metadata=md, timeout=10)
+            answered += 1
+        channel.close()
+    finally:
+        thread.join(timeout=120)
+    assert not thread.is_alive() and summary["env_steps"] >= 6000
+    with LabelStore(tmp_path / "run" / "labels.sqlite") as store:
+        records = store.comparisons()
+    assert len(records) == answered >= 3  # at least the initial queries
+    assert {(r.labeller, r.source) for r in records} == {("hana", "human")}

@@ -207,16 +207,21 @@ class RewardModelRole:
         self.last_fit: FitStats | None = None
         self.spec = spec
         self._host: Any = None  # the gRPC services, once serve() started them
+        self._renderer: Any = None
+        self._clip_store: Any = None
         self._published: Any = None
         self._board: Any = None
 
     # -- public services ---------------------------------------------------------------------
-    def serve(self, server: Any, tokens: Any, task: Any, run_status: Mapping[str, Any]
-              ) -> str:
+    def serve(self, server: Any, tokens: Any, task: Any, run_status: Mapping[str, Any],
+              clips: Mapping[str, Any] | None = None) -> str:
         """Serve LabelingService, RewardModelService and TrainerService from this process,
         which owns the queue and the model, so no call crosses a process boundary. Returns
         the address bound. ``server`` is a ServerConfig, ``tokens`` a TokenTable and ``task``
-        a TaskDescription (:mod:`prefdist.services`)."""
+        a TaskDescription (:mod:`prefdist.services`). With ``clips`` (``root``: the clip
+        store's directory, ``spec``: the TaskSpec, ``depth``: queries to keep rendered
+        ahead, ``codecs``) a renderer thread renders the offered queries' clips, so that
+        labeller-role callers can label."""
         from prefdist.services.labeling import LabelingServicer
         from prefdist.services.reward_model import PublishedModel, RewardModelServicer
         from prefdist.services.server import ServiceHost
@@ -230,14 +235,34 @@ class RewardModelRole:
         with self._lock:
             if self.model.version > 0:
                 self._publish()
+        clip_store, reason = None, "this run renders no clips (started without --feedback human)"
+        if clips is not None:
+            clip_store, reason = self._start_renderer(clips)
         self._host = ServiceHost([
-            LabelingServicer(self.queue, tokens, task,
-                             no_clips_reason="clip rendering is not built yet (a labeller "
-                             "needs clips; use an oracle-role token with `prefdist oracle`)"),
+            LabelingServicer(self.queue, tokens, task, clips=clip_store,
+                             no_clips_reason=reason),
             RewardModelServicer(self._published, tokens),
             TrainerServicer(self._board, tokens),
         ], server)
         return str(self._host.address)
+
+    def _start_renderer(self, clips: Mapping[str, Any]) -> tuple[Any, str]:
+        """The clip store and its renderer thread; (None, why) if clips cannot be rendered
+        here (then only oracle-role callers can label, and labellers are told why)."""
+        from prefdist.render.clip_store import ClipStore
+        from prefdist.render.renderer import ClipRenderer
+
+        store = ClipStore(clips["root"])
+        renderer = ClipRenderer(self.store, store, clips["spec"], self.queue,
+                                depth=int(clips.get("depth", 4)),
+                                codecs=tuple(clips.get("codecs", ("VP80", "VP90"))))
+        if not renderer.check():
+            renderer.close()
+            store.close()
+            return None, str(renderer.error)
+        renderer.start()
+        self._renderer, self._clip_store = renderer, store
+        return store, ""
 
     def _publish(self) -> None:
         """Hand the new weights to the RewardModelService (the caller holds the lock)."""
@@ -391,6 +416,10 @@ class RewardModelRole:
         if self._host is not None:
             self._host.stop()
             self._host = None
+        if self._renderer is not None:
+            self._renderer.close()
+            self._clip_store.close()
+            self._renderer = self._clip_store = None
         self._stop.set()
         if self._thread is not None:
             self._thread.join()

@@ -60,6 +60,7 @@ PLACEMENTS = ("local", "ray")
 WORKER_RESTART_SECONDS = 120.0
 DEFAULT_LISTEN = f"{DEFAULT_HOST}:50051"
 SERVICES_FILE = "services.json"
+CLIPS_DIR = "clips"
 TOKENS_FILE = "tokens.json"
 
 
@@ -104,6 +105,7 @@ class RunConfig:
     # With human feedback, RL starts only once the initial queries are answered (the paper's
     # pretraining); False starts at once and fits on labels as they come.
     wait_for_initial_labels: bool = True
+    render_depth: int = 4  # queries kept rendered ahead of human labellers
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -123,6 +125,8 @@ class RunConfig:
             raise ValueError(f"labels_per_query must be >= 1, got {self.labels_per_query}")
         if self.labels_per_query > 1 and self.feedback != "human":
             raise ValueError("labels_per_query > 1 (overlapping labels) needs --feedback human")
+        if self.render_depth < 1:
+            raise ValueError(f"render_depth must be >= 1, got {self.render_depth}")
         if self.lease_seconds <= 0:
             raise ValueError(f"lease_seconds must be positive, got {self.lease_seconds}")
         if self.listen and self.feedback == "true-reward":
@@ -184,7 +188,7 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
 RESUME_SETTINGS = ("steps", "labels", "checkpoint_every", "fit_rounds_per_update",
                    "fit_epochs_per_round", "placement", "address", "workers", "worker_cpus",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
-                   "lease_seconds", "wait_for_initial_labels")
+                   "lease_seconds", "wait_for_initial_labels", "render_depth")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:
@@ -501,8 +505,10 @@ class Run:
                                instructions_for(self.task.env_id))
         status = self._run_status({"env_steps": int(resumed["env_steps"]) if resumed else 0},
                                   "pretraining" if resumed is None else "training")
+        clips = ({"root": str(self.run_dir / CLIPS_DIR), "spec": self.task,
+                  "depth": cfg.render_depth} if cfg.feedback == "human" else None)
         address = placement.get([role.call("serve", cfg.server_config(), tokens, task,
-                                           status)])[0]
+                                           status, clips)])[0]
         self.services = {"address": address, "tokens": where, "tls": bool(cfg.tls_cert)}
         atomic_write_bytes(self.run_dir / SERVICES_FILE,
                            lambda f: f.write(json.dumps(self.services, indent=2).encode()))
@@ -514,7 +520,9 @@ class Run:
         if "local" in generated:
             lines.append(f"  your admin token: {generated['local']}")
         if cfg.feedback == "human":
-            lines.append("  clips are not rendered yet, so only oracle-role clients can label")
+            lines.append(f"  label it yourself: python tools/labeller/serve.py --target "
+                         f"{address}, then open http://127.0.0.1:8080/ and sign in with a "
+                         "labeller or admin token")
         self.notice("\n".join(lines))
 
     def _run_status(self, row: dict[str, Any], phase: str) -> dict[str, Any]:
