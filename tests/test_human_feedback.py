@@ -79,6 +79,27 @@ def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) ->
     assert human["heldout_accuracy"] > 0.75
 
 
+def label_one(stub, md, n: int) -> int:
+    """Lease, fetch both clips, check them, answer; 1 if a query was answered."""
+    from prefdist.render.encode import decode_webm
+    from prefdist.v1 import labeling_pb2 as pb
+
+    reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait={"seconds": 2}), metadata=md, timeout=10)
+    if not reply.HasField("query"):
+        return 0
+    query = reply.query
+    assert "pendulum should be pointing approximately up" in query.task.instructions
+    for clip in (query.left, query.right):
+        assert not clip.HasField("true_return")  # people never see the true reward
+        data = b"".join(c.data for c in stub.GetClip(
+            pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=10))
+        decoded = decode_webm(data)
+        assert len(data) == clip.size_bytes and len(decoded.frames) == clip.frames > 0
+    stub.SubmitLabel(pb.SubmitLabelRequest(query_id=query.query_id, choice=pb.CHOICE_LEFT,
+                                           request_id=f"hana-{n}"), metadata=md, timeout=10)
+    return 1
+
+
 def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) -> None:
     """The human path without the oracle: a labeller-role token leases queries whose clips
     the run rendered, fetches both WebM clips, and answers; RL starts once it has."""
@@ -86,10 +107,8 @@ def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) 
 
     import grpc
 
-    from prefdist.render.encode import decode_webm
     from prefdist.runtime.run import Run, RunConfig
     from prefdist.services.auth import metadata
-    from prefdist.v1 import labeling_pb2 as pb
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
     tokens = tmp_path / "tokens.json"
@@ -112,28 +131,18 @@ def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) 
         md = metadata("h" * 32)
         answered = 0
         while thread.is_alive() and answered < 12:
-            reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait={"seconds": 2}), metadata=md,
-                                    timeout=10)
-            if not reply.HasField("query"):
-                continue
-            query = reply.query
-            assert "pendulum should be pointing approximately up" in query.task.instructions
-            for clip in (query.left, query.right):
-                assert not clip.HasField("true_return")  # people never see the true reward
-                data = b"".join(c.data for c in stub.GetClip(
-                    pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=10))
-                decoded = decode_webm(data)
-                assert len(data) == clip.size_bytes and len(decoded.frames) == clip.frames > 0
-            stub.SubmitLabel(pb.SubmitLabelRequest(query_id=query.query_id,
-                                                   choice=pb.CHOICE_LEFT,
-                                                   request_id=f"hana-{answered}"),
-                             metadata=md, timeout=10)
-            answered += 1
+            try:
+                answered += label_one(stub, md, answered)
+            except grpc.RpcError:
+                thread.join(timeout=10)  # the run finished and stopped its services meanwhile
+                if thread.is_alive():
+                    raise
         channel.close()
     finally:
         thread.join(timeout=120)
     assert not thread.is_alive() and summary["env_steps"] >= 6000
     with LabelStore(tmp_path / "run" / "labels.sqlite") as store:
         records = store.comparisons()
-    assert len(records) == answered >= 3  # at least the initial queries
+    # At least the initial queries; a submit cut short by the run's end may still be stored.
+    assert answered >= 3 and answered <= len(records) <= answered + 1
     assert {(r.labeller, r.source) for r in records} == {("hana", "human")}
