@@ -22,8 +22,9 @@ from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
 LEASE_WAIT_S = 5.0
+# CANCELLED too: a server shutting down cancels the calls still in flight.
 _RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
-              grpc.StatusCode.RESOURCE_EXHAUSTED)
+              grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.CANCELLED)
 
 
 class OracleClientError(RuntimeError):
