@@ -160,3 +160,31 @@ class SegmentRecorder:
     def pending_steps(self, env_index: int) -> int:
         """Steps of env ``env_index`` waiting to complete a segment."""
         return len(self._episode(env_index).obs)
+
+
+def random_policy_segments(spec: Any, n: int, seed: int,
+                           max_segments_per_episode: int | None = None) -> list[Segment]:
+    """``n`` segments of the uniformly random policy on ``spec`` (a TaskSpec), from one env
+    running consecutive episodes, with render state: what benchmarks fit and render on."""
+    from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
+    from prefdist.envs.tasks import make_env
+
+    env = make_env(spec, seed=seed)
+    env.action_space.seed(seed)
+    recorder = SegmentRecorder(1, spec.segment_length, hold=False,
+                               max_segments_per_episode=max_segments_per_episode)
+    segments: list[Segment] = []
+    obs, info = env.reset()
+    while len(segments) < n:
+        act = env.action_space.sample()
+        state = info.get(RENDER_STATE_KEY)
+        next_obs, _, terminated, truncated, info = env.step(act)
+        seg = recorder.record(0, obs, act, info[TRUE_REWARD_KEY], state)
+        if seg is not None:
+            segments.append(seg)
+        obs = next_obs
+        if terminated or truncated:
+            recorder.episode_end(0)
+            obs, info = env.reset()
+    env.close()
+    return segments

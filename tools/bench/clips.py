@@ -34,28 +34,11 @@ from prefdist.render.gl import ensure_gl
 
 
 def _collect_mujoco(task: str, n: int, seed: int) -> tuple[Any, list[Any]]:
-    from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
-    from prefdist.envs.recorder import SegmentRecorder
-    from prefdist.envs.tasks import make_env, resolve_task
+    from prefdist.envs.recorder import random_policy_segments
+    from prefdist.envs.tasks import resolve_task
 
     spec = resolve_task(task)
-    env = make_env(spec, seed=seed)
-    recorder = SegmentRecorder(1, spec.segment_length, hold=False, max_segments_per_episode=4)
-    segments = []
-    obs, info = env.reset()
-    while len(segments) < n:
-        act = env.action_space.sample()
-        state = info[RENDER_STATE_KEY]
-        next_obs, _, terminated, truncated, info = env.step(act)
-        seg = recorder.record(0, obs, act, info[TRUE_REWARD_KEY], state)
-        if seg is not None:
-            segments.append(seg)
-        obs = next_obs
-        if terminated or truncated:
-            recorder.episode_end(0)
-            obs, info = env.reset()
-    env.close()
-    return spec, segments
+    return spec, random_policy_segments(spec, n, seed, max_segments_per_episode=4)
 
 
 def bench_mujoco(args: argparse.Namespace) -> dict[str, Any]:

@@ -24,8 +24,7 @@ import time
 import numpy as np
 import torch
 
-from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
-from prefdist.envs.recorder import SegmentRecorder
+from prefdist.envs.recorder import random_policy_segments
 from prefdist.envs.tasks import make_env, resolve_task
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.queries.segments import Segment
@@ -35,25 +34,8 @@ from prefdist.reward.model import RewardModel, RewardNetSpec
 
 def collect(task: str, segment_steps: int, n_segments: int, seed: int) -> list[Segment]:
     """``n_segments`` segments of the uniformly random policy, one env, consecutive episodes."""
-    spec = resolve_task(task, segment_steps=segment_steps)
-    env = make_env(spec, seed=seed)
-    env.action_space.seed(seed)
-    recorder = SegmentRecorder(1, segment_steps, hold=False)
-    segments: list[Segment] = []
-    obs, info = env.reset()
-    while len(segments) < n_segments:
-        act = env.action_space.sample()
-        state = info.get(RENDER_STATE_KEY)
-        next_obs, _, terminated, truncated, info = env.step(act)
-        seg = recorder.record(0, obs, act, info[TRUE_REWARD_KEY], state)
-        if seg is not None:
-            segments.append(seg)
-        obs = next_obs
-        if terminated or truncated:
-            recorder.episode_end(0)
-            obs, info = env.reset()
-    env.close()
-    return segments
+    return random_policy_segments(resolve_task(task, segment_steps=segment_steps), n_segments,
+                                  seed)
 
 
 def _literal(text: str) -> object:
