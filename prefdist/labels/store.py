@@ -539,12 +539,7 @@ class LabelStore:
 
     def get_comparison_by_request(self, request_id: str) -> ComparisonRecord | None:
         """The label stored under ``request_id``, so a server can answer a retry it already took."""
-        with self._connection() as conn:
-            row = conn.execute(
-                f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id = ?",
-                (request_id,),
-            ).fetchone()
-        return None if row is None else _record(row)
+        return self.get_comparisons_by_request([request_id]).get(request_id)
 
     def comparisons(
         self,

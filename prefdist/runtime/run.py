@@ -52,6 +52,7 @@ from prefdist.runtime.checkpoint import (
 from prefdist.runtime.metrics import MetricsLog
 from prefdist.runtime.placement import LocalPlacement, Placement, RayPlacement, WorkerLost
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RewardModelRole, RewardRoleConfig
+from prefdist.services.auth import TokenTable
 from prefdist.services.server import DEFAULT_HOST, ServerConfig
 
 FEEDBACK = ("oracle", "true-reward", "human")
@@ -200,12 +201,6 @@ def rl_preset_for(task: TaskSpec) -> RLPreset:
     return replace(preset, learner=learner)
 
 
-def load_tokens(path: str) -> Any:
-    from prefdist.services.auth import TokenTable
-
-    return TokenTable.from_file(path)
-
-
 def make_placement(config: RunConfig) -> Placement:
     if config.placement == "ray" or config.address:
         return RayPlacement(config.address or None, worker_cpus=config.worker_cpus)
@@ -228,8 +223,8 @@ class Run:
         self.notice = notice or (lambda message: None)
         self.started_at = time.time()
         self.services: dict[str, Any] | None = None  # address and tokens, once serving
-        if config.tokens_file:  # a broken token file fails before anything starts
-            load_tokens(config.tokens_file)
+        # A broken token file fails here, before anything starts.
+        self.tokens = TokenTable.from_file(config.tokens_file) if config.tokens_file else None
         self.task = resolve_task(config.task, **config.task_overrides)
         self.rl = rl_preset_for(self.task)
         self.worker_identities: list[dict[str, Any]] = []
@@ -488,13 +483,13 @@ class Run:
         """Start the public services in the reward model's process; write services.json
         (address, where the tokens are) and say how to connect."""
         from prefdist.envs.instructions import instructions_for
-        from prefdist.services.auth import TOKENS_ENV, TokenTable, generate_tokens
+        from prefdist.services.auth import TOKENS_ENV, generate_tokens
         from prefdist.services.labeling import TaskDescription
 
         cfg = self.config
         generated: dict[str, str] = {}
-        if cfg.tokens_file:
-            tokens, where = load_tokens(cfg.tokens_file), cfg.tokens_file
+        if self.tokens is not None:
+            tokens, where = self.tokens, cfg.tokens_file
         elif os.environ.get(TOKENS_ENV):
             tokens, where = TokenTable.from_env(), f"${TOKENS_ENV}"
         else:

@@ -11,6 +11,7 @@ import math
 
 import gymnasium as gym
 import numpy as np
+from google.protobuf import duration_pb2, timestamp_pb2
 
 from prefdist.v1 import common_pb2 as pb
 
@@ -131,3 +132,17 @@ def space_from_proto(message: pb.Space) -> gym.Space:
         high = np.asarray(box.high, dtype=np.float64).reshape(shape).astype(dtype)
         return gym.spaces.Box(low=low, high=high, shape=shape, dtype=dtype)
     raise ValueError("the Space message has neither box nor discrete set")
+
+
+def timestamp(seconds: float) -> timestamp_pb2.Timestamp:
+    """A Unix time as a protobuf Timestamp."""
+    ts = timestamp_pb2.Timestamp()
+    ts.FromNanoseconds(int(seconds * 1e9))
+    return ts
+
+
+def duration(seconds: float) -> duration_pb2.Duration:
+    """Seconds as a protobuf Duration."""
+    d = duration_pb2.Duration()
+    d.FromNanoseconds(int(seconds * 1e9))
+    return d

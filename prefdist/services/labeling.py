@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import grpc
-from google.protobuf import duration_pb2, timestamp_pb2
 
 from prefdist.labels.choice import Choice
 from prefdist.labels.store import ComparisonRecord
@@ -31,6 +30,7 @@ from prefdist.queries.queue import (
     Submitted,
 )
 from prefdist.services.auth import Identity, Role, TokenTable, caller, requires
+from prefdist.services.convert import duration, timestamp
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
@@ -74,18 +74,6 @@ class TaskDescription:
     name: str
     env_id: str
     instructions: str
-
-
-def timestamp(seconds: float) -> timestamp_pb2.Timestamp:
-    ts = timestamp_pb2.Timestamp()
-    ts.FromNanoseconds(int(seconds * 1e9))
-    return ts
-
-
-def duration(seconds: float) -> duration_pb2.Duration:
-    d = duration_pb2.Duration()
-    d.FromNanoseconds(int(seconds * 1e9))
-    return d
 
 
 def label_message(record: ComparisonRecord) -> pb.Label:

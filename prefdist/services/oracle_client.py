@@ -18,6 +18,7 @@ import grpc
 
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.services.auth import metadata
+from prefdist.services.convert import duration
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
@@ -69,7 +70,7 @@ def run_oracle(channel: grpc.Channel, token: str, oracle: SyntheticOracle, *,
     unreachable_since: float | None = None
     while not stop() and (max_labels is None or report.labels < max_labels):
         try:
-            reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait=_seconds(LEASE_WAIT_S)),
+            reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait=duration(LEASE_WAIT_S)),
                                     metadata=md, timeout=LEASE_WAIT_S + 5.0)
             unreachable_since = None
         except grpc.RpcError as e:
@@ -117,11 +118,3 @@ def _submit(stub: pb_grpc.LabelingServiceStub, md: tuple[tuple[str, str]], query
             if code not in _RETRYABLE or time.monotonic() > deadline:
                 raise OracleClientError(f"SubmitLabel failed ({_details(e)})") from None
             time.sleep(0.2)
-
-
-def _seconds(s: float):  # -> duration_pb2.Duration
-    from google.protobuf import duration_pb2
-
-    d = duration_pb2.Duration()
-    d.FromNanoseconds(int(s * 1e9))
-    return d

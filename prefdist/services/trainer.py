@@ -17,7 +17,7 @@ from typing import Any
 import grpc
 
 from prefdist.services.auth import TokenTable, requires
-from prefdist.services.labeling import timestamp
+from prefdist.services.convert import timestamp
 from prefdist.v1 import trainer_pb2 as pb
 from prefdist.v1 import trainer_pb2_grpc as pb_grpc
 
