@@ -110,6 +110,18 @@ def test_ready_only_leases_skip_queries_without_clips(store: LabelStore) -> None
     queue.close()
 
 
+def test_a_query_made_unready_is_withheld_from_clip_labellers_until_ready_again(
+        store: LabelStore) -> None:
+    queue = make_queue(store)
+    q = queue.offer(seg("a"), seg("b"))
+    queue.mark_ready(q.id)
+    assert queue.mark_unready(q.id) and not queue.mark_unready(q.id)
+    assert queue.lease("human", ready_only=True) is None
+    queue.mark_ready(q.id)
+    assert queue.lease("human", ready_only=True).query == q
+    queue.close()
+
+
 def test_overlapping_labels_come_from_different_labellers(store: LabelStore) -> None:
     queue = make_queue(store, labels_per_query=2)
     q = queue.offer(seg("a"), seg("b"))

@@ -377,7 +377,8 @@ def test_renderer_renders_only_offered_queries_up_to_depth(run: Run) -> None:
     status = renderer.status()
     assert (status.state, status.clips_rendered, status.queries_ready) == ("idle", 6, 2)
 
-    # A ready query's clip turns out corrupt: it is dropped, and drawn again.
+    # A ready query's clip turns out corrupt: it is dropped, the query is unready at once
+    # (nobody else is handed it), and it is drawn again and ready before anything new.
     victim = clips.clip_for(segments[4].id)
     assert victim is not None
     path = clips.root / victim.clip_id[:2] / f"{victim.clip_id}.webm"
@@ -385,9 +386,15 @@ def test_renderer_renders_only_offered_queries_up_to_depth(run: Run) -> None:
     with pytest.raises(ValueError):
         clips.read(victim.clip_id)
     assert clips.clip_for(segments[4].id) is None
+    assert queue.counts(ready_only=True).available == 1
+    other = queue.lease("bob", ready_only=True)
+    assert other is not None and other.query.id != queries[2].id
+    queue.release(other.query.id, "bob")
     renderer.render_pending()
     again = clips.clip_for(segments[4].id)
     assert again is not None and clips.read(again.clip_id)[1]
+    leased = [queue.lease("carol", ready_only=True) for _ in range(3)]
+    assert queries[2].id in {lease.query.id for lease in leased if lease is not None}
     assert not (set(clips.segment_ids()) & {s.id for s in segments[8:]})
     renderer.close()
 

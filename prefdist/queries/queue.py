@@ -223,6 +223,17 @@ class QueryQueue:
                 self._ready.add(query_id)
         self._notify()
 
+    def mark_unready(self, query_id: str) -> bool:
+        """One of the query's clips is gone (found corrupt): clip-needing labellers may not
+        lease it until :meth:`mark_ready` again. A lease already held stays (its holder's
+        clip fetch fails and it gives the lease back). True if it was ready."""
+        with self._lock:
+            was = query_id in self._ready
+            self._ready.discard(query_id)
+        if was:
+            self._notify()
+        return was
+
     def pending_queries(self) -> list[Query]:
         """The queries waiting for labels, oldest first (what a checkpoint keeps)."""
         with self._lock:

@@ -5,8 +5,9 @@ rendering a clip costs a second or more of CPU, so the renderer draws clips only
 queries, oldest first (the order labellers lease them in), and only as many as keep
 ``depth`` queries ready and unleased ahead of the labellers. When both clips of a query are
 in the clip store it calls :meth:`QueryQueue.mark_ready`, which lets labeller-role callers
-lease it. A clip the store later finds corrupt is dropped there, and the renderer draws it
-again on its next pass (the store's listener wakes it).
+lease it. A clip the store later finds corrupt is dropped there; the store's listener tells
+the renderer, which marks the query unready at once (nobody else is handed the broken
+clip) and draws the clip again on its next pass, first of all.
 
 A plain class: :meth:`ClipRenderer.start` runs it on a background thread, which wakes on
 every queue change; :meth:`ClipRenderer.render_pending` does one pass synchronously (tests,
@@ -211,15 +212,17 @@ class ClipRenderer:
             self.clips.mark_labelled(labelled)
 
     def _repair(self) -> None:
-        """Ready queries whose clip the store dropped (corrupt, or deleted by hand): draw it
-        again. They stay leasable meanwhile (the queue cannot un-ready a query), so this
-        comes before rendering ahead."""
+        """Ready queries whose clip the store dropped (corrupt, or deleted by hand): unready
+        them if the listener has not already, draw the clip again and mark them ready. This
+        comes before rendering ahead: a labeller may be waiting for exactly this query."""
         with self._lock:
             ready = [(q, s) for q, s in self._ready.items() if q not in self._skipped]
         for qid, segments in ready:
             if any(self.clips.clip_for(sid) is None for sid in segments):
+                self.queue.mark_unready(qid)
                 log.info("clip renderer: re-rendering a dropped clip of ready query %s", qid)
-                self._render_missing(qid, segments)
+                if self._render_missing(qid, segments):
+                    self.queue.mark_ready(qid)
 
     def _render_query(self, query: Query) -> bool:
         if not self._render_missing(query.id, (query.left_id, query.right_id)):
@@ -287,7 +290,12 @@ class ClipRenderer:
             self._render_seconds += time.perf_counter() - started
 
     def _on_corrupt(self, segment_ids: list[str]) -> None:  # any thread; must be quick
-        self._wake.set()  # the next pass's _repair finds the missing clips
+        dropped = set(segment_ids)
+        with self._lock:
+            hit = [q for q, segs in self._ready.items() if dropped.intersection(segs)]
+        for qid in hit:  # before anyone else leases it with a clip that is gone
+            self.queue.mark_unready(qid)
+        self._wake.set()  # the next pass's _repair draws the clips again
 
     def _on_queue_change(self) -> None:  # any thread; must be quick
         self._wake.set()
