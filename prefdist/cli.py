@@ -58,6 +58,7 @@ def _start(run: Run) -> dict[str, Any] | None:
     """``run.run()``; the errors it raises before touching the run directory (no Ray cluster
     at the address, fewer CPUs than the workers ask for) become one line on stderr and
     None. Anything raised by training itself propagates with its traceback."""
+    from prefdist.runtime.checkpoint import CHECKPOINT_FILE
     from prefdist.runtime.placement import ClusterUnreachable, NotEnoughCapacity
 
     try:
@@ -65,6 +66,14 @@ def _start(run: Run) -> dict[str, Any] | None:
     except (ClusterUnreachable, NotEnoughCapacity) as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return None
+    except KeyboardInterrupt:
+        # The roles were closed on the way out; labels are committed as they arrive.
+        has = (run.run_dir / CHECKPOINT_FILE).exists()
+        print(f"prefdist: interrupted; {run.run_dir} keeps every stored label" + (
+            f" and the latest checkpoint: continue with prefdist train --resume {run.run_dir}"
+            if has else " (no checkpoint yet: the run stopped before its first)"),
+            file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 def _resume(args: argparse.Namespace) -> int:

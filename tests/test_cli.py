@@ -129,3 +129,33 @@ def test_oracle_bad_input_is_one_line(tmp_path: Path, args: list[str],
                                       fragments: list[str]) -> None:
     assert_refused(prefdist("oracle", *args, cwd=tmp_path), *fragments)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_the_run_resumes(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "prefdist", "train", "pendulum", "--steps", "1000000",
+         "--labels", "10", "--quiet", "--run-dir", str(run_dir), "--set", "pretrain_epochs=2",
+         "--set", "checkpoint_every=1"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + TIMEOUT
+        while not (run_dir / "checkpoint.pt").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, (out, err)
+    assert "Traceback" not in err, err
+    assert f"continue with prefdist train --resume {run_dir}" in err
+    resumed = prefdist("train", "--resume", str(run_dir), "--steps", "3000", "--quiet",
+                       cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads(resumed.stdout.strip().splitlines()[-1])["env_steps"] >= 3000
