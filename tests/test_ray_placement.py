@@ -219,3 +219,62 @@ def test_workers_roll_out_different_episodes() -> None:
     for w in first:
         w.close()
     assert not np.allclose(obs[0], obs[1])
+
+
+@pytest.mark.slow
+def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
+                                                           tmp_path: Path) -> None:
+    """With human feedback on Ray the clips are drawn by render-worker actors (processes of
+    their own, a CPU share each) and reach a labeller through the LabelingService."""
+    import grpc
+
+    from prefdist.render.encode import decode_webm
+    from prefdist.services.auth import metadata
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+    tokens = tmp_path / "tokens.json"
+    tokens.write_text(json.dumps({"tokens": [
+        {"token": "r" * 32, "labeller": "rita", "role": "labeller"}]}))
+    run_dir = tmp_path / "run"
+    # 1 env worker + 2 render workers at 0.5 CPU each fit the session's 2 CPUs.
+    run = Run(tiny(3000, feedback="human", workers=1, labels=6, listen="127.0.0.1:0",
+                   tokens_file=str(tokens), render_workers=2), run_dir)
+    summary: dict[str, Any] = {}
+    thread = threading.Thread(target=lambda: summary.update(run.run()), daemon=True)
+    thread.start()
+    answered = 0
+    try:
+        deadline = time.monotonic() + 120
+        while run.services is None:
+            assert time.monotonic() < deadline and thread.is_alive()
+            time.sleep(0.1)
+        channel = grpc.insecure_channel(run.services["address"])
+        stub = pb_grpc.LabelingServiceStub(channel)
+        md = metadata("r" * 32)
+        while thread.is_alive() and answered < 6 and time.monotonic() < deadline:
+            try:
+                reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait={"seconds": 2}),
+                                        metadata=md, timeout=10)
+                if not reply.HasField("query"):
+                    continue
+                for clip in (reply.query.left, reply.query.right):
+                    data = b"".join(c.data for c in stub.GetClip(
+                        pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=10))
+                    assert len(decode_webm(data).frames) == clip.frames > 0
+                stub.SubmitLabel(pb.SubmitLabelRequest(
+                    query_id=reply.query.query_id, choice=pb.CHOICE_LEFT,
+                    request_id=f"rita-{answered}"), metadata=md, timeout=10)
+                answered += 1
+            except grpc.RpcError:
+                thread.join(timeout=10)  # the run finished and stopped its services
+                if thread.is_alive():
+                    raise
+        channel.close()
+    finally:
+        thread.join(timeout=120)
+    assert not thread.is_alive() and summary["env_steps"] >= 3000
+    assert answered >= 2  # the initial queries (25% of 6), then online ones
+    last = [row for row in rows(run_dir) if "clips_rendered" in row][-1]
+    assert last["render_workers"] == 2 and last["clips_rendered"] >= 2
+    assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS  # the render workers were ended too

@@ -475,3 +475,37 @@ def test_renderer_mujoco_clip_end_to_end(gl_choice: gl.GLChoice, run: Run) -> No
     assert decoded.fps == pytest.approx(20.0)  # HalfCheetah's dt is 0.05 s
     assert renderer.status().gl == gl_choice.describe()
     renderer.close()
+
+
+def test_renderer_draws_on_render_workers_as_on_its_own_thread(run: Run) -> None:
+    from prefdist.render.encode import decode_webm
+    from prefdist.render.worker import RenderWorker
+    from prefdist.runtime.placement import LocalPlacement
+
+    labels, queue, clips = run
+    workers = [LocalPlacement().spawn(RenderWorker, None, TINY) for _ in range(2)]
+    renderer = ClipRenderer(labels, clips, None, queue, depth=2, step_rate=10.0,
+                            settings=TINY, workers=workers)
+    segments = [_frames_segment(i) for i in range(4)]
+    for i in range(2):
+        queue.offer(segments[2 * i], segments[2 * i + 1])
+    assert renderer.render_pending() == 2
+    status = renderer.status()
+    assert status.clips_rendered == 4 and len(status.workers) == 2
+    for seg in segments:
+        meta = clips.clip_for(seg.id)
+        assert meta is not None
+        decoded = decode_webm(clips.read(meta.clip_id)[1])
+        assert len(decoded.frames) == 5 and (decoded.width, decoded.height) == (32, 24)
+    # A query the workers cannot draw is retried, then skipped, as on the thread.
+    blank = Segment(obs=np.zeros((5, 2), np.float32), acts=np.zeros((5, 1), np.float32),
+                    truth=SegmentTruth(np.zeros(5, np.float32)))
+    queue.offer(blank, _frames_segment(9))
+    queue.lease("dan", ready_only=True)
+    queue.lease("dan", ready_only=True)
+    for _ in range(3):
+        renderer.render_pending()
+    assert renderer.status().queries_skipped == 1 and renderer.state == "idle"
+    renderer.close()
+    for w in workers:
+        w.call("close")

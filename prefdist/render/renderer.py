@@ -11,10 +11,14 @@ clip) and draws the clip again on its next pass, first of all.
 
 A plain class: :meth:`ClipRenderer.start` runs it on a background thread, which wakes on
 every queue change; :meth:`ClipRenderer.render_pending` does one pass synchronously (tests,
-or a caller with its own loop, such as a Ray actor). If rendering cannot work here (no
-headless GL for a MuJoCo task) the renderer does not raise into the run: it records the
-reason in :attr:`ClipRenderer.error` and :attr:`ClipRenderer.state` becomes ``"failed"``, for
-the labelling service to show; oracle-role labellers need no clips and carry on.
+or a caller with its own loop). The drawing itself happens on that thread, or, given
+``workers`` (handles of :class:`prefdist.render.worker.RenderWorker` roles, Ray actors in
+a Ray run), on the workers: the missing clips of a query go to different workers at once.
+
+If rendering cannot work here (no headless GL for a MuJoCo task) the renderer does not raise
+into the run: it records the reason in :attr:`ClipRenderer.error` and
+:attr:`ClipRenderer.state` becomes ``"failed"``, for the labelling service to show;
+oracle-role labellers need no clips and carry on.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from prefdist.render.encode import DEFAULT_DISPLAY_FPS, WEBM_FOURCCS, encode_webm, plan_steps
+from prefdist.render.encode import DEFAULT_DISPLAY_FPS, WEBM_FOURCCS, plan_steps
 from prefdist.render.frames import (
     DEFAULT_RENDER_SETTINGS,
     FrameRenderer,
@@ -33,6 +37,7 @@ from prefdist.render.frames import (
     is_mujoco_task,
 )
 from prefdist.render.gl import GLUnavailable, ensure_gl
+from prefdist.render.worker import draw_clip
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -40,7 +45,10 @@ if TYPE_CHECKING:
     from prefdist.envs.tasks import TaskSpec
     from prefdist.labels.store import LabelStore
     from prefdist.queries.queue import Query, QueryQueue
+    from prefdist.queries.segments import Segment
     from prefdist.render.clip_store import ClipStore
+    from prefdist.render.encode import EncodedClip
+    from prefdist.runtime.placement import Handle
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +71,7 @@ class RendererStatus:
     queries_ready: int  # marked ready by this renderer, still pending
     queries_skipped: int  # given up after MAX_ATTEMPTS
     mean_ms_per_clip: float  # render + encode + store, nan before the first clip
+    workers: tuple[str, ...]  # the render workers drawn on ("pid P on HOST"); () if none
 
 
 class ClipRenderer:
@@ -72,14 +81,16 @@ class ClipRenderer:
     state included), ``clips`` the clip store the labelling service reads, ``spec`` the task
     (None for tasks whose segments carry recorded frames), ``queue`` the run's query queue.
     ``depth`` is how many ready, unleased queries to keep ahead of the labellers.
-    ``step_rate`` overrides the task's steps per second (``1 / spec.dt``).
+    ``step_rate`` overrides the task's steps per second (``1 / spec.dt``). ``workers``:
+    render-worker handles to draw on (see the module docstring), else this thread draws.
     """
 
     def __init__(self, labels: LabelStore, clips: ClipStore, spec: TaskSpec | None,
                  queue: QueryQueue, *, depth: int = DEFAULT_DEPTH,
                  settings: RenderSettings = DEFAULT_RENDER_SETTINGS,
                  display_fps: float = DEFAULT_DISPLAY_FPS, step_rate: float | None = None,
-                 codecs: Sequence[str] = WEBM_FOURCCS, poll_seconds: float = 1.0) -> None:
+                 codecs: Sequence[str] = WEBM_FOURCCS, poll_seconds: float = 1.0,
+                 workers: Sequence[Handle] = ()) -> None:
         if depth < 1:
             raise ValueError(f"render-ahead depth must be at least 1, got {depth}")
         if not display_fps > 0:
@@ -95,6 +106,9 @@ class ClipRenderer:
         self.display_fps = display_fps
         self.codecs = tuple(codecs)
         self.poll_seconds = poll_seconds
+        self.workers = list(workers)
+        self._next_worker = 0
+        self._worker_names: tuple[str, ...] = ()
         self._step_rate = step_rate
         self._checked = False
         self._gl: str | None = None
@@ -135,7 +149,7 @@ class ClipRenderer:
             mean = (1000 * self._render_seconds / self._rendered if self._rendered
                     else float("nan"))
             return RendererStatus(self._state, self._error, self._gl, self._rendered, ready,
-                                  len(self._skipped), mean)
+                                  len(self._skipped), mean, self._worker_names)
 
     def check(self) -> bool:
         """Make sure rendering can work here (headless GL for MuJoCo tasks); False, with
@@ -148,7 +162,13 @@ class ClipRenderer:
 
     def _first_check(self) -> None:
         try:
-            if self.spec is not None and is_mujoco_task(self.spec):
+            if self.workers:
+                from prefdist.runtime.placement import resolve
+
+                found = resolve([w.call("check") for w in self.workers])
+                self._gl = found[0]["gl"]
+                self._worker_names = tuple(f"pid {w['pid']} on {w['host']}" for w in found)
+            elif self.spec is not None and is_mujoco_task(self.spec):
                 self._gl = ensure_gl().describe()
             if self._step_rate is None and self.spec is not None:
                 dt = self.spec.dt  # makes the env once: after ensure_gl, which must be first
@@ -235,9 +255,7 @@ class ClipRenderer:
     def _render_missing(self, query_id: str, segments: tuple[str, str]) -> bool:
         """Render whichever of the query's clips the store lacks; False if that failed."""
         try:
-            for sid in segments:
-                if self.clips.clip_for(sid) is None:
-                    self._render_segment(sid)
+            self._render_segments([sid for sid in segments if self.clips.clip_for(sid) is None])
         except GLUnavailable as e:
             self._fail(f"clips cannot be rendered: {e}")
             return False
@@ -271,23 +289,40 @@ class ClipRenderer:
         if not self.check():
             raise RuntimeError(self._error or "the clip renderer cannot render")
         with self._pass_lock:
-            self._render_segment(segment_id)
+            self._render_segments([segment_id])
 
-    def _render_segment(self, segment_id: str) -> None:
+    def _render_segments(self, segment_ids: list[str]) -> None:
+        if not segment_ids:
+            return
         started = time.perf_counter()
-        segment = self.labels.get_segment(segment_id)
-        state = segment.truth.render_state
-        if not state:
-            raise ValueError(f"segment {segment_id} has no render state; its task cannot be "
-                             "shown as a clip")
-        steps, fps = plan_steps(len(segment), self._step_rate, self.display_fps)
-        frames = self._frame_renderer().frames(state, steps)
-        clip = encode_webm(frames, fps, codecs=self.codecs)
-        self.clips.put(segment_id, clip.data, width=clip.width, height=clip.height,
-                       fps=clip.fps, frames=clip.frames, media_type=clip.media_type)
+        segments = [self.labels.get_segment(sid) for sid in segment_ids]
+        jobs = []
+        for sid, segment in zip(segment_ids, segments, strict=True):
+            if not segment.truth.render_state:
+                raise ValueError(f"segment {sid} has no render state; its task cannot be "
+                                 "shown as a clip")
+            steps, fps = plan_steps(len(segment), self._step_rate, self.display_fps)
+            jobs.append((segment, steps, fps))
+        for sid, clip in zip(segment_ids, self._draw(jobs), strict=True):
+            self.clips.put(sid, clip.data, width=clip.width, height=clip.height,
+                           fps=clip.fps, frames=clip.frames, media_type=clip.media_type)
         with self._lock:
-            self._rendered += 1
+            self._rendered += len(segment_ids)
             self._render_seconds += time.perf_counter() - started
+
+    def _draw(self, jobs: list[tuple[Segment, list[int], float]]) -> list[EncodedClip]:
+        if not self.workers:
+            return [draw_clip(self._frame_renderer(), segment.truth.render_state, steps, fps,
+                              self.codecs) for segment, steps, fps in jobs]
+        from prefdist.runtime.placement import resolve
+
+        futures = []
+        for segment, steps, fps in jobs:  # one worker each, round robin
+            worker = self.workers[self._next_worker % len(self.workers)]
+            self._next_worker += 1
+            futures.append(worker.call("render", segment.truth.render_state, steps, fps,
+                                       self.codecs))
+        return resolve(futures)
 
     def _on_corrupt(self, segment_ids: list[str]) -> None:  # any thread; must be quick
         dropped = set(segment_ids)

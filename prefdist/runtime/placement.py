@@ -97,6 +97,20 @@ class _Done:
     error: BaseException | None = None
 
 
+def resolve(futures: Sequence[Any]) -> list[Any]:
+    """The results of calls on handles of either placement, from any process: where one
+    role calls another (the clip renderer on render workers) it has the handles but not the
+    placement that made them."""
+    if all(isinstance(f, _Done) for f in futures):
+        return LocalPlacement().get(futures)
+    import ray
+
+    try:
+        return list(ray.get(list(futures)))
+    except ray.exceptions.RayActorError as e:
+        raise WorkerLost(str(e).splitlines()[0]) from None
+
+
 class LocalHandle:
     def __init__(self, obj: Any) -> None:
         self.obj = obj
@@ -185,6 +199,12 @@ class RayPlacement:
                 )
             options = {"num_cpus": self.worker_cpus, "max_restarts": -1,
                        "max_task_retries": 0}
+        elif kind == "render":
+            # The CPU an env worker has, and the GPU share asked for (EGL then draws on the
+            # card); restarted
+            # if its process dies (the clip it was drawing fails once and is drawn again).
+            options = {"num_cpus": self.worker_cpus, "num_gpus": kwargs.pop("num_gpus", 0.0),
+                       "max_restarts": -1, "max_task_retries": 0}
         else:
             # Learner and reward model: concurrency so the reward model can fit on its own
             # thread while it answers calls; no CPU reservation, they share the driver's.
@@ -200,15 +220,19 @@ class RayPlacement:
         except self._ray.exceptions.RayActorError as e:
             raise WorkerLost(str(e).splitlines()[0]) from None
 
-    def check_capacity(self, workers: int) -> None:
+    def check_capacity(self, workers: int, render_workers: int = 0) -> None:
         """Rollouts are gathered synchronously, so a worker Ray cannot place would stall
-        the run: refuse up front, naming the shortfall."""
+        the run, as would a render worker the labellers wait on: refuse up front, naming
+        the shortfall."""
         total = self._ray.cluster_resources().get("CPU", 0.0)
-        if workers * self.worker_cpus > total:
+        need = (workers + render_workers) * self.worker_cpus
+        if need > total:
+            renderers = f" and {render_workers} render workers" if render_workers else ""
             raise NotEnoughCapacity(
-                f"{workers} env workers x {self.worker_cpus:g} CPU need "
-                f"{workers * self.worker_cpus:g} CPUs but the Ray cluster has {total:g}: "
-                "use fewer workers (--set workers=N) or less CPU each (--set worker_cpus=0.5)"
+                f"{workers} env workers{renderers} x {self.worker_cpus:g} CPU need {need:g} "
+                f"CPUs but the Ray cluster has {total:g}: use fewer workers (--set workers=N"
+                f"{', --set render_workers=N' if render_workers else ''}) or less CPU each "
+                "(--set worker_cpus=0.5)"
             )
 
     def shutdown(self) -> None:

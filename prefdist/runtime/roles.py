@@ -220,8 +220,8 @@ class RewardModelRole:
         the address bound. ``server`` is a ServerConfig, ``tokens`` a TokenTable and ``task``
         a TaskDescription (:mod:`prefdist.services`). With ``clips`` (``root``: the clip
         store's directory, ``spec``: the TaskSpec, ``depth``: queries to keep rendered
-        ahead, ``codecs``) a renderer thread renders the offered queries' clips, so that
-        labeller-role callers can label."""
+        ahead, ``codecs``, ``workers``: render-worker handles to draw on) a renderer thread
+        renders the offered queries' clips, so that labeller-role callers can label."""
         from prefdist.services.labeling import LabelingServicer
         from prefdist.services.reward_model import PublishedModel, RewardModelServicer
         from prefdist.services.server import ServiceHost
@@ -255,7 +255,8 @@ class RewardModelRole:
         store = ClipStore(clips["root"])
         renderer = ClipRenderer(self.store, store, clips["spec"], self.queue,
                                 depth=int(clips.get("depth", 4)),
-                                codecs=tuple(clips.get("codecs", ("VP80", "VP90"))))
+                                codecs=tuple(clips.get("codecs", ("VP80", "VP90"))),
+                                workers=clips.get("workers", ()))
         if not renderer.check():
             renderer.close()
             store.close()
@@ -391,7 +392,15 @@ class RewardModelRole:
             "heldout_accuracy": mean(fit.val_accuracy) if fit else math.nan,
             "val_train_loss_ratio": mean(fit.loss_ratio) if fit else math.nan,
             "l2": mean(fit.l2) if fit else math.nan,
+            **self._renderer_status(),
         }
+
+    def _renderer_status(self) -> dict[str, Any]:
+        if self._renderer is None:
+            return {}
+        s = self._renderer.status()
+        return {"clips_rendered": s.clips_rendered, "clip_ms": round(s.mean_ms_per_clip, 1),
+                "queries_ready": s.queries_ready, "render_workers": len(set(s.workers))}
 
     def start_fitting(self, duty_cycle: float = 0.5) -> None:
         """Fit round after round on a background thread, resting between rounds so that

@@ -107,6 +107,11 @@ class RunConfig:
     # pretraining); False starts at once and fits on labels as they come.
     wait_for_initial_labels: bool = True
     render_depth: int = 4  # queries kept rendered ahead of human labellers
+    # Ray placement, human feedback: render-worker actors that draw the clips (each with
+    # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the
+    # local placement: the reward model's process draws them on a thread of its own.
+    render_workers: int = 2
+    render_gpus: float = 0.0
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -128,6 +133,11 @@ class RunConfig:
             raise ValueError("labels_per_query > 1 (overlapping labels) needs --feedback human")
         if self.render_depth < 1:
             raise ValueError(f"render_depth must be >= 1, got {self.render_depth}")
+        if self.render_workers < 0:
+            raise ValueError(f"render_workers must be >= 0, got {self.render_workers}")
+        if not 0 <= self.render_gpus <= 1:
+            raise ValueError(f"render_gpus is a share of one GPU per render worker, from 0 "
+                             f"to 1; got {self.render_gpus}")
         if self.lease_seconds <= 0:
             raise ValueError(f"lease_seconds must be positive, got {self.lease_seconds}")
         if self.listen and self.feedback == "true-reward":
@@ -189,7 +199,8 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
 RESUME_SETTINGS = ("steps", "labels", "checkpoint_every", "fit_rounds_per_update",
                    "fit_epochs_per_round", "placement", "address", "workers", "worker_cpus",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
-                   "lease_seconds", "wait_for_initial_labels", "render_depth")
+                   "lease_seconds", "wait_for_initial_labels", "render_depth",
+                   "render_workers", "render_gpus")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:
@@ -339,7 +350,7 @@ class Run:
         placement = make_placement(cfg)  # before touching disk: an unreachable cluster fails
         try:
             if isinstance(placement, RayPlacement):
-                placement.check_capacity(cfg.workers)
+                placement.check_capacity(cfg.workers, self._render_workers(placement))
             if self.resume_from is None:
                 self._prepare_dir()
             else:
@@ -479,6 +490,11 @@ class Run:
                 with contextlib.suppress(WorkerLost):
                     placement.get([w.call("close")])
 
+    def _render_workers(self, placement: Placement) -> int:
+        cfg = self.config
+        return (cfg.render_workers if cfg.feedback == "human"
+                and isinstance(placement, RayPlacement) else 0)
+
     def _serve(self, placement: Placement, role: Any, resumed: dict[str, Any] | None) -> None:
         """Start the public services in the reward model's process; write services.json
         (address, where the tokens are) and say how to connect."""
@@ -500,8 +516,15 @@ class Run:
                                instructions_for(self.task.env_id))
         status = self._run_status({"env_steps": int(resumed["env_steps"]) if resumed else 0},
                                   "pretraining" if resumed is None else "training")
-        clips = ({"root": str(self.run_dir / CLIPS_DIR), "spec": self.task,
-                  "depth": cfg.render_depth} if cfg.feedback == "human" else None)
+        clips = None
+        if cfg.feedback == "human":
+            from prefdist.render.worker import RenderWorker
+
+            renderers = [placement.spawn(RenderWorker, self.task, kind="render",
+                                         num_gpus=cfg.render_gpus)
+                         for _ in range(self._render_workers(placement))]
+            clips = {"root": str(self.run_dir / CLIPS_DIR), "spec": self.task,
+                     "depth": cfg.render_depth, "workers": renderers}
         address = placement.get([role.call("serve", cfg.server_config(), tokens, task,
                                            status, clips)])[0]
         self.services = {"address": address, "tokens": where, "tls": bool(cfg.tls_cert)}

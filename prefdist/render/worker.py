@@ -1,0 +1,71 @@
+"""The render role: draws and encodes clips from segments' render states, nothing else.
+
+In a Ray run each :class:`RenderWorker` is an actor of its own (a CPU each, and a share of a
+GPU where the run asks for one: MuJoCo's EGL then draws on the card), and the clip renderer
+in the reward model's process hands it the render state of each clip it needs; the clips of
+one query are drawn on different workers at once. In one process the clip renderer draws
+them on its own thread instead, with the same :class:`FrameRenderer` and encoder.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from prefdist.render.encode import WEBM_FOURCCS, EncodedClip, encode_webm
+from prefdist.render.frames import DEFAULT_RENDER_SETTINGS, FrameRenderer, RenderSettings
+
+if TYPE_CHECKING:
+    from prefdist.envs.tasks import TaskSpec
+
+
+def draw_clip(renderer: FrameRenderer, render_state: Mapping[str, np.ndarray],
+              steps: Sequence[int], fps: float, codecs: Sequence[str]) -> EncodedClip:
+    """The WebM clip of ``steps`` of one segment, shown at ``fps``."""
+    return encode_webm(renderer.frames(render_state, steps), fps, codecs=codecs)
+
+
+class RenderWorker:
+    """Draws clips for the clip renderer (see the module docstring).
+
+    Its GL context belongs to the thread that first renders; Ray runs an actor's calls on
+    one thread, and a lock keeps other callers (one process) to one call at a time.
+    """
+
+    def __init__(self, spec: TaskSpec | None,
+                 settings: RenderSettings = DEFAULT_RENDER_SETTINGS) -> None:
+        self.spec = spec
+        self.settings = settings
+        self._renderer: FrameRenderer | None = None
+        self._lock = threading.Lock()
+
+    def check(self) -> dict[str, object]:
+        """Where this worker draws: its process (``pid``, ``host``) and the GL backend for
+        MuJoCo tasks (``gl``, None for recorded frames). Raises
+        :class:`prefdist.render.gl.GLUnavailable` naming what is missing."""
+        from prefdist.render.frames import is_mujoco_task
+        from prefdist.render.gl import ensure_gl
+
+        gl = None
+        if self.spec is not None and is_mujoco_task(self.spec):
+            gl = ensure_gl().describe()
+        return {"gl": gl, "pid": os.getpid(), "host": socket.gethostname()}
+
+    def render(self, render_state: Mapping[str, np.ndarray], steps: Sequence[int],
+               fps: float, codecs: Sequence[str] = WEBM_FOURCCS) -> EncodedClip:
+        with self._lock:
+            if self._renderer is None:
+                self.check()  # MUJOCO_GL chosen before the renderer imports mujoco
+                self._renderer = FrameRenderer(self.spec, self.settings)
+            return draw_clip(self._renderer, render_state, steps, fps, codecs)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._renderer is not None:
+                self._renderer.close()
+                self._renderer = None
