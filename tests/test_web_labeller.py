@@ -54,6 +54,7 @@ TOKENS = TokenTable({ALICE: Identity("alice", Role.LABELLER),
 TASK = TaskDescription("pendulum", "Pendulum-v1", instructions_for("Pendulum-v1"))
 FPS = 20.0
 FRAMES = (30, 40)  # left and right: 1.5 s and 2 s, so the pair restarts when the right ends
+UNDO_S = 3  # the undo test's window: the module's server sends each label at once
 
 
 def _load_serve() -> Any:
@@ -238,7 +239,7 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     clips = WebmClips(tmp)
     servicer = LabelingServicer(queue, TOKENS, TASK, clips)
     host = ServiceHost([servicer], ServerConfig(listen="127.0.0.1:0"))
-    web = serve.make_server(host.address, "127.0.0.1:0", handler=QuietHandler)
+    web = serve.make_server(host.address, "127.0.0.1:0", handler=QuietHandler, undo_seconds=0)
     thread = threading.Thread(target=web.serve_forever, daemon=True)
     thread.start()
     yield Env(store, queue, clips, host, web)
@@ -358,6 +359,24 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
         dead.server_close()
 
 
+def undo_meta(seconds: str) -> bytes:
+    return f'<meta name="prefdist-undo-seconds" content="{seconds}">'.encode()
+
+
+def test_the_page_is_served_with_its_undo_window(env: Env) -> None:
+    assert undo_meta("0") in http(env.url)[2]
+    for kwargs, shown in (({}, "5"), ({"undo_seconds": 2.5}, "2.5")):
+        web = serve.make_server(env.host.address, "127.0.0.1:0", handler=QuietHandler, **kwargs)
+        threading.Thread(target=web.serve_forever, daemon=True).start()
+        try:
+            assert undo_meta(shown) in http(web.url + "index.html")[2]
+        finally:
+            web.shutdown()
+            web.server_close()
+    with pytest.raises(ValueError, match="undo-seconds"):
+        serve.make_server(env.host.address, "127.0.0.1:0", undo_seconds=-1)
+
+
 def test_tls_to_the_service_and_https_to_the_browser(tmp_path: Path) -> None:
     if shutil.which("openssl") is None:
         pytest.skip("needs the openssl command to make a certificate")
@@ -475,6 +494,10 @@ class Page:
         from selenium.webdriver.common.action_chains import ActionChains
 
         ActionChains(self.driver).send_keys(key).perform()
+
+    def park(self) -> None:
+        """Leave the labeller (giving back what the page holds), so that it leases nothing."""
+        self.driver.get("about:blank")
 
     def sign_in(self, token: str) -> None:
         self.driver.get(self.url)
@@ -684,3 +707,105 @@ def test_two_labellers_never_get_the_same_query(env: Env, alice: Page,
     assert all(labels[q].choice == Choice.LEFT for q in by["alice"])
     assert all(labels[q].choice == Choice.RIGHT for q in by["bob"])
     assert sum(r.query_id in offered for r in env.store.comparisons()) == len(offered)
+    bob.park()
+
+
+def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
+                                           browsers: Callable[[], Any]) -> None:
+    from selenium.webdriver.common.keys import Keys
+
+    assert not signed_in(alice, ALICE, "alice").visible("undo-hint")  # undo_seconds=0
+    alice.park()  # or she would lease this test's queries
+    web = serve.make_server(env.host.address, "127.0.0.1:0", handler=QuietHandler,
+                            undo_seconds=UNDO_S)
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    page = None
+    try:
+        assert undo_meta(str(UNDO_S)) in http(web.url)[2]
+        page = signed_in(Page(browsers(), web.url), BOB, "bob")
+        assert page.visible("undo-hint") and "Backspace" in page.text("undo-hint")
+        wait_for(lambda: page.state == "waiting", 10, "the waiting state")
+        QuietHandler.label_requests.clear()
+
+        def sent(qid: str) -> list[dict[str, Any]]:
+            return [r for r in QuietHandler.label_requests if r["query_id"] == qid]
+
+        def held() -> str | None:
+            return page.js("return document.body.dataset.heldQuery || null")
+
+        k = keys()
+        first, second = env.offer(2)
+
+        # A choice is held, with its countdown, while the next pair is shown; nothing is sent.
+        assert page.wait_query() == first
+        page.press(k["left"][0])
+        assert page.wait_query(other_than=first) == second
+        assert held() == first and page.visible("undo")
+        shown = page.text("undo-text")
+        assert shown.startswith("Left is better — saving in") and "Undo" in page.text("undo")
+        wait_for(lambda: page.text("undo-text") != shown, 1.5, "the countdown to move")
+        # Backspace takes it back: the same pair is shown again, and the other one goes back.
+        page.press(Keys.BACKSPACE)
+        assert page.wait_query(other_than=second) == first
+        assert held() is None and not page.visible("undo")
+        wait_for(lambda: env.queue.counts().leased == 1, 5, "the second pair to go back")
+        assert not sent(first) and first not in env.labels()
+
+        # The next choice is sent once its window has run out.
+        chosen = time.monotonic()
+        page.press(k["up"][0])
+        assert page.wait_query(other_than=first) == second
+        time.sleep(max(0.0, chosen + UNDO_S - 0.5 - time.monotonic()))
+        assert held() == first and not sent(first)
+        label = env.wait_labelled([first], timeout=5)[first]
+        assert time.monotonic() - chosen >= UNDO_S - 0.2
+        assert (label.query_id, label.choice, label.labeller) == (first, Choice.TIE, "bob")
+        assert [r["request_id"] for r in sent(first)] == [label.request_id]
+        wait_for(lambda: "Saved" in page.text("message"), 5, "the confirmation")
+        assert page.text("session-count") == "1" and held() is None
+
+        # Choosing while a label is held sends the held one at once.
+        (third,) = env.offer(1)
+        chosen = time.monotonic()
+        page.press(k["right"][0])
+        assert page.wait_query(other_than=second) == third
+        assert held() == second and not sent(second)
+        assert time.monotonic() - chosen < UNDO_S - 1  # its window is still open
+        page.press(k["left"][0])
+        assert env.wait_labelled([second], timeout=UNDO_S)[second].choice == Choice.RIGHT
+        assert time.monotonic() - chosen < UNDO_S
+        assert held() == third and not sent(third)
+
+        # A reload within the window sends the held label; the page gives back the rest.
+        (fourth,) = env.offer(1)
+        assert page.wait_query(other_than=third) == fourth
+        chosen = time.monotonic()
+        page.press(k["down"][0])
+        assert env.wait_labelled([third], timeout=UNDO_S)[third].choice == Choice.LEFT
+        wait_for(lambda: held() == fourth, 5, "the fourth label to be held")
+        page.driver.refresh()
+        assert env.wait_labelled([fourth], timeout=UNDO_S)[fourth].choice == Choice.INCOMPARABLE
+        assert time.monotonic() - chosen < UNDO_S
+        wait_for(lambda: "bob" in page.text("who") and page.state == "waiting", 10,
+                 "the reloaded page to wait")
+        assert env.queue.counts().leased == 0
+
+        # So does a sign-out.
+        (fifth,) = env.offer(1)
+        assert page.wait_query() == fifth
+        chosen = time.monotonic()
+        page.press(k["up"][0])
+        wait_for(lambda: held() == fifth, 5, "the fifth label to be held")
+        page.el("signout").click()
+        assert env.wait_labelled([fifth], timeout=UNDO_S)[fifth].choice == Choice.TIE
+        assert time.monotonic() - chosen < UNDO_S
+        wait_for(lambda: env.queue.counts().leased == 0, 5, "every lease to be given back")
+        queries = (first, second, third, fourth, fifth)
+        labels = env.labels()
+        assert {labels[q].labeller for q in queries} == {"bob"}
+        assert all(sum(r.query_id == q for r in env.store.comparisons()) == 1 for q in queries)
+    finally:
+        if page is not None:
+            page.park()
+        web.shutdown()
+        web.server_close()

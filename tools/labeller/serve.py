@@ -3,7 +3,7 @@
 ::
 
     python tools/labeller/serve.py --target HOST:PORT [--listen 127.0.0.1:8080] \\
-        [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem]
+        [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem] [--undo-seconds 5]
 
 It is a plain gRPC client of the public API (``proto/prefdist/v1/labeling.proto``) and holds
 nothing of its own: every browser request carries the labeller's token in an
@@ -28,6 +28,11 @@ Endpoints (all but the static files need the header):
 ``GET /api/stats``       GetStatistics and   counts of the pool and of the caller's labels;
                          WatchQueries        ``available``: what the caller could lease now
 =======================  ==================  =================================================
+
+A label is held on the page for ``--undo-seconds`` (default 5) before it is sent, so that
+the labeller can take it back (Backspace): the service has no RPC to withdraw a stored label.
+The page learns the window from ``<meta name="prefdist-undo-seconds">`` in ``index.html``,
+filled in as it is served; 0 sends each label at once.
 
 Only the Python standard library's ``http.server`` and ``grpcio``/``protobuf`` are needed,
 with the generated code in ``prefdist/v1`` (imported from this checkout when ``prefdist`` is
@@ -74,6 +79,8 @@ MAX_BODY_BYTES = 64 * 1024
 MAX_LEASE_WAIT_S = 25.0  # below the service's 30 s cap and most proxies' idle timeouts
 CALL_TIMEOUT_S = 15.0
 CLIP_TIMEOUT_S = 60.0
+UNDO_SECONDS = 5.0
+UNDO_PLACEHOLDER = b"@UNDO_SECONDS@"  # in index.html
 _SECURITY_HEADERS = {
     "Content-Security-Policy": ("default-src 'self'; media-src 'self' blob:; img-src 'self' "
                                 "data:; object-src 'none'; base-uri 'none'; "
@@ -174,9 +181,11 @@ class LabellerServer(ThreadingHTTPServer):
 
     def __init__(self, listen: tuple[str, int], channel: grpc.Channel, target: str,
                  handler: type[BaseHTTPRequestHandler] | None = None,
-                 ssl_context: ssl.SSLContext | None = None) -> None:
+                 ssl_context: ssl.SSLContext | None = None,
+                 undo_seconds: float = UNDO_SECONDS) -> None:
         self.channel = channel
         self.target = target
+        self.undo_seconds = undo_seconds
         self.stub = pb_grpc.LabelingServiceStub(channel)
         self.ssl_context = ssl_context
         super().__init__(listen, handler or Handler)
@@ -321,7 +330,10 @@ class Handler(BaseHTTPRequestHandler):
 
     # -- static files ----------------------------------------------------------------------
     def static(self, name: str, content_type: str) -> None:
-        self._send(200, (STATIC / name).read_bytes(), content_type)
+        body = (STATIC / name).read_bytes()
+        if name == "index.html":
+            body = body.replace(UNDO_PLACEHOLDER, f"{self.server.undo_seconds:g}".encode())
+        self._send(200, body, content_type)
 
     # -- API -------------------------------------------------------------------------------
     def api_identity(self) -> None:
@@ -441,10 +453,14 @@ def parse_listen(listen: str) -> tuple[str, int]:
 
 def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None = None,
                 tls_cert: str | None = None, tls_key: str | None = None,
-                handler: type[BaseHTTPRequestHandler] | None = None) -> LabellerServer:
-    """Bind the HTTP server (port 0: any free port; see ``server.url``)."""
+                handler: type[BaseHTTPRequestHandler] | None = None,
+                undo_seconds: float = UNDO_SECONDS) -> LabellerServer:
+    """Bind the HTTP server (port 0: any free port; see ``server.url``). The page holds each
+    label for ``undo_seconds`` before sending it (0: at once)."""
     if (tls_cert is None) != (tls_key is None):
         raise ValueError("HTTPS needs both --tls-cert and --tls-key")
+    if not 0 <= undo_seconds < float("inf"):
+        raise ValueError(f"--undo-seconds must be zero or positive, got {undo_seconds}")
     context = None
     if tls_cert is not None:
         context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
@@ -456,7 +472,7 @@ def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None 
     address = parse_listen(listen)
     channel = open_channel(target, tls_ca)
     try:
-        return LabellerServer(address, channel, target, handler, context)
+        return LabellerServer(address, channel, target, handler, context, undo_seconds)
     except OSError as e:
         channel.close()
         raise ValueError(f"cannot listen on {listen}: {e}") from None
@@ -474,10 +490,14 @@ def main(argv: list[str] | None = None) -> int:
                                     "against it (default: plaintext)")
     p.add_argument("--tls-cert", help="PEM certificate to serve the page over HTTPS")
     p.add_argument("--tls-key", help="PEM private key for --tls-cert")
+    p.add_argument("--undo-seconds", type=float, default=UNDO_SECONDS, metavar="S",
+                   help="hold each label on the page for S seconds before sending it, so that "
+                        f"Backspace can take it back (default {UNDO_SECONDS:g}; 0: send at "
+                        "once, no undo)")
     args = p.parse_args(argv)
     try:
         server = make_server(args.target, args.listen, args.tls_ca, args.tls_cert,
-                             args.tls_key)
+                             args.tls_key, undo_seconds=args.undo_seconds)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

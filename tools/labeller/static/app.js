@@ -4,6 +4,8 @@
 // forwards it to the run's LabelingService as the call's bearer token. The cycle is the
 // API's: LeaseQuery (a long poll while there is nothing to label) -> GetClip twice ->
 // SubmitLabel with a fresh request id, retried with the same id after a network failure.
+// The API cannot withdraw a label, so undo happens before it is sent: a label waits on the
+// page for serve.py's --undo-seconds (its lease still held) while the next pair is shown.
 'use strict';
 
 (() => {
@@ -17,6 +19,8 @@
   const NAMES = {
     left: 'left is better', right: 'right is better', tie: 'tie', incomparable: "can't tell",
   };
+  const UNDO_META = document.querySelector('meta[name="prefdist-undo-seconds"]');
+  const UNDO_S = Math.max(0, Number(UNDO_META && UNDO_META.content) || 0); // 0: no undo
 
   const $ = (id) => document.getElementById(id);
   const videos = [$('left-video'), $('right-video')];
@@ -25,7 +29,9 @@
   let token = sessionStorage.getItem(TOKEN_KEY);
   let me = null; // {labeller_id, role}
   let generation = 0; // bumped at sign-in and sign-out: loops of an older one stop
-  let current = null; // {query, urls}
+  let turn = 0; // bumped by an undo, which takes the screen back: label loops of an older one stop
+  let current = null; // {query, urls, expiresAt}
+  let pending = null; // the label waiting out its undo window: {pair, choice, id, gen, deadline, timer}
   let leaseAbort = null;
   let statsTimer = null;
   let loops = 0;
@@ -208,23 +214,49 @@
     }
   }
 
-  // Show a leased query; false when its clips cannot be fetched or played.
-  async function present(query, expiresAt, gen) {
-    current = {query, urls: []};
-    document.body.dataset.queryId = query.query_id;
-    $('query-id').textContent = `query ${query.query_id}`;
-    showTask(query.task);
+  // Make `pair` the one on screen, loading: loadPair loads its fetched clips, play starts them.
+  function showPair(pair) {
+    current = pair;
+    document.body.dataset.queryId = pair.query.query_id;
+    $('query-id').textContent = `query ${pair.query.query_id}`;
+    showTask(pair.query.task);
     setState('loading');
+  }
+
+  function loadPair(pair) {
+    [pair.query.left, pair.query.right].forEach((clip, i) => {
+      videos[i].style.aspectRatio = clip.width && clip.height ? `${clip.width} / ${clip.height}` : '';
+    });
+    return Promise.all(videos.map((v, i) => loadVideo(v, pair.urls[i], i ? 'right' : 'left')));
+  }
+
+  function play(pair, stale) {
+    loops = 0;
+    document.body.dataset.loops = '0';
+    setState('ready');
+    playBoth();
+    if (pair.expiresAt) {
+      const ms = Math.max(0, pair.expiresAt * 1000 - Date.now());
+      setTimeout(() => {
+        if (current === pair && !stale()) {
+          showMessage('This pair has been open a while: its lease ran out. Your answer still '
+            + 'counts unless someone else has taken the pair meanwhile.', 'warn');
+        }
+      }, ms);
+    }
+  }
+
+  // Show a leased query; false when its clips cannot be fetched or played.
+  async function present(query, expiresAt, stale) {
+    const pair = {query, urls: [], expiresAt};
+    showPair(pair);
     try {
       const blobs = await Promise.all([fetchClip(query.left, 'left'), fetchClip(query.right, 'right')]);
-      if (gen !== generation) return false;
-      current.urls = blobs.map((b) => URL.createObjectURL(b));
-      [query.left, query.right].forEach((clip, i) => {
-        videos[i].style.aspectRatio = clip.width && clip.height ? `${clip.width} / ${clip.height}` : '';
-      });
-      await Promise.all(videos.map((v, i) => loadVideo(v, current.urls[i], i ? 'right' : 'left')));
+      if (stale()) return false;
+      pair.urls = blobs.map((b) => URL.createObjectURL(b));
+      await loadPair(pair);
     } catch (e) {
-      if (gen !== generation) return false;
+      if (stale()) return false;
       if (e.code === 'UNAUTHENTICATED') {
         signOut(`Signed out: ${e}`);
         return false;
@@ -234,83 +266,73 @@
       clearCurrent();
       return false;
     }
-    if (gen !== generation) return false;
-    loops = 0;
-    document.body.dataset.loops = '0';
-    setState('ready');
-    playBoth();
-    if (expiresAt) {
-      const ms = Math.max(0, expiresAt * 1000 - Date.now());
-      setTimeout(() => {
-        if (current && current.query === query && gen === generation) {
-          showMessage('This pair has been open a while: its lease ran out. Your answer still '
-            + 'counts unless someone else has taken the pair meanwhile.', 'warn');
-        }
-      }, ms);
-    }
+    if (stale()) return false;
+    play(pair, stale);
     return true;
   }
 
   async function labelLoop(gen) {
+    const myTurn = turn;
+    const stale = () => gen !== generation || myTurn !== turn;
     let broken = null; // a query that could not be shown: released once the next is leased
     let failures = 0; // in a row, for backing off
-    while (gen === generation) {
-      let r;
-      const asked = Date.now();
-      try {
-        leaseAbort = new AbortController();
-        // Ask at once first, and long-poll only once the page shows that it is waiting;
-        // while holding a broken query, never wait: the next one, if any, comes first.
-        const waiting = document.body.dataset.state === 'waiting';
-        const wait = !broken && waiting ? LEASE_WAIT_S : 0;
-        r = await api('POST', '/api/lease', {wait_s: wait}, {signal: leaseAbort.signal});
-      } catch (e) {
-        if (gen !== generation) return;
-        if (e.code === 'UNAUTHENTICATED' || e.code === 'PERMISSION_DENIED') {
-          signOut(`Signed out: ${e}`);
+    try {
+      while (!stale()) {
+        let r;
+        const asked = Date.now();
+        try {
+          leaseAbort = new AbortController();
+          // Ask at once first, and long-poll only once the page shows that it is waiting;
+          // while holding a broken query, never wait: the next one, if any, comes first.
+          const waiting = document.body.dataset.state === 'waiting';
+          const wait = !broken && waiting ? LEASE_WAIT_S : 0;
+          r = await api('POST', '/api/lease', {wait_s: wait}, {signal: leaseAbort.signal});
+        } catch (e) {
+          if (stale()) return;
+          if (e.code === 'UNAUTHENTICATED' || e.code === 'PERMISSION_DENIED') {
+            signOut(`Signed out: ${e}`);
+            return;
+          }
+          failures += 1;
+          showError(`Could not ask for a pair of clips: ${e}. Trying again…`);
+          await sleep(backoff(failures));
+          continue;
+        }
+        if (stale()) {
+          if (r.query) release(r.query.query_id);
           return;
         }
-        failures += 1;
-        showError(`Could not ask for a pair of clips: ${e}. Trying again…`);
-        await sleep(backoff(failures));
-        continue;
-      }
-      if (gen !== generation) {
-        if (r.query) release(r.query.query_id);
-        return;
-      }
-      if (r.query) {
-        held.add(r.query.query_id);
-        saveHeld();
-      }
-      if (broken) {
-        release(broken);
-        broken = null;
-      }
-      if (!r.query) {
-        const longPoll = document.body.dataset.state === 'waiting';
-        setState('waiting');
-        if (failures) await sleep(backoff(failures)); // after a broken query: not at once
-        else if (longPoll && Date.now() - asked < 1000) {
-          await sleep(1000 * Math.max(1, r.retry_after_s || 1)); // it answered without waiting
+        if (r.query) {
+          held.add(r.query.query_id);
+          saveHeld();
         }
-        continue;
+        if (broken) {
+          release(broken);
+          broken = null;
+        }
+        if (!r.query) {
+          const longPoll = document.body.dataset.state === 'waiting';
+          setState('waiting');
+          if (failures) await sleep(backoff(failures)); // after a broken query: not at once
+          else if (longPoll && Date.now() - asked < 1000) {
+            await sleep(1000 * Math.max(1, r.retry_after_s || 1)); // it answered without waiting
+          }
+          continue;
+        }
+        if (await present(r.query, r.lease_expires_at, stale)) return; // a label (choose) starts the next round
+        if (stale()) return;
+        broken = r.query.query_id;
+        failures += 1;
       }
-      if (await present(r.query, r.lease_expires_at, gen)) return; // a label (choose) starts the next round
-      if (gen !== generation) return;
-      broken = r.query.query_id;
-      failures += 1;
+    } finally {
+      // Stopped by an undo, the loop still gives its broken query back (a sign-out has).
+      if (broken && held.has(broken)) release(broken);
     }
   }
 
-  async function choose(choice) {
-    if (!current || document.body.dataset.state !== 'ready') return;
-    const gen = generation;
-    const query = current.query;
-    const id = requestId(); // one per label; every retry of it sends the same
-    setState('submitting');
-    const button = buttons.find((b) => b.dataset.choice === choice);
-    if (button) button.classList.add('chosen');
+  // Send a label, retrying with the same request id while no answer comes; true when the
+  // page carries on (no sign-out meanwhile).
+  async function submit(query, choice, id, gen) {
     let result = null;
     let failure = null;
     for (let attempt = 1; ; attempt += 1) {
@@ -318,7 +340,7 @@
         result = await api('POST', '/api/label', {query_id: query.query_id, choice, request_id: id});
         break;
       } catch (e) {
-        if (gen !== generation) return;
+        if (gen !== generation) return false;
         if (!e.retryable) {
           failure = e;
           break;
@@ -326,7 +348,7 @@
         showMessage(`Saving your label (${NAMES[choice]}) failed (${e}); retrying with the same `
           + `request id, attempt ${attempt + 1}…`, 'warn');
         await sleep(backoff(attempt));
-        if (gen !== generation) return;
+        if (gen !== generation) return false;
       }
     }
     held.delete(query.query_id);
@@ -334,7 +356,7 @@
     if (failure) {
       if (failure.code === 'UNAUTHENTICATED') {
         signOut(`Signed out: ${failure}`);
-        return;
+        return false;
       }
       showError(`Your label for query ${short(query.query_id)} was not stored: ${failure}. `
         + 'Moving on to the next pair.');
@@ -347,9 +369,112 @@
       showMessage(`✓ Saved: ${NAMES[choice]} (query ${short(query.query_id)}`
         + `${result.duplicate ? ', already stored' : ''}).`);
     }
+    return true;
+  }
+
+  async function choose(choice) {
+    if (!current || document.body.dataset.state !== 'ready') return;
+    const gen = generation;
+    const id = requestId(); // one per label; every retry of it sends the same
+    if (UNDO_S > 0) {
+      hold(current, choice, id, gen);
+      return;
+    }
+    const query = current.query;
+    setState('submitting');
+    const button = buttons.find((b) => b.dataset.choice === choice);
+    if (button) button.classList.add('chosen');
+    if (!await submit(query, choice, id, gen)) return;
     clearCurrent();
     refreshStats();
     labelLoop(gen);
+  }
+
+  // -- undo: a label waits out its window, its pair's clips and lease kept, while the next
+  // pair is shown ----------------------------------------------------------------------------
+  function hold(pair, choice, id, gen) {
+    sendPending(); // only the last label can be undone
+    current = null; // its clips stay alive for an undo
+    clearCurrent();
+    setState('loading');
+    pending = {pair, choice, id, gen, deadline: Date.now() + UNDO_S * 1000, timer: null};
+    document.body.dataset.heldQuery = pair.query.query_id;
+    $('undo').hidden = false;
+    countDown();
+    labelLoop(gen);
+  }
+
+  function countDown() {
+    const left = pending.deadline - Date.now();
+    if (left <= 0) {
+      sendPending();
+      return;
+    }
+    const name = NAMES[pending.choice];
+    $('undo-text').textContent = `${name[0].toUpperCase()}${name.slice(1)} — saving in `
+      + `${Math.ceil(left / 1000)} s`;
+    pending.timer = setTimeout(countDown, left % 1000 || 1000); // at the next whole second
+  }
+
+  function takePending() {
+    const p = pending;
+    if (!p) return null;
+    pending = null;
+    clearTimeout(p.timer);
+    $('undo').hidden = true;
+    delete document.body.dataset.heldQuery;
+    return p;
+  }
+
+  function sendPending() {
+    const p = takePending();
+    if (!p) return;
+    for (const url of p.pair.urls) URL.revokeObjectURL(url);
+    submit(p.pair.query, p.choice, p.id, p.gen).then((carryOn) => { if (carryOn) refreshStats(); });
+  }
+
+  // The page goes away or signs out: the held label goes now, in one try that outlives the
+  // page. Its query leaves `held` so that no release (here, or after a reload) lets someone
+  // else lease it before the label arrives; the label ends the lease, or, should it fail
+  // while the page is still here, the lease is given back.
+  function sendPendingNow() {
+    const p = takePending();
+    if (!p) return;
+    for (const url of p.pair.urls) URL.revokeObjectURL(url);
+    const queryId = p.pair.query.query_id;
+    held.delete(queryId);
+    saveHeld();
+    const t = token;
+    api('POST', '/api/label', {query_id: queryId, choice: p.choice, request_id: p.id}, {keepalive: true})
+      .catch(() => api('POST', '/api/release', {query_id: queryId}, {token: t, keepalive: true}))
+      .catch(() => {});
+  }
+
+  async function undo() {
+    const p = takePending();
+    if (!p) return;
+    turn += 1;
+    if (leaseAbort) leaseAbort.abort();
+    if (current) release(current.query.query_id); // the next pair goes back for the undone one
+    clearCurrent();
+    const gen = generation;
+    const myTurn = turn;
+    const stale = () => gen !== generation || myTurn !== turn;
+    showPair(p.pair);
+    showMessage(`Undone: your answer (${NAMES[p.choice]}) for query ${short(p.pair.query.query_id)} `
+      + 'was not sent; choose again.');
+    try {
+      await loadPair(p.pair);
+    } catch (e) {
+      if (stale()) return;
+      showError(`Could not show query ${short(p.pair.query.query_id)} again: ${e}. Gave it back `
+        + '(it goes back to the pool for now); carrying on with the next pair.');
+      clearCurrent();
+      release(p.pair.query.query_id);
+      labelLoop(gen);
+      return;
+    }
+    if (!stale()) play(p.pair, stale);
   }
 
   // -- progress -----------------------------------------------------------------------------
@@ -398,6 +523,7 @@
   }
 
   function signOut(why) {
+    sendPendingNow();
     generation += 1;
     if (leaseAbort) leaseAbort.abort();
     clearTimeout(statsTimer);
@@ -437,18 +563,23 @@
   $('signout').addEventListener('click', () => signOut(''));
 
   for (const b of buttons) b.addEventListener('click', () => choose(b.dataset.choice));
+  $('undo-button').addEventListener('click', undo);
   document.addEventListener('keydown', (ev) => {
     const choice = KEYS[ev.key];
-    if (!choice || ev.altKey || ev.ctrlKey || ev.metaKey || ev.shiftKey) return;
+    const isUndo = ev.key === 'Backspace' && UNDO_S > 0;
+    if ((!choice && !isUndo) || ev.altKey || ev.ctrlKey || ev.metaKey || ev.shiftKey) return;
     if (ev.target instanceof HTMLInputElement || $('app').hidden) return;
     ev.preventDefault();
-    if (!ev.repeat) choose(choice);
+    if (ev.repeat) return;
+    if (choice) choose(choice);
+    else undo();
   });
 
   // A closed or reloaded tab gives its leases back (a lease would otherwise keep the query
   // from everyone, this labeller included, until it runs out).
   window.addEventListener('pagehide', () => {
     if (!token) return;
+    sendPendingNow();
     for (const id of held) {
       api('POST', '/api/release', {query_id: id}, {keepalive: true}).catch(() => {});
     }
@@ -468,5 +599,9 @@
     }
   }
 
+  if (UNDO_S > 0) {
+    $('undo-seconds').textContent = String(UNDO_S);
+    $('undo-hint').hidden = false;
+  }
   start();
 })();
