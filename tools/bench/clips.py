@@ -1,4 +1,5 @@
-"""Render + encode time per clip, for a MuJoCo task and an Atari game, at the default size.
+"""Render + encode time per clip, for a MuJoCo task and an Atari game, at the default size;
+then a pacing run: a scripted labeller against a training run that renders its own clips.
 
 * MuJoCo (``--mujoco-task``, default half-cheetah): segments of the random policy, of the
   task's own clip length (1.5 s), replayed from their render state by
@@ -14,9 +15,15 @@ renderer does (Mesa's llvmpipe may add its own threads). ``*_ms_per_clip`` is wa
 ``*_cpu_ms_per_clip`` this process's CPU time: on a shared machine other people's work
 inflates the first but hardly the second, so the load average is printed too.
 
+* Pacing (``--pacing-preset``, default half-cheetah): ``prefdist train PRESET --feedback
+  human`` in a subprocess for ``--pacing-seconds`` (300), with a labeller that answers a pair
+  every ``--label-every`` (3) seconds over gRPC; how long it waited for a rendered clip
+  (``wait_seconds``) and for the agent to offer anything (``agent_wait_seconds``). See
+  :func:`bench_pacing`.
+
 The last line is ``key=value`` pairs. Example::
 
-    python tools/bench/clips.py --clips 5
+    MUJOCO_GL=egl python tools/bench/clips.py --clips 5
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -132,13 +140,155 @@ def bench_atari(args: argparse.Namespace) -> dict[str, Any]:
             "atari_kb_per_clip": round(statistics.mean(sizes) / 1000, 1)}
 
 
-def bench_pacing(args: argparse.Namespace, results: dict[str, Any]) -> dict[str, Any]:
-    """Hook for the pacing run (to come): a ClipRenderer feeding a simulated labeller through
-    the QueryQueue, reporting how long the labeller waits for a ready query
-    (``wait_seconds``) at a given render-ahead depth and labelling speed. ``results`` holds
-    the per-clip figures above, to size the labeller's pace against. Returns extra
-    ``key=value`` entries for the summary line; none yet."""
-    return {}
+def _labeller_token(path: str) -> str:
+    import json
+    import secrets
+
+    token = secrets.token_hex(16)
+    with open(path, "w") as f:
+        json.dump({"tokens": [{"token": token, "labeller": "pacer", "role": "labeller"}]}, f)
+    return token
+
+
+@dataclass
+class Pace:
+    """What the scripted labeller saw, kept up to date as it goes (a run that ends first
+    leaves what it had)."""
+
+    labels: int = 0
+    first_wait: float = 0.0  # run start and renderer warm-up, until the first pair
+    clip_wait: float = 0.0  # a query offered, its clips not rendered yet
+    agent_wait: float = 0.0  # no query offered that the labeller could have
+    fetch: float = 0.0  # GetClip of both clips
+    waits: list[float] = field(default_factory=list)  # per pair after the first, for clips
+
+
+def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, began: float,
+                   pace: Pace) -> None:
+    """The scripted labeller's loop (see :func:`bench_pacing`)."""
+    import random
+
+    from google.protobuf import duration_pb2
+
+    from prefdist.v1 import labeling_pb2 as pb
+
+    rng = random.Random(args.seed)
+    poll = duration_pb2.Duration(nanos=500_000_000)
+    while time.monotonic() - began < args.pacing_seconds and proc.poll() is None:
+        asked = time.monotonic()
+        for_clip = for_agent = 0.0
+        while True:
+            t = time.monotonic()
+            r = stub.LeaseQuery(pb.LeaseQueryRequest(wait=poll), metadata=md, timeout=10)
+            if r.HasField("query"):
+                for_clip += time.monotonic() - t  # a lease that answers at once: ~1 ms
+                break
+            stats = stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md, timeout=10)
+            if stats.pending > stats.leased:  # offered, not leasable: not rendered yet
+                for_clip += time.monotonic() - t
+            else:  # nothing offered that is not held: the schedule owes no label now
+                for_agent += time.monotonic() - t
+        t = time.monotonic()
+        for clip in (r.query.left, r.query.right):
+            size = sum(len(c.data) for c in stub.GetClip(
+                pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=30))
+            if size != clip.size_bytes:
+                raise RuntimeError(f"clip {clip.clip_id} came back short")
+        fetch = time.monotonic() - t
+        if pace.labels == 0:
+            pace.first_wait = time.monotonic() - asked
+            print(f"pacing: first query after {pace.first_wait:.1f} s", flush=True)
+        else:
+            pace.clip_wait += for_clip
+            pace.agent_wait += for_agent
+            pace.fetch += fetch
+            pace.waits.append(for_clip)
+        time.sleep(args.label_every)
+        choice = rng.choice((pb.CHOICE_LEFT, pb.CHOICE_RIGHT))
+        stub.SubmitLabel(pb.SubmitLabelRequest(query_id=r.query.query_id, choice=choice,
+                                               request_id=f"pacer-{pace.labels}"),
+                         metadata=md, timeout=30)
+        pace.labels += 1
+        if pace.labels % 10 == 0:
+            print(f"pacing: {pace.labels} labels, {time.monotonic() - began:.0f} s, waited "
+                  f"{pace.clip_wait:.1f} s for clips, {pace.agent_wait:.1f} s for the agent",
+                  flush=True)
+
+
+def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
+    """A scripted labeller against ``prefdist train PRESET --feedback human``, a subprocess
+    rendering its own clips while it trains: lease a query (long poll), fetch both clips,
+    look at them for ``--label-every`` seconds, answer (left or right, at random), repeat.
+
+    The time from one answer until the next pair is leased is waiting, split by what the
+    labeller waited for: *a clip* (``wait_seconds``: queries were pending but none was
+    ready, i.e. rendered) or *the agent* (``agent_wait_seconds``: every pending query leased
+    or none offered; the label schedule owed nothing). Fetching the two clips is timed apart
+    (``fetch_ms``, per pair); the first query's wait (run start, renderer warm-up) too.
+    """
+    import json
+    import signal
+    import subprocess
+    import tempfile
+
+    import grpc
+
+    from prefdist.services.auth import metadata
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+    workdir = tempfile.mkdtemp(prefix="pacing-")
+    run_dir = os.path.join(workdir, "run")
+    tokens = os.path.join(workdir, "tokens.json")
+    md = metadata(_labeller_token(tokens))
+    cmd = [sys.executable, "-m", "prefdist", "train", args.pacing_preset, "--feedback",
+           "human", "--listen", "127.0.0.1:0", "--tokens", tokens, "--run-dir", run_dir,
+           "--steps", str(args.pacing_steps), "--labels", str(args.pacing_labels),
+           "--seed", str(args.seed)]
+    print("pacing: " + " ".join(cmd[2:]), flush=True)
+    log_path = os.path.join(workdir, "train.log")
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    pace = Pace()
+    try:
+        services = os.path.join(run_dir, "services.json")
+        started = time.monotonic()
+        while not os.path.exists(services):
+            if proc.poll() is not None or time.monotonic() - started > 120:
+                raise RuntimeError(f"the training run did not start serving; see {log_path}")
+            time.sleep(0.2)
+        with open(services) as f:
+            address = json.load(f)["address"]
+        channel = grpc.insecure_channel(address)
+        stub = pb_grpc.LabelingServiceStub(channel)
+        began = time.monotonic()
+        try:
+            _label_at_pace(stub, md, proc, args, began, pace)
+        except grpc.RpcError as e:
+            if proc.poll() is None:  # the run still going: a real failure
+                raise
+            print(f"pacing: the run ended first ({e.code().name})", flush=True)
+        channel.close()
+        ran = time.monotonic() - began
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    slow = sum(1 for w in pace.waits if w > 0.1)
+    longest = max(pace.waits, default=0.0)
+    fetch_ms = 1000 * pace.fetch / max(1, len(pace.waits))
+    print(f"pacing {args.pacing_preset}: {pace.labels} labels in {ran:.0f} s at one per "
+          f"{args.label_every:g} s; first query after {pace.first_wait:.1f} s; afterwards "
+          f"waited {pace.clip_wait:.1f} s for clips ({slow} of {len(pace.waits)} pairs over "
+          f"0.1 s, longest {longest:.2f} s) and {pace.agent_wait:.1f} s for the agent to "
+          f"offer queries; fetching a pair took {fetch_ms:.0f} ms; log {log_path}")
+    return {"pacing_preset": args.pacing_preset, "pacing_labels": pace.labels,
+            "pacing_seconds": round(ran, 1), "first_query_seconds": round(pace.first_wait, 1),
+            "wait_seconds": round(pace.clip_wait, 1), "max_wait_seconds": round(longest, 2),
+            "agent_wait_seconds": round(pace.agent_wait, 1), "fetch_ms": round(fetch_ms, 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,8 +300,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--display-fps", type=float, default=30.0)
-    p.add_argument("--codec", default="VP90", choices=["VP90", "VP80"])
-    p.add_argument("--skip", choices=["mujoco", "atari"], action="append", default=[])
+    p.add_argument("--codec", default="VP80", choices=["VP80", "VP90"],
+                   help="VP80 is what runs render with (VP90 where VP8 is missing)")
+    p.add_argument("--skip", choices=["mujoco", "atari", "pacing"], action="append",
+                   default=[])
+    p.add_argument("--pacing-preset", default="half-cheetah")
+    p.add_argument("--pacing-seconds", type=float, default=300.0)
+    p.add_argument("--pacing-steps", type=int, default=300_000,
+                   help="the training run's env steps (its label schedule spreads the "
+                   "online labels over them)")
+    p.add_argument("--pacing-labels", type=int, default=150)
+    p.add_argument("--label-every", type=float, default=3.0,
+                   help="seconds the scripted labeller looks at each pair")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.clips < 1:
@@ -166,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         results.update(bench_mujoco(args))
     if "atari" not in args.skip:
         results.update(bench_atari(args))
-    results.update(bench_pacing(args, results))
+    if "pacing" not in args.skip:
+        results.update(bench_pacing(args))
     results["load_avg"] = round(os.getloadavg()[0], 2)
     print(" ".join(f"{k}={v}" for k, v in results.items()), flush=True)
     return 0
