@@ -61,6 +61,10 @@ def assert_refused(result: subprocess.CompletedProcess[str], *fragments: str) ->
     (["pendulum", "--feedback", "true-reward", "--listen", "127.0.0.1:0"],
      ["no labels or reward model to serve"]),
     (["pendulum", "--set", "labels_per_query=2"], ["overlapping labels", "--feedback human"]),
+    (["pendulum", "--feedback", "human", "--set", "clip_size=huge"],
+     ["clip_size must be WIDTHxHEIGHT", "'huge'"]),
+    (["pendulum", "--feedback", "human", "--set", "render_gpus=2"],
+     ["render_gpus is a share of one GPU", "got 2.0"]),
     (["pendulum", "--address", "ray://127.0.0.1:1"],
      ["cannot reach a Ray cluster at 'ray://127.0.0.1:1'", "--ray-client-server-port=1"]),
 ])

@@ -98,6 +98,10 @@ def label_one(stub, md, n: int) -> int:
             pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=10))
         decoded = decode_webm(data)
         assert len(data) == clip.size_bytes and len(decoded.frames) == clip.frames > 0
+        # The run's clip_size (pendulum's square frames fit into it) and clip_fps (pendulum
+        # steps at 20 Hz: every other step is shown).
+        assert decoded.height == clip.height == 120 and decoded.width == clip.width == 120
+        assert clip.fps == decoded.fps == 10.0
     stub.SubmitLabel(pb.SubmitLabelRequest(query_id=query.query_id, choice=pb.CHOICE_LEFT,
                                            request_id=f"hana-{n}"), metadata=md, timeout=10)
     return 1
@@ -118,7 +122,8 @@ def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) 
     tokens.write_text(json.dumps({"tokens": [
         {"token": "h" * 32, "labeller": "hana", "role": "labeller"}]}))
     config = RunConfig(task="pendulum", feedback="human", steps=6000, labels=12,
-                       listen="127.0.0.1:0", tokens_file=str(tokens), pretrain_epochs=5)
+                       listen="127.0.0.1:0", tokens_file=str(tokens), pretrain_epochs=5,
+                       clip_size="160x120", clip_fps=10.0)
     run = Run(config, tmp_path / "run")
     summary: dict = {}
     # A daemon: a failed assertion must not leave pytest waiting on a run that waits for labels.

@@ -509,3 +509,54 @@ def test_renderer_draws_on_render_workers_as_on_its_own_thread(run: Run) -> None
     renderer.close()
     for w in workers:
         w.call("close")
+
+
+def test_a_corrupt_clip_on_disk_is_refused_withheld_and_drawn_again(run: Run) -> None:
+    """Over gRPC: the labeller holding the query gets DATA_LOSS, nobody else is handed the
+    query while its clip is gone, and once the renderer has drawn it again it is served
+    with bytes matching its checksum."""
+    import grpc
+
+    from prefdist.services.auth import Identity, Role, TokenTable, metadata
+    from prefdist.services.labeling import LabelingServicer, TaskDescription
+    from prefdist.services.server import ServerConfig, ServiceHost
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+    labels, queue, clips = run
+    tokens = TokenTable({"a" * 24: Identity("ann", Role.LABELLER),
+                         "b" * 24: Identity("ben", Role.LABELLER)})
+    ann, ben = metadata("a" * 24), metadata("b" * 24)
+    renderer = ClipRenderer(labels, clips, None, queue, depth=1, step_rate=10.0,
+                            settings=TINY)
+    host = ServiceHost([LabelingServicer(queue, tokens, TaskDescription("t", "T-v0", ""),
+                                         clips)], ServerConfig(listen="127.0.0.1:0"))
+    channel = grpc.insecure_channel(host.address)
+    stub = pb_grpc.LabelingServiceStub(channel)
+    try:
+        query = queue.offer(_frames_segment(1), _frames_segment(2))
+        renderer.render_pending()
+        held = stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=ann, timeout=5).query
+        assert held.query_id == query.id
+        meta = clips.clip_for(query.left_id)
+        assert meta is not None
+        (clips.root / meta.clip_id[:2] / f"{meta.clip_id}.webm").write_bytes(b"not a clip")
+        with pytest.raises(grpc.RpcError) as err:
+            list(stub.GetClip(pb.GetClipRequest(clip_id=held.left.clip_id), metadata=ann,
+                              timeout=5))
+        assert err.value.code() == grpc.StatusCode.DATA_LOSS
+        assert "re-rendered" in (err.value.details() or "")
+        stub.ReleaseLease(pb.ReleaseLeaseRequest(query_id=held.query_id), metadata=ann,
+                          timeout=5)
+        assert not stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=ben,
+                                   timeout=5).HasField("query")  # withheld meanwhile
+        renderer.render_pending()
+        again = stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=ben, timeout=5).query
+        assert again.query_id == query.id
+        data = b"".join(m.data for m in stub.GetClip(
+            pb.GetClipRequest(clip_id=again.left.clip_id), metadata=ben, timeout=5))
+        assert hashlib.sha256(data).hexdigest() == again.left.sha256
+    finally:
+        channel.close()
+        host.stop(grace=0.5)
+        renderer.close()

@@ -809,3 +809,33 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
             page.park()
         web.shutdown()
         web.server_close()
+
+
+def test_a_run_that_cannot_render_says_why_and_keeps_asking(tmp_path: Path,
+                                                            browsers: Callable[[], Any]) -> None:
+    """A service whose renderer could not start (no headless GL) refuses labeller leases
+    with the reason; the page shows it, keeps the labeller signed in and asks again."""
+    store = LabelStore(tmp_path / "labels.sqlite")
+    queue = QueryQueue(store)
+    reason = "clips cannot be rendered: no headless GL (install libegl1 or libosmesa6)"
+    servicer = LabelingServicer(queue, TOKENS, TASK, clips=None, no_clips_reason=reason)
+    host = ServiceHost([servicer], ServerConfig(listen="127.0.0.1:0"))
+    web = serve.make_server(host.address, "127.0.0.1:0", handler=QuietHandler, undo_seconds=0)
+    thread = threading.Thread(target=web.serve_forever, daemon=True)
+    thread.start()
+    try:
+        queue.offer(segment("A", 1.0), segment("B", 0.0))
+        page = Page(browsers(), web.url)
+        page.sign_in(ALICE)
+        wait_for(lambda: "libosmesa6" in page.text("error"), 15, "the renderer's error")
+        assert "FAILED_PRECONDITION" in page.text("error") and "Trying again" in page.text(
+            "error")
+        assert "alice" in page.text("who") and not page.visible("signin")
+        assert queue.counts().leased == 0  # nothing was handed out without clips
+        page.park()
+    finally:
+        web.shutdown()
+        web.server_close()
+        host.stop(grace=0.5)
+        queue.close()
+        store.close()

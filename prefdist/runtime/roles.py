@@ -220,7 +220,9 @@ class RewardModelRole:
         the address bound. ``server`` is a ServerConfig, ``tokens`` a TokenTable and ``task``
         a TaskDescription (:mod:`prefdist.services`). With ``clips`` (``root``: the clip
         store's directory, ``spec``: the TaskSpec, ``depth``: queries to keep rendered
-        ahead, ``codecs``, ``workers``: render-worker handles to draw on) a renderer thread
+        ahead, ``settings``: RenderSettings, ``fps``: display rate, ``max_bytes`` and
+        ``keep_labelled``: the clip store's retention, ``codecs``, ``workers``: render-worker
+        handles to draw on) a renderer thread
         renders the offered queries' clips, so that labeller-role callers can label."""
         from prefdist.services.labeling import LabelingServicer
         from prefdist.services.reward_model import PublishedModel, RewardModelServicer
@@ -249,12 +251,17 @@ class RewardModelRole:
     def _start_renderer(self, clips: Mapping[str, Any]) -> tuple[Any, str]:
         """The clip store and its renderer thread; (None, why) if clips cannot be rendered
         here (then only oracle-role callers can label, and labellers are told why)."""
-        from prefdist.render.clip_store import ClipStore
+        from prefdist.render.clip_store import DEFAULT_MAX_BYTES, ClipStore
+        from prefdist.render.encode import DEFAULT_DISPLAY_FPS
+        from prefdist.render.frames import DEFAULT_RENDER_SETTINGS
         from prefdist.render.renderer import ClipRenderer
 
-        store = ClipStore(clips["root"])
+        store = ClipStore(clips["root"], max_bytes=clips.get("max_bytes", DEFAULT_MAX_BYTES),
+                          keep_labelled=bool(clips.get("keep_labelled", False)))
         renderer = ClipRenderer(self.store, store, clips["spec"], self.queue,
                                 depth=int(clips.get("depth", 4)),
+                                settings=clips.get("settings", DEFAULT_RENDER_SETTINGS),
+                                display_fps=float(clips.get("fps", DEFAULT_DISPLAY_FPS)),
                                 codecs=tuple(clips.get("codecs", ("VP80", "VP90"))),
                                 workers=clips.get("workers", ()))
         if not renderer.check():

@@ -112,6 +112,12 @@ class RunConfig:
     # local placement: the reward model's process draws them on a thread of its own.
     render_workers: int = 2
     render_gpus: float = 0.0
+    clip_size: str = "320x240"  # WIDTHxHEIGHT of rendered MuJoCo clips (Atari: as recorded)
+    clip_fps: float = 30.0  # display rate; a simulator stepping faster is subsampled
+    # RUN_DIR/clips is pruned (oldest first) to this many MB; clips of pending queries stay.
+    # 0: no bound. keep_labelled_clips keeps labelled queries' clips out of pruning.
+    clip_store_mb: float = 1024.0
+    keep_labelled_clips: bool = False
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -133,6 +139,12 @@ class RunConfig:
             raise ValueError("labels_per_query > 1 (overlapping labels) needs --feedback human")
         if self.render_depth < 1:
             raise ValueError(f"render_depth must be >= 1, got {self.render_depth}")
+        self.clip_dimensions()  # raises on a malformed size
+        if not self.clip_fps > 0:
+            raise ValueError(f"clip_fps must be positive, got {self.clip_fps}")
+        if self.clip_store_mb < 0:
+            raise ValueError(f"clip_store_mb must be >= 0 (0: no bound), got "
+                             f"{self.clip_store_mb}")
         if self.render_workers < 0:
             raise ValueError(f"render_workers must be >= 0, got {self.render_workers}")
         if not 0 <= self.render_gpus <= 1:
@@ -144,6 +156,14 @@ class RunConfig:
             raise ValueError("--feedback true-reward has no labels or reward model to serve; "
                              "drop --listen")
         self.server_config()  # a malformed address or half a TLS pair fails here
+
+    def clip_dimensions(self) -> tuple[int, int]:
+        """``clip_size`` as (width, height)."""
+        w, sep, h = self.clip_size.lower().partition("x")
+        if not (sep and w.isdigit() and h.isdigit() and int(w) >= 16 and int(h) >= 16):
+            raise ValueError(f"clip_size must be WIDTHxHEIGHT with both at least 16, e.g. "
+                             f"320x240; got {self.clip_size!r}")
+        return int(w), int(h)
 
     @property
     def serves(self) -> bool:
@@ -200,7 +220,8 @@ RESUME_SETTINGS = ("steps", "labels", "checkpoint_every", "fit_rounds_per_update
                    "fit_epochs_per_round", "placement", "address", "workers", "worker_cpus",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
-                   "render_workers", "render_gpus")
+                   "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
+                   "keep_labelled_clips")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:
@@ -518,13 +539,19 @@ class Run:
                                   "pretraining" if resumed is None else "training")
         clips = None
         if cfg.feedback == "human":
+            from prefdist.render.frames import RenderSettings
             from prefdist.render.worker import RenderWorker
 
-            renderers = [placement.spawn(RenderWorker, self.task, kind="render",
+            width, height = cfg.clip_dimensions()
+            settings = RenderSettings(width=width, height=height)
+            renderers = [placement.spawn(RenderWorker, self.task, settings, kind="render",
                                          num_gpus=cfg.render_gpus)
                          for _ in range(self._render_workers(placement))]
             clips = {"root": str(self.run_dir / CLIPS_DIR), "spec": self.task,
-                     "depth": cfg.render_depth, "workers": renderers}
+                     "depth": cfg.render_depth, "workers": renderers, "settings": settings,
+                     "fps": cfg.clip_fps,
+                     "max_bytes": int(cfg.clip_store_mb * 1e6) if cfg.clip_store_mb else None,
+                     "keep_labelled": cfg.keep_labelled_clips}
         address = placement.get([role.call("serve", cfg.server_config(), tokens, task,
                                            status, clips)])[0]
         self.services = {"address": address, "tokens": where, "tls": bool(cfg.tls_cert)}
