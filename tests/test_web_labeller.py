@@ -5,8 +5,7 @@ WebM clips from an in-test ClipSource, the labeller's HTTP server, and Debian's 
 The browser tests skip when /usr/bin/chromium, /usr/bin/chromedriver or selenium is missing
 (``apt-get install chromium chromium-driver``, ``pip install selenium``); Selenium is pointed
 at both explicitly, so it never downloads a browser or a driver. The HTTP-level test needs no
-browser. Set ``PREFDIST_LABELLER_SCREENSHOT=docs/labeller.png`` to save a screenshot of the
-page with two clips playing.
+browser. (``tools/labeller/screenshot.py`` makes the README's screenshot, from a real run.)
 """
 
 from __future__ import annotations
@@ -14,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import os
 import shutil
 import ssl
 import subprocess
@@ -564,8 +562,6 @@ def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
             wait_for(lambda: int(alice.js("return document.body.dataset.loops") or 0) >= 1,
                      8, "the pair to loop")
             alice.assert_playing()
-            if shot := os.environ.get("PREFDIST_LABELLER_SCREENSHOT"):
-                alice.driver.save_screenshot(shot)
         alice.press(key)
         expected[qid] = choice
         env.wait_labelled([qid])
