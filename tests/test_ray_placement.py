@@ -224,8 +224,9 @@ def test_workers_roll_out_different_episodes() -> None:
 @pytest.mark.slow
 def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
                                                            tmp_path: Path) -> None:
-    """With human feedback on Ray the clips are drawn by render-worker actors (processes of
-    their own, a CPU share each) and reach a labeller through the LabelingService."""
+    """With human feedback on Ray the clips (here with side-by-side composites) are drawn by
+    render-worker actors (processes of their own, a CPU share each) and reach a labeller
+    through the LabelingService."""
     import grpc
 
     from prefdist.render.encode import decode_webm
@@ -239,7 +240,8 @@ def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
     run_dir = tmp_path / "run"
     # 1 env worker + 2 render workers at 0.5 CPU each fit the session's 2 CPUs.
     run = Run(tiny(3000, feedback="human", workers=1, labels=6, listen="127.0.0.1:0",
-                   tokens_file=str(tokens), render_workers=2), run_dir)
+                   tokens_file=str(tokens), render_workers=2, side_by_side_clips=True),
+              run_dir)
     summary: dict[str, Any] = {}
     thread = threading.Thread(target=lambda: summary.update(run.run()), daemon=True)
     thread.start()
@@ -258,7 +260,8 @@ def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
                                         metadata=md, timeout=10)
                 if not reply.HasField("query"):
                     continue
-                for clip in (reply.query.left, reply.query.right):
+                assert reply.query.side_by_side.clip_id  # drawn by a worker with the pair
+                for clip in (reply.query.left, reply.query.right, reply.query.side_by_side):
                     data = b"".join(c.data for c in stub.GetClip(
                         pb.GetClipRequest(clip_id=clip.clip_id), metadata=md, timeout=10))
                     assert len(decode_webm(data).frames) == clip.frames > 0

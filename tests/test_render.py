@@ -560,3 +560,60 @@ def test_a_corrupt_clip_on_disk_is_refused_withheld_and_drawn_again(run: Run) ->
         channel.close()
         host.stop(grace=0.5)
         renderer.close()
+
+
+def test_side_by_side_composites_are_drawn_with_the_pair_and_served(run: Run) -> None:
+    import grpc
+
+    from prefdist.render.encode import decode_webm, side_by_side
+    from prefdist.services.auth import Identity, Role, TokenTable, metadata
+    from prefdist.services.labeling import LabelingServicer, TaskDescription, pair_key
+    from prefdist.services.server import ServerConfig, ServiceHost
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+    labels, queue, clips = run
+    left, right = _frames_segment(1), _frames_segment(2, steps=4)
+    query = queue.offer(left, right)
+    renderer = ClipRenderer(labels, clips, None, queue, depth=1, step_rate=10.0,
+                            settings=TINY, side_by_side=True)
+    assert renderer.render_pending() == 1
+    meta = clips.clip_for(pair_key(left.id, right.id))
+    assert meta is not None
+    decoded = decode_webm(clips.read(meta.clip_id)[1])
+    want = side_by_side(left.truth.render_state["frames"], right.truth.render_state["frames"])
+    assert decoded.frames.shape == want.shape  # 5 frames (the shorter holds), both widths
+    # Lossy (and these frames are noise, VP8's worst case), but the same picture, frame for
+    # frame: far nearer to it than to its frames one step out.
+    error = np.abs(decoded.frames.astype(int) - want).mean()
+    shifted = np.abs(decoded.frames.astype(int) - np.roll(want, 1, axis=0)).mean()
+    assert error < 60 and error < 0.7 * shifted
+
+    tokens = TokenTable({"c" * 24: Identity("cat", Role.LABELLER)})
+    host = ServiceHost([LabelingServicer(queue, tokens, TaskDescription("t", "T-v0", ""),
+                                         clips)], ServerConfig(listen="127.0.0.1:0"))
+    channel = grpc.insecure_channel(host.address)
+    try:
+        stub = pb_grpc.LabelingServiceStub(channel)
+        md = metadata("c" * 24)
+        q = stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=md, timeout=5).query
+        assert q.query_id == query.id and q.left.clip_id and q.right.clip_id
+        assert q.side_by_side.clip_id == meta.clip_id and not q.side_by_side.segment_id
+        assert (q.side_by_side.width, q.side_by_side.frames) == (meta.width, 5)
+        data = b"".join(m.data for m in stub.GetClip(
+            pb.GetClipRequest(clip_id=q.side_by_side.clip_id), metadata=md, timeout=5))
+        assert hashlib.sha256(data).hexdigest() == q.side_by_side.sha256
+        # A lost composite unreadies the query like a lost clip, and is drawn again.
+        (clips.root / meta.clip_id[:2] / f"{meta.clip_id}.webm").write_bytes(b"x")
+        with pytest.raises(ValueError):
+            clips.read(meta.clip_id)
+        stub.ReleaseLease(pb.ReleaseLeaseRequest(query_id=q.query_id), metadata=md, timeout=5)
+        assert not stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=md,
+                                   timeout=5).HasField("query")
+        renderer.render_pending()
+        assert stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=md,
+                               timeout=5).query.side_by_side.clip_id
+    finally:
+        channel.close()
+        host.stop(grace=0.5)
+        renderer.close()

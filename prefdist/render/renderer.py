@@ -37,7 +37,8 @@ from prefdist.render.frames import (
     is_mujoco_task,
 )
 from prefdist.render.gl import GLUnavailable, ensure_gl
-from prefdist.render.worker import draw_clip
+from prefdist.render.worker import draw_clip, draw_pair
+from prefdist.services.labeling import pair_key
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -83,6 +84,8 @@ class ClipRenderer:
     ``depth`` is how many ready, unleased queries to keep ahead of the labellers.
     ``step_rate`` overrides the task's steps per second (``1 / spec.dt``). ``workers``:
     render-worker handles to draw on (see the module docstring), else this thread draws.
+    ``side_by_side``: also a composite of each query's two clips in one video (stored under
+    :func:`prefdist.render.clip_store.pair_key`); the query is ready once all three are.
     """
 
     def __init__(self, labels: LabelStore, clips: ClipStore, spec: TaskSpec | None,
@@ -90,7 +93,7 @@ class ClipRenderer:
                  settings: RenderSettings = DEFAULT_RENDER_SETTINGS,
                  display_fps: float = DEFAULT_DISPLAY_FPS, step_rate: float | None = None,
                  codecs: Sequence[str] = WEBM_FOURCCS, poll_seconds: float = 1.0,
-                 workers: Sequence[Handle] = ()) -> None:
+                 workers: Sequence[Handle] = (), side_by_side: bool = False) -> None:
         if depth < 1:
             raise ValueError(f"render-ahead depth must be at least 1, got {depth}")
         if not display_fps > 0:
@@ -107,6 +110,7 @@ class ClipRenderer:
         self.codecs = tuple(codecs)
         self.poll_seconds = poll_seconds
         self.workers = list(workers)
+        self.side_by_side = side_by_side
         self._next_worker = 0
         self._worker_names: tuple[str, ...] = ()
         self._step_rate = step_rate
@@ -117,7 +121,7 @@ class ClipRenderer:
         self._check_lock = threading.Lock()
         self._pass_lock = threading.Lock()  # one pass (or segment render) at a time
         self._lock = threading.Lock()  # the bookkeeping below, held briefly (status reads it)
-        self._ready: dict[str, tuple[str, str]] = {}  # query id -> its segment ids
+        self._ready: dict[str, tuple[str, ...]] = {}  # query id -> its clips' keys
         self._attempts: dict[str, int] = {}
         self._skipped: set[str] = set()
         self._rendered = 0
@@ -218,7 +222,7 @@ class ClipRenderer:
     def _settle(self, pending: list[Query]) -> None:
         """Tell the clip store which clips are needed, and which queries were answered."""
         live = {q.id for q in pending}
-        needed = {sid for q in pending for sid in (q.left_id, q.right_id)}
+        needed = {key for q in pending for key in self._keys(q.left_id, q.right_id)}
         with self._lock:
             # A query leaves the queue's pending set only when it has all its labels.
             done = [qid for qid in self._ready if qid not in live]
@@ -231,31 +235,43 @@ class ClipRenderer:
         if labelled:
             self.clips.mark_labelled(labelled)
 
+    def _keys(self, left_id: str, right_id: str) -> tuple[str, ...]:
+        """The clip-store keys of a query's clips: its segments', and its composite's."""
+        if self.side_by_side:
+            return left_id, right_id, pair_key(left_id, right_id)
+        return left_id, right_id
+
     def _repair(self) -> None:
         """Ready queries whose clip the store dropped (corrupt, or deleted by hand): unready
         them if the listener has not already, draw the clip again and mark them ready. This
         comes before rendering ahead: a labeller may be waiting for exactly this query."""
         with self._lock:
             ready = [(q, s) for q, s in self._ready.items() if q not in self._skipped]
-        for qid, segments in ready:
-            if any(self.clips.clip_for(sid) is None for sid in segments):
+        for qid, keys in ready:
+            if any(self.clips.clip_for(key) is None for key in keys):
                 self.queue.mark_unready(qid)
                 log.info("clip renderer: re-rendering a dropped clip of ready query %s", qid)
-                if self._render_missing(qid, segments):
+                if self._render_missing(qid, keys):
                     self.queue.mark_ready(qid)
 
     def _render_query(self, query: Query) -> bool:
-        if not self._render_missing(query.id, (query.left_id, query.right_id)):
+        keys = self._keys(query.left_id, query.right_id)
+        if not self._render_missing(query.id, keys):
             return False
         with self._lock:
-            self._ready[query.id] = (query.left_id, query.right_id)
+            self._ready[query.id] = keys
         self.queue.mark_ready(query.id)
         return True
 
-    def _render_missing(self, query_id: str, segments: tuple[str, str]) -> bool:
-        """Render whichever of the query's clips the store lacks; False if that failed."""
+    def _render_missing(self, query_id: str, keys: tuple[str, ...]) -> bool:
+        """Render whichever of the query's clips the store lacks (all three, where a
+        composite is asked for: they come from one drawing); False if that failed."""
         try:
-            self._render_segments([sid for sid in segments if self.clips.clip_for(sid) is None])
+            missing = [key for key in keys if self.clips.clip_for(key) is None]
+            if self.side_by_side and missing:
+                self._render_pair(keys[0], keys[1])
+            else:
+                self._render_segments(missing)
         except GLUnavailable as e:
             self._fail(f"clips cannot be rendered: {e}")
             return False
@@ -295,20 +311,43 @@ class ClipRenderer:
         if not segment_ids:
             return
         started = time.perf_counter()
-        segments = [self.labels.get_segment(sid) for sid in segment_ids]
-        jobs = []
-        for sid, segment in zip(segment_ids, segments, strict=True):
-            if not segment.truth.render_state:
-                raise ValueError(f"segment {sid} has no render state; its task cannot be "
-                                 "shown as a clip")
-            steps, fps = plan_steps(len(segment), self._step_rate, self.display_fps)
-            jobs.append((segment, steps, fps))
+        jobs = [self._job(sid) for sid in segment_ids]
         for sid, clip in zip(segment_ids, self._draw(jobs), strict=True):
-            self.clips.put(sid, clip.data, width=clip.width, height=clip.height,
-                           fps=clip.fps, frames=clip.frames, media_type=clip.media_type)
+            self._put(sid, clip)
         with self._lock:
             self._rendered += len(segment_ids)
             self._render_seconds += time.perf_counter() - started
+
+    def _job(self, segment_id: str) -> tuple[Segment, list[int], float]:
+        segment = self.labels.get_segment(segment_id)
+        if not segment.truth.render_state:
+            raise ValueError(f"segment {segment_id} has no render state; its task cannot be "
+                             "shown as a clip")
+        steps, fps = plan_steps(len(segment), self._step_rate, self.display_fps)
+        return segment, steps, fps
+
+    def _render_pair(self, left_id: str, right_id: str) -> None:
+        started = time.perf_counter()
+        (left, left_steps, fps), (right, right_steps, _) = self._job(left_id), self._job(right_id)
+        args = (left.truth.render_state, right.truth.render_state, (left_steps, right_steps),
+                fps, self.codecs)
+        if self.workers:
+            from prefdist.runtime.placement import resolve
+
+            worker = self.workers[self._next_worker % len(self.workers)]
+            self._next_worker += 1
+            clips = resolve([worker.call("render_pair", *args)])[0]
+        else:
+            clips = draw_pair(self._frame_renderer(), *args)
+        for key, clip in zip(self._keys(left_id, right_id), clips, strict=True):
+            self._put(key, clip)
+        with self._lock:
+            self._rendered += 2  # the composite is not a clip of its own in the figures
+            self._render_seconds += time.perf_counter() - started
+
+    def _put(self, key: str, clip: EncodedClip) -> None:
+        self.clips.put(key, clip.data, width=clip.width, height=clip.height, fps=clip.fps,
+                       frames=clip.frames, media_type=clip.media_type)
 
     def _draw(self, jobs: list[tuple[Segment, list[int], float]]) -> list[EncodedClip]:
         if not self.workers:

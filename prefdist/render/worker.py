@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from prefdist.render.encode import WEBM_FOURCCS, EncodedClip, encode_webm
+from prefdist.render.encode import WEBM_FOURCCS, EncodedClip, encode_webm, side_by_side
 from prefdist.render.frames import DEFAULT_RENDER_SETTINGS, FrameRenderer, RenderSettings
 
 if TYPE_CHECKING:
@@ -28,6 +28,16 @@ def draw_clip(renderer: FrameRenderer, render_state: Mapping[str, np.ndarray],
               steps: Sequence[int], fps: float, codecs: Sequence[str]) -> EncodedClip:
     """The WebM clip of ``steps`` of one segment, shown at ``fps``."""
     return encode_webm(renderer.frames(render_state, steps), fps, codecs=codecs)
+
+
+def draw_pair(renderer: FrameRenderer, left: Mapping[str, np.ndarray],
+              right: Mapping[str, np.ndarray], steps: tuple[Sequence[int], Sequence[int]],
+              fps: float, codecs: Sequence[str]) -> tuple[EncodedClip, EncodedClip, EncodedClip]:
+    """The left clip, the right clip and both side by side in one video, from one drawing
+    of each segment's frames."""
+    a, b = renderer.frames(left, steps[0]), renderer.frames(right, steps[1])
+    return (encode_webm(a, fps, codecs=codecs), encode_webm(b, fps, codecs=codecs),
+            encode_webm(side_by_side(a, b), fps, codecs=codecs))
 
 
 class RenderWorker:
@@ -59,10 +69,20 @@ class RenderWorker:
     def render(self, render_state: Mapping[str, np.ndarray], steps: Sequence[int],
                fps: float, codecs: Sequence[str] = WEBM_FOURCCS) -> EncodedClip:
         with self._lock:
-            if self._renderer is None:
-                self.check()  # MUJOCO_GL chosen before the renderer imports mujoco
-                self._renderer = FrameRenderer(self.spec, self.settings)
-            return draw_clip(self._renderer, render_state, steps, fps, codecs)
+            return draw_clip(self._frame_renderer(), render_state, steps, fps, codecs)
+
+    def render_pair(self, left: Mapping[str, np.ndarray], right: Mapping[str, np.ndarray],
+                    steps: tuple[Sequence[int], Sequence[int]], fps: float,
+                    codecs: Sequence[str] = WEBM_FOURCCS
+                    ) -> tuple[EncodedClip, EncodedClip, EncodedClip]:
+        with self._lock:
+            return draw_pair(self._frame_renderer(), left, right, steps, fps, codecs)
+
+    def _frame_renderer(self) -> FrameRenderer:
+        if self._renderer is None:
+            self.check()  # MUJOCO_GL chosen before the renderer imports mujoco
+            self._renderer = FrameRenderer(self.spec, self.settings)
+        return self._renderer
 
     def close(self) -> None:
         with self._lock:

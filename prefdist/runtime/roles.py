@@ -221,8 +221,8 @@ class RewardModelRole:
         a TaskDescription (:mod:`prefdist.services`). With ``clips`` (``root``: the clip
         store's directory, ``spec``: the TaskSpec, ``depth``: queries to keep rendered
         ahead, ``settings``: RenderSettings, ``fps``: display rate, ``max_bytes`` and
-        ``keep_labelled``: the clip store's retention, ``codecs``, ``workers``: render-worker
-        handles to draw on) a renderer thread
+        ``keep_labelled``: the clip store's retention, ``side_by_side``: composites too,
+        ``codecs``, ``workers``: render-worker handles to draw on) a renderer thread
         renders the offered queries' clips, so that labeller-role callers can label."""
         from prefdist.services.labeling import LabelingServicer
         from prefdist.services.reward_model import PublishedModel, RewardModelServicer
@@ -263,7 +263,8 @@ class RewardModelRole:
                                 settings=clips.get("settings", DEFAULT_RENDER_SETTINGS),
                                 display_fps=float(clips.get("fps", DEFAULT_DISPLAY_FPS)),
                                 codecs=tuple(clips.get("codecs", ("VP80", "VP90"))),
-                                workers=clips.get("workers", ()))
+                                workers=clips.get("workers", ()),
+                                side_by_side=bool(clips.get("side_by_side", False)))
         if not renderer.check():
             renderer.close()
             store.close()

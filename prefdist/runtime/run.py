@@ -118,6 +118,9 @@ class RunConfig:
     # 0: no bound. keep_labelled_clips keeps labelled queries' clips out of pruning.
     clip_store_mb: float = 1024.0
     keep_labelled_clips: bool = False
+    # Also render both clips of each query side by side in one video (Query.side_by_side),
+    # which the web labeller then plays: two clips in one player cannot drift apart.
+    side_by_side_clips: bool = False
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -221,7 +224,7 @@ RESUME_SETTINGS = ("steps", "labels", "checkpoint_every", "fit_rounds_per_update
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
                    "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
-                   "keep_labelled_clips")
+                   "keep_labelled_clips", "side_by_side_clips")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:
@@ -551,7 +554,8 @@ class Run:
                      "depth": cfg.render_depth, "workers": renderers, "settings": settings,
                      "fps": cfg.clip_fps,
                      "max_bytes": int(cfg.clip_store_mb * 1e6) if cfg.clip_store_mb else None,
-                     "keep_labelled": cfg.keep_labelled_clips}
+                     "keep_labelled": cfg.keep_labelled_clips,
+                     "side_by_side": cfg.side_by_side_clips}
         address = placement.get([role.call("serve", cfg.server_config(), tokens, task,
                                            status, clips)])[0]
         self.services = {"address": address, "tokens": where, "tls": bool(cfg.tls_cert)}

@@ -58,6 +58,12 @@ class ClipMeta:
     sha256: str
 
 
+def pair_key(left_id: str, right_id: str) -> str:
+    """What a ClipSource keeps the side-by-side composite of two segments' clips under, in
+    place of a segment id (the clip store needs, labels and prunes it as one)."""
+    return f"{left_id}+{right_id}"
+
+
 class ClipSource(Protocol):
     """Where rendered clips come from (the renderer's clip store)."""
 
@@ -208,12 +214,15 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
     def _query_message(self, lease: Lease, identity: Identity) -> pb.LeaseQueryResponse:
         q = lease.query
         oracle = identity.role == Role.ORACLE
-        return pb.LeaseQueryResponse(
-            query=pb.Query(query_id=q.id,
-                           left=self._clip(q.left_id, q.left_return, q.steps, oracle),
-                           right=self._clip(q.right_id, q.right_return, q.steps, oracle),
-                           task=self.task, created_at=timestamp(q.created_at)),
-            lease_expires_at=timestamp(lease.expires_wall))
+        query = pb.Query(query_id=q.id,
+                         left=self._clip(q.left_id, q.left_return, q.steps, oracle),
+                         right=self._clip(q.right_id, q.right_return, q.steps, oracle),
+                         task=self.task, created_at=timestamp(q.created_at))
+        composite = self._clip(pair_key(q.left_id, q.right_id), None, q.steps, False)
+        if composite.clip_id:
+            composite.segment_id = ""  # it shows two
+            query.side_by_side.CopyFrom(composite)
+        return pb.LeaseQueryResponse(query=query, lease_expires_at=timestamp(lease.expires_wall))
 
     # -- RPCs --------------------------------------------------------------------------------
     @requires()

@@ -72,18 +72,20 @@ class TaskInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., env_id: _Optional[str] = ..., instructions: _Optional[str] = ...) -> None: ...
 
 class Query(_message.Message):
-    __slots__ = ("query_id", "left", "right", "task", "created_at")
+    __slots__ = ("query_id", "left", "right", "task", "created_at", "side_by_side")
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     LEFT_FIELD_NUMBER: _ClassVar[int]
     RIGHT_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     CREATED_AT_FIELD_NUMBER: _ClassVar[int]
+    SIDE_BY_SIDE_FIELD_NUMBER: _ClassVar[int]
     query_id: str
     left: Clip
     right: Clip
     task: TaskInfo
     created_at: _timestamp_pb2.Timestamp
-    def __init__(self, query_id: _Optional[str] = ..., left: _Optional[_Union[Clip, _Mapping]] = ..., right: _Optional[_Union[Clip, _Mapping]] = ..., task: _Optional[_Union[TaskInfo, _Mapping]] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+    side_by_side: Clip
+    def __init__(self, query_id: _Optional[str] = ..., left: _Optional[_Union[Clip, _Mapping]] = ..., right: _Optional[_Union[Clip, _Mapping]] = ..., task: _Optional[_Union[TaskInfo, _Mapping]] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., side_by_side: _Optional[_Union[Clip, _Mapping]] = ...) -> None: ...
 
 class LeaseQueryRequest(_message.Message):
     __slots__ = ("wait",)

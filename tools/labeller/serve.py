@@ -159,6 +159,8 @@ def lease_json(r: pb.LeaseQueryResponse) -> dict[str, Any]:
     q = r.query
     return {"query": {"query_id": q.query_id, "left": clip_json(q.left),
                       "right": clip_json(q.right),
+                      "side_by_side": clip_json(q.side_by_side)
+                      if q.HasField("side_by_side") else None,
                       "task": {"name": q.task.name, "env_id": q.task.env_id,
                                "instructions": q.task.instructions},
                       "created_at": q.created_at.ToNanoseconds() / 1e9},
