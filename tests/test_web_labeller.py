@@ -37,7 +37,7 @@ from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.queue import QueryQueue, QueueCounts
 from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable
-from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription
+from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription, pair_key
 from prefdist.services.server import ServerConfig, ServiceHost
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,6 +52,8 @@ TOKENS = TokenTable({ALICE: Identity("alice", Role.LABELLER),
 TASK = TaskDescription("pendulum", "Pendulum-v1", instructions_for("Pendulum-v1"))
 FPS = 20.0
 FRAMES = (30, 40)  # left and right: 1.5 s and 2 s, so the pair restarts when the right ends
+WIDTH, HEIGHT = 160, 120
+GAP = 8  # a side-by-side composite's white gap between its halves (as the renderer's)
 UNDO_S = 3  # the undo test's window: the module's server sends each label at once
 
 
@@ -70,9 +72,10 @@ serve = _load_serve()
 
 # -- clips -------------------------------------------------------------------------------------
 
-def make_webm(path: Path, seed: int, frames: int) -> bytes:
-    """A real WebM clip (VP8, or VP9) of a ball moving over a floor, 160x120 at 20 fps."""
-    w, h = 160, 120
+def make_webm(path: Path, seed: int, frames: int, width: int = WIDTH) -> bytes:
+    """A real WebM clip (VP8, or VP9) of a ball moving over a floor, ``width``x120 at 20 fps;
+    a wider one stands in for a side-by-side composite, with its white gap in the middle."""
+    w, h = width, HEIGHT
     rng = np.random.default_rng(seed)
     colour = tuple(int(c) for c in rng.integers(80, 256, 3))
     speed = float(rng.uniform(0.5, 1.5))
@@ -88,6 +91,8 @@ def make_webm(path: Path, seed: int, frames: int) -> bytes:
         x = int(12 + (w - 24) * ((speed * i / frames) % 1.0))
         y = int(h - 30 - 50 * abs(np.sin(np.pi * 2.5 * i / frames)))
         cv2.circle(img, (x, y), 10, colour, -1)
+        if w > WIDTH:
+            cv2.rectangle(img, ((w - GAP) // 2, 0), ((w + GAP) // 2 - 1, h), (255, 255, 255), -1)
         cv2.putText(img, f"{seed}:{i}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                     (255, 255, 255), 1)
         writer.write(img)
@@ -107,15 +112,15 @@ class WebmClips:
         self._lock = threading.Lock()
         self._n = 0
 
-    def render(self, segment_id: str, frames: int) -> ClipMeta:
+    def render(self, segment_id: str, frames: int, width: int = WIDTH) -> ClipMeta:
         with self._lock:
             self._n += 1
             n = self._n
-        data = make_webm(self.workdir / f"clip{n}.webm", n, frames)
+        data = make_webm(self.workdir / f"clip{n}.webm", n, frames, width)
         digest = hashlib.sha256(data).hexdigest()
         meta = ClipMeta(clip_id=digest, segment_id=segment_id, media_type="video/webm",
-                        width=160, height=120, fps=FPS, frames=frames, size_bytes=len(data),
-                        sha256=digest)
+                        width=width, height=HEIGHT, fps=FPS, frames=frames,
+                        size_bytes=len(data), sha256=digest)
         with self._lock:
             self._meta[segment_id] = meta
             self._data[digest] = (meta, data)
@@ -188,19 +193,28 @@ class Env:
     def url(self) -> str:
         return self.web.url
 
-    def offer(self, k: int = 1) -> list[str]:
-        """Offer ``k`` queries with both clips rendered (so labellers may lease them)."""
-        ids = []
-        for _ in range(k):
-            self.n += 1
-            left, right = f"L{self.n}", f"R{self.n}"
-            for sid, frames in ((left, FRAMES[0]), (right, FRAMES[1])):
-                self.clips.render(sid, frames)
-            query = self.queue.offer(segment(left, 0.1 * self.n), segment(right, -0.1 * self.n))
-            self.queue.mark_ready(query.id)
-            ids.append(query.id)
-        self.offered += ids
-        return ids
+    def offer(self, k: int = 1, side_by_side: bool = False) -> list[str]:
+        """Offer ``k`` queries with both clips rendered (so labellers may lease them), and
+        with a side-by-side composite of the two if ``side_by_side``."""
+        return [self.offer_one(side_by_side)[0] for _ in range(k)]
+
+    def offer_one(self, side_by_side: bool = False, broken: str | None = None
+                  ) -> tuple[str, dict[str, str]]:
+        """Offer one query, rendered; its id and its clips' ids ("left", "right" and
+        "side_by_side"). ``broken`` names one of them to make unreadable before it is offered."""
+        self.n += 1
+        left, right = f"L{self.n}", f"R{self.n}"
+        clip_ids = {"left": self.clips.render(left, FRAMES[0]).clip_id,
+                    "right": self.clips.render(right, FRAMES[1]).clip_id}
+        if side_by_side:  # as the renderer's: as long as the longer clip, with a gap
+            clip_ids["side_by_side"] = self.clips.render(
+                pair_key(left, right), max(FRAMES), width=2 * WIDTH + GAP).clip_id
+        if broken is not None:
+            self.clips.forget(clip_ids[broken])
+        query = self.queue.offer(segment(left, 0.1 * self.n), segment(right, -0.1 * self.n))
+        self.queue.mark_ready(query.id)
+        self.offered.append(query.id)
+        return query.id, clip_ids
 
     def labels(self) -> dict[str, ComparisonRecord]:
         return {r.query_id: r for r in self.store.comparisons() if r.query_id}
@@ -473,20 +487,34 @@ class Page:
         return wait_for(lambda: (q := self.ready_query()) and q != other_than and q,
                         timeout, "a pair of clips to be shown")
 
+    @property
+    def layout(self) -> str | None:
+        return self.js("return document.body.dataset.layout || null")
+
+    def shown_videos(self) -> list[str]:
+        """The ids of the videos on screen."""
+        return self.js("return [...document.querySelectorAll('#pair video')]"
+                       ".filter(v => v.checkVisibility()).map(v => v.id)")
+
     def times(self) -> list[float]:
         return self.js("return [...document.querySelectorAll('#pair video')]"
-                       ".map(v => v.currentTime)")
+                       ".filter(v => v.checkVisibility()).map(v => v.currentTime)")
 
     def assert_playing(self, timeout: float = 8.0) -> None:
-        """Both videos' currentTime advances (they play, not just show a frame)."""
-        seen: list[set[float]] = [set(), set()]
+        """The shown videos' currentTime advances (they play, not just show a frame): both
+        clips', or the one composite's."""
+        seen: list[set[float]] = [set() for _ in self.times()]
+        assert len(seen) == (1 if self.layout == "side-by-side" else 2), self.shown_videos()
 
         def advanced() -> bool:
             for s, t in zip(seen, self.times(), strict=True):
                 s.add(round(t, 3))
             return all(len(s) >= 4 and max(s) > 0.2 for s in seen)
 
-        wait_for(advanced, timeout, "both videos to play")
+        wait_for(advanced, timeout, "the videos to play")
+
+    def loops(self) -> int:
+        return int(self.js("return document.body.dataset.loops") or 0)
 
     def press(self, key: str) -> None:
         from selenium.webdriver.common.action_chains import ActionChains
@@ -629,36 +657,70 @@ def test_a_reload_keeps_the_sign_in_and_gives_the_pair_back(env: Env, alice: Pag
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
 
 
-def test_a_clip_that_cannot_be_fetched_is_shown_released_and_skipped(env: Env,
-                                                                    alice: Page) -> None:
+def test_a_side_by_side_composite_plays_in_one_video(env: Env, alice: Page) -> None:
+    signed_in(alice, ALICE, "alice")
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+    (composite,) = env.offer(1, side_by_side=True)
+    assert alice.wait_query(timeout=5) == composite
+    # Only the composite is fetched and shown, in one video across the pair's area.
+    assert alice.layout == "side-by-side" and alice.shown_videos() == ["both-video"]
+    assert alice.js("return [document.getElementById('left-video').getAttribute('src'), "
+                    "document.getElementById('right-video').getAttribute('src')]") == [None] * 2
+    assert alice.js("return document.getElementById('both-video').videoWidth") == 2 * WIDTH + GAP
+    # "Left" and "Right" stay under the halves: each caption is centred under its clip.
+    box = alice.js("""const r = (id) => document.getElementById(id).getBoundingClientRect();
+        return [r('both-video'), r('both-left-caption'), r('both-right-caption'),
+                r('pair')].map((b) => [b.left, b.right, b.top, b.bottom]);""")
+    video, left, right, pair = box
+    scale = (video[1] - video[0]) / (2 * WIDTH + GAP)
+    for caption, centre in ((left, WIDTH / 2), (right, WIDTH + GAP + WIDTH / 2)):
+        assert abs((caption[0] + caption[1]) / 2 - (video[0] + centre * scale)) < 3, box
+        assert caption[2] >= video[3] - 1, box  # under the video
+    assert video[1] - video[0] > (pair[1] - pair[0]) / 2  # wider than one half of the area
+    assert alice.text("both-left-caption") == "Left" and alice.visible("both-left-caption")
+    assert alice.text("both-right-caption") == "Right" and alice.visible("both-right-caption")
+    # It plays, and loops.
+    alice.assert_playing()
+    wait_for(lambda: alice.loops() >= 2, 8, "the composite to loop")
+    alice.assert_playing()
+    # The label names the query's sides, as without a composite.
+    alice.press(keys()["right"][0])
+    assert env.wait_labelled([composite])[composite].choice == Choice.RIGHT
+    # A query without one is shown as two clips again.
+    (separate,) = env.offer(1)
+    assert alice.wait_query(timeout=5, other_than=composite) == separate
+    assert alice.layout == "separate"
+    assert alice.shown_videos() == ["left-video", "right-video"]
+    alice.assert_playing()
+    alice.press(keys()["left"][0])
+    assert env.wait_labelled([separate])[separate].choice == Choice.LEFT
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
+
+
+@pytest.mark.parametrize("which", ["left", "side_by_side"])
+def test_a_clip_that_cannot_be_fetched_is_shown_released_and_skipped(env: Env, alice: Page,
+                                                                    which: str) -> None:
+    """A query whose clip, or whose side-by-side composite, cannot be fetched."""
     signed_in(alice, ALICE, "alice")
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
     # Offered while the page waits: the page leases the broken one (the oldest) first.
-    broken_clip = None
-
-    def offer_broken() -> str:
-        nonlocal broken_clip
-        env.n += 1
-        left, right = f"L{env.n}", f"R{env.n}"
-        broken_clip = env.clips.render(left, FRAMES[0]).clip_id
-        env.clips.render(right, FRAMES[1])
-        env.clips.forget(broken_clip)
-        query = env.queue.offer(segment(left, 0.0), segment(right, 0.0))
-        env.queue.mark_ready(query.id)
-        return query.id
-
-    broken = offer_broken()
-    wait_for(lambda: "NOT_FOUND" in alice.text("error"), 10, "the clip error")
-    assert broken[:12] in alice.text("error") and "does not exist" in alice.text("error")
+    composite = which == "side_by_side"
+    broken, clip_ids = env.offer_one(side_by_side=composite, broken=which)
+    wait_for(lambda: broken[:12] in alice.text("error"), 10, "the clip error")
+    assert "NOT_FOUND" in alice.text("error") and "does not exist" in alice.text("error")
+    assert f"the {which.replace('_', '-')} clip" in alice.text("error")
     (good,) = env.offer(1)
     assert alice.wait_query(timeout=15) == good
+    assert alice.layout == "separate"
     # The broken query went back to the pool: only the shown one is leased.
     wait_for(lambda: env.queue.counts().leased == 1, 5, "the broken query to be released")
-    env.clips.restore(broken_clip)
+    env.clips.restore(clip_ids[which])
     alice.press(keys()["left"][0])
     env.wait_labelled([good])
     # Once its clip is back, the skipped query comes round again.
     assert alice.wait_query(timeout=15, other_than=good) == broken
+    assert alice.layout == ("side-by-side" if composite else "separate")
+    alice.assert_playing()
     alice.press(keys()["up"][0])
     assert env.wait_labelled([broken])[broken].labeller == "alice"
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
@@ -730,12 +792,15 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
             return page.js("return document.body.dataset.heldQuery || null")
 
         k = keys()
-        first, second = env.offer(2)
+        (first,) = env.offer(1, side_by_side=True)
+        (second,) = env.offer(1)
 
         # A choice is held, with its countdown, while the next pair is shown; nothing is sent.
         assert page.wait_query() == first
+        assert page.layout == "side-by-side"
         page.press(k["left"][0])
         assert page.wait_query(other_than=first) == second
+        assert page.layout == "separate"
         assert held() == first and page.visible("undo")
         shown = page.text("undo-text")
         assert shown.startswith("Left is better — saving in") and "Undo" in page.text("undo")
@@ -744,6 +809,8 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
         page.press(Keys.BACKSPACE)
         assert page.wait_query(other_than=second) == first
         assert held() is None and not page.visible("undo")
+        assert page.layout == "side-by-side"  # with its composite, playing again
+        page.assert_playing()
         wait_for(lambda: env.queue.counts().leased == 1, 5, "the second pair to go back")
         assert not sent(first) and first not in env.labels()
 

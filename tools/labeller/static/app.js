@@ -2,8 +2,9 @@
 //
 // Every request carries the token in an Authorization header; tools/labeller/serve.py
 // forwards it to the run's LabelingService as the call's bearer token. The cycle is the
-// API's: LeaseQuery (a long poll while there is nothing to label) -> GetClip twice ->
-// SubmitLabel with a fresh request id, retried with the same id after a network failure.
+// API's: LeaseQuery (a long poll while there is nothing to label) -> GetClip twice (once, for
+// a query's side-by-side composite where the run renders them) -> SubmitLabel with a fresh
+// request id, retried with the same id after a network failure.
 // The API cannot withdraw a label, so undo happens before it is sent: a label waits on the
 // page for serve.py's --undo-seconds (its lease still held) while the next pair is shown.
 'use strict';
@@ -23,7 +24,9 @@
   const UNDO_S = Math.max(0, Number(UNDO_META && UNDO_META.content) || 0); // 0: no undo
 
   const $ = (id) => document.getElementById(id);
-  const videos = [$('left-video'), $('right-video')];
+  const videos = [$('left-video'), $('right-video')]; // a query's two clips, played in step
+  const both = $('both-video'); // or its side-by-side composite, where the run renders one
+  const allVideos = [...videos, both];
   const buttons = [...document.querySelectorAll('#controls button')];
 
   let token = sessionStorage.getItem(TOKEN_KEY);
@@ -149,34 +152,49 @@
   function clearCurrent() {
     if (current) for (const url of current.urls) URL.revokeObjectURL(url);
     current = null;
-    for (const v of videos) {
+    for (const v of allVideos) {
       v.pause();
       v.removeAttribute('src');
       v.load();
     }
     delete document.body.dataset.queryId;
+    delete document.body.dataset.layout;
     $('query-id').textContent = '';
   }
 
   // -- playing the pair in step -----------------------------------------------------------
+  // A query with a side-by-side composite is shown with that alone: one video, so that no
+  // player can let its halves drift apart (its left half is the query's left clip; the label
+  // still names the query's sides). Without one, its two clips play in two videos.
+  const sideBySide = (query) => !!query.side_by_side;
+  const videosOf = (query) => (sideBySide(query) ? [both] : videos);
+
+  function clipsOf(query) {
+    return sideBySide(query) ? [[query.side_by_side, 'side-by-side']]
+      : [[query.left, 'left'], [query.right, 'right']];
+  }
+
   // Both start together; the shorter clip holds its last frame until the longer one ends,
-  // then both start again.
+  // then both start again. (A composite was rendered holding it: it restarts when it ends.)
   function playBoth() {
-    for (const v of videos) {
+    if (!current) return;
+    const shown = videosOf(current.query);
+    for (const v of shown) {
       v.dataset.ended = '';
       v.currentTime = 0;
     }
-    Promise.all(videos.map((v) => v.play())).catch((e) => {
+    Promise.all(shown.map((v) => v.play())).catch((e) => {
       if (e.name === 'NotAllowedError') {
         showMessage('Your browser blocked autoplay: click a clip to play both.', 'warn');
       }
     });
   }
 
-  for (const v of videos) {
+  for (const v of allVideos) {
     v.addEventListener('ended', () => {
       v.dataset.ended = '1';
-      if (current && videos.every((x) => x.dataset.ended === '1')) {
+      const shown = current ? videosOf(current.query) : [];
+      if (shown.includes(v) && shown.every((x) => x.dataset.ended === '1')) {
         loops += 1;
         document.body.dataset.loops = String(loops);
         playBoth();
@@ -217,6 +235,11 @@
   // Make `pair` the one on screen, loading: loadPair loads its fetched clips, play starts them.
   function showPair(pair) {
     current = pair;
+    const composite = sideBySide(pair.query);
+    document.body.dataset.layout = composite ? 'side-by-side' : 'separate';
+    $('left-figure').hidden = composite;
+    $('right-figure').hidden = composite;
+    $('both-figure').hidden = !composite;
     document.body.dataset.queryId = pair.query.query_id;
     $('query-id').textContent = `query ${pair.query.query_id}`;
     showTask(pair.query.task);
@@ -224,10 +247,29 @@
   }
 
   function loadPair(pair) {
-    [pair.query.left, pair.query.right].forEach((clip, i) => {
-      videos[i].style.aspectRatio = clip.width && clip.height ? `${clip.width} / ${clip.height}` : '';
-    });
-    return Promise.all(videos.map((v, i) => loadVideo(v, pair.urls[i], i ? 'right' : 'left')));
+    const {query} = pair;
+    if (sideBySide(query)) {
+      sizeComposite(query);
+    } else {
+      [query.left, query.right].forEach((clip, i) => {
+        videos[i].style.aspectRatio = clip.width && clip.height ? `${clip.width} / ${clip.height}` : '';
+      });
+    }
+    const shown = videosOf(query);
+    return Promise.all(clipsOf(query).map(([, side], i) => loadVideo(shown[i], pair.urls[i], side)));
+  }
+
+  // A composite is the left clip, a gap, then the right clip: the captions' columns take
+  // those widths, and the figure the video's shape, so each caption sits under its half.
+  function sizeComposite(query) {
+    const c = query.side_by_side;
+    const figure = $('both-figure');
+    if (c.width && c.height) figure.style.setProperty('--aspect', `${c.width} / ${c.height}`);
+    else figure.style.removeProperty('--aspect');
+    const l = query.left.width;
+    const r = query.right.width;
+    $('both-captions').style.gridTemplateColumns = l && r && c.width >= l + r
+      ? `${l}fr ${c.width - l - r}fr ${r}fr` : '';
   }
 
   function play(pair, stale) {
@@ -251,7 +293,7 @@
     const pair = {query, urls: [], expiresAt};
     showPair(pair);
     try {
-      const blobs = await Promise.all([fetchClip(query.left, 'left'), fetchClip(query.right, 'right')]);
+      const blobs = await Promise.all(clipsOf(query).map(([clip, side]) => fetchClip(clip, side)));
       if (stale()) return false;
       pair.urls = blobs.map((b) => URL.createObjectURL(b));
       await loadPair(pair);
