@@ -1,0 +1,328 @@
+"""The paper's Atari modifications (Appendix A.2, A) on real ALE frames and on fake envs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
+from prefdist.envs.atari import (
+    ATARI_GAMES,
+    FRAME_KEY,
+    GAME_OVER_KEY,
+    GAME_OVER_PENALTY,
+    RAW_SHAPE,
+    SCORE_MASKS,
+    ContinuousEpisode,
+    MaxPoolFrameskip,
+    NoopReset,
+    atari_oracle_reward,
+    game_name,
+    make_atari_env,
+    mask_cover,
+)
+from prefdist.envs.wrappers import UNHEALTHY_KEY, HideReward
+
+GAMES = list(ATARI_GAMES)
+
+
+class FakeScreen(gym.Env):
+    """Random 210x160 RGB frames from a seeded generator; the game ends after ``game_len``
+    steps (``terminated``, or ``truncated`` with ``truncate``), with ALE-style ``lives``."""
+
+    def __init__(self, game_len: int = 1000, truncate: bool = False) -> None:
+        self.observation_space = gym.spaces.Box(0, 255, (*RAW_SHAPE, 3), np.uint8)
+        self.action_space = gym.spaces.Discrete(3)
+        self.game_len = game_len
+        self.truncate = truncate
+        self.frames: list[np.ndarray] = []  # every frame emitted, in order
+        self.steps = 0  # steps since the last reset
+        self.resets = 0
+        self.actions: list[int] = []
+
+    def _frame(self) -> np.ndarray:
+        frame = self.np_random.integers(0, 256, (*RAW_SHAPE, 3), dtype=np.uint8)
+        self.frames.append(frame)
+        return frame
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.steps = 0
+        self.resets += 1
+        return self._frame(), {"lives": 3, "episode_frame_number": 0}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self.steps += 1
+        self.actions.append(int(action))
+        ended = self.steps >= self.game_len
+        info = {"lives": 0 if ended else 3, "episode_frame_number": self.steps}
+        terminated = ended and not self.truncate
+        truncated = ended and self.truncate
+        return self._frame(), 1.0, terminated, truncated, info
+
+
+class Spy(gym.Wrapper):
+    """Sits just below HideReward and keeps what the stack under it returned."""
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.reward = float(out[1])
+        self.info = dict(out[4])
+        return out
+
+
+def spied(game: str, **kwargs: Any) -> tuple[gym.Env, Spy]:
+    env = make_atari_env(game, **kwargs)
+    assert isinstance(env, HideReward), "HideReward must be the outermost wrapper"
+    spy = Spy(env.env)
+    env.env = spy
+    return env, spy
+
+
+def find(env: gym.Env, kind: type) -> Any:
+    while not isinstance(env, kind):
+        env = env.env  # type: ignore[attr-defined]
+    return env
+
+
+def agent_view(frame: np.ndarray) -> np.ndarray:
+    """What Grayscale + Resize make of a raw RGB frame, before masking."""
+    gray = np.sum(np.multiply(frame, np.array([0.2125, 0.7154, 0.0721])), axis=-1)
+    return cv2.resize(gray.astype(np.uint8), (84, 84), interpolation=cv2.INTER_AREA)
+
+
+@pytest.mark.parametrize("game", GAMES)
+def test_score_area_is_exactly_black_while_the_score_changes_underneath(game: str) -> None:
+    rects = SCORE_MASKS[game_name(ATARI_GAMES[game].env_id)]
+    cover = mask_cover(rects, RAW_SHAPE, (84, 84))
+    env, spy = spied(game, seed=0, record_frames=True)
+    obs, info = env.reset()
+    assert np.all(obs[:, cover] == 0)
+    raw_regions: list[bytes] = []
+    score_changed = False
+    last_paid = -1000
+    prev = info[FRAME_KEY]
+    for t in range(200):
+        obs, _, _, _, info = env.step(env.action_space.sample())
+        frame = info[FRAME_KEY]
+        # The agent's newest frame is the raw frame grayed and resized, with exactly the
+        # cover set to 0; everything else is untouched.
+        assert np.all(obs[:, cover] == 0)
+        view = agent_view(frame)
+        np.testing.assert_array_equal(obs[-1][~cover], view[~cover])
+        boxes = [(slice(r.top, r.bottom), slice(r.left, r.right)) for r in rects]
+        raw_regions.append(b"".join(frame[box].tobytes() for box in boxes))
+        changed = any(np.any(frame[box] != prev[box]) for box in boxes)
+        # Most games show a reward on the step it is paid; Q*bert shows its score only in
+        # some phases, up to ~20 steps later. Enduro's odometer (the "speedometer") turns
+        # every step at speed, reward or not.
+        if spy.reward != 0:
+            last_paid = t
+        score_changed |= changed and (t - last_paid <= 30 or game == "enduro")
+        prev = frame
+    assert score_changed, f"{game}: the raw score area never changed with a reward"
+    assert len(set(raw_regions)) > 1
+    env.close()
+
+
+def test_every_paper_game_has_a_mask_and_only_pong_ends_unpenalised() -> None:
+    assert set(GAMES) == {
+        "beamrider", "breakout", "enduro", "pong", "qbert", "seaquest", "space-invaders"
+    }  # fmt: skip
+    assert {game_name(g.env_id) for g in ATARI_GAMES.values()} == set(SCORE_MASKS)
+    assert [n for n, g in ATARI_GAMES.items() if not g.penalise_game_over] == ["pong"]
+    # The paper's extra blanks: BeamRider's enemy count, Enduro's speedometer.
+    assert len(SCORE_MASKS["BeamRider"]) == 2
+    assert SCORE_MASKS["Enduro"][0].top > 150  # the dashboard is at the bottom
+
+
+def test_no_score_pixel_leaks_into_the_unmasked_pixels() -> None:
+    """Resizing mixes neighbouring pixels; outside the cover none of them is a masked one."""
+    rng = np.random.default_rng(0)
+    for rects in SCORE_MASKS.values():
+        cover = mask_cover(rects, RAW_SHAPE, (84, 84))
+        for _ in range(5):
+            raw = rng.integers(0, 256, RAW_SHAPE, dtype=np.uint8)
+            other = raw.copy()
+            for r in rects:
+                other[r.top : r.bottom, r.left : r.right] = rng.integers(
+                    0, 256, (r.bottom - r.top, r.right - r.left), dtype=np.uint8
+                )
+            a = cv2.resize(raw, (84, 84), interpolation=cv2.INTER_AREA)
+            b = cv2.resize(other, (84, 84), interpolation=cv2.INTER_AREA)
+            np.testing.assert_array_equal(a[~cover], b[~cover])
+            assert np.any(a[cover] != b[cover])
+
+
+def test_frame_stack_is_channel_first_uint8_with_the_newest_frame_last() -> None:
+    from prefdist.reward.nets import CnnRewardEnsemble
+
+    env, _ = spied("breakout", seed=1, record_frames=True)
+    assert env.observation_space.shape == (4, 84, 84)
+    assert env.observation_space.dtype == np.uint8
+    obs, info = env.reset()
+    assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
+    assert all(np.array_equal(obs[i], obs[-1]) for i in range(4))  # padded with the reset frame
+    cover = find(env, ContinuousEpisode).env.cover
+    for _ in range(6):
+        prev = obs
+        obs, *_, info = env.step(env.action_space.sample())
+        np.testing.assert_array_equal(obs[:-1], prev[1:])  # shifted one slot towards 0
+        newest = agent_view(info[FRAME_KEY])
+        newest[cover] = 0
+        np.testing.assert_array_equal(obs[-1], newest)
+    # The reward CNN reads this layout as (C, H, W) without a permute.
+    net = CnnRewardEnsemble(env.observation_space, env.action_space, members=1)
+    assert not net.channels_last
+    env.close()
+
+
+def test_max_pool_is_the_max_of_the_two_last_raw_frames() -> None:
+    fake = FakeScreen(game_len=6)
+    env = MaxPoolFrameskip(fake, skip=4)
+    env.reset(seed=0)
+    obs, reward, terminated, _, _ = env.step(1)
+    assert len(fake.frames) == 5 and fake.actions == [1, 1, 1, 1]
+    np.testing.assert_array_equal(obs, np.maximum(fake.frames[-2], fake.frames[-1]))
+    assert reward == 4.0 and not terminated
+    assert not np.array_equal(obs, fake.frames[-1])  # it really pools
+    # The game ends on the 2nd skipped frame: still the last two frames the env produced.
+    obs, reward, terminated, _, _ = env.step(2)
+    assert terminated and reward == 2.0 and len(fake.frames) == 7
+    np.testing.assert_array_equal(obs, np.maximum(fake.frames[-2], fake.frames[-1]))
+
+
+def test_noop_starts_are_0_to_30_and_follow_the_seed() -> None:
+    fake = FakeScreen()
+    env = NoopReset(fake, noop_max=30)
+    counts = []
+    for seed in range(40):
+        before = len(fake.actions)
+        env.reset(seed=seed)
+        assert fake.actions[before:] == [0] * env.noops  # NOOPs, one raw frame each
+        counts.append(env.noops)
+    assert all(0 <= n <= 30 for n in counts)
+    assert len(set(counts)) > 5
+    env.reset(seed=7)
+    again = env.noops
+    env.reset(seed=7)
+    assert env.noops == again == counts[7]
+    # On the real stack, per seed.
+    real = make_atari_env("pong")
+    noop = find(real, NoopReset)
+    seen = set()
+    for seed in range(6):
+        real.reset(seed=seed)
+        assert 0 <= noop.noops <= 30
+        seen.add(noop.noops)
+    assert len(seen) > 1
+    real.close()
+
+
+@pytest.mark.parametrize("truncate", [False, True])
+@pytest.mark.parametrize("penalise", [True, False])
+def test_game_end_is_hidden_reset_underneath_and_marked(truncate: bool, penalise: bool) -> None:
+    fake = FakeScreen(game_len=3, truncate=truncate)
+    env = ContinuousEpisode(fake, penalise_game_over=penalise)
+    _, info = env.reset(seed=0)
+    assert "lives" not in info and "episode_frame_number" not in info
+    marks = []
+    for t in range(9):
+        obs, _, terminated, truncated, info = env.step(0)
+        assert not terminated and not truncated
+        assert "lives" not in info and "episode_frame_number" not in info
+        marks.append((info[GAME_OVER_KEY], info[UNHEALTHY_KEY]))
+        if t % 3 == 2:  # the game ended: the new game's first frame is returned
+            np.testing.assert_array_equal(obs, fake.frames[-1])
+            assert fake.steps == 0
+    assert fake.resets == 1 + 3
+    penalised = penalise and not truncate  # the frame cap is not the agent's doing
+    assert marks == [(False, False), (False, False), (True, penalised)] * 3
+
+
+def test_real_game_over_is_invisible_to_the_agent_and_penalised_for_the_oracle() -> None:
+    env, spy = spied("breakout", seed=0)
+    env.reset()
+    ends = 0
+    for _ in range(250):
+        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert reward == 0.0 and not terminated and not truncated
+        assert set(info) == {TRUE_REWARD_KEY, RENDER_STATE_KEY}  # no lives, no end marks
+        if spy.info[GAME_OVER_KEY]:
+            ends += 1
+            assert spy.info[UNHEALTHY_KEY]
+            assert info[TRUE_REWARD_KEY] == spy.reward - GAME_OVER_PENALTY
+        else:
+            assert info[TRUE_REWARD_KEY] == spy.reward
+    assert ends >= 1, "random Breakout loses its 5 lives within 250 steps"
+    env.close()
+
+
+def test_pong_match_end_is_not_penalised() -> None:
+    env, spy = spied("pong", seed=0)
+    env.reset()
+    for _ in range(1500):  # NOOP loses 0-21 in ~760 steps
+        _, _, terminated, truncated, info = env.step(0)
+        assert not terminated and not truncated
+        if spy.info[GAME_OVER_KEY]:
+            break
+    assert spy.info[GAME_OVER_KEY], "the match never ended"
+    assert not spy.info[UNHEALTHY_KEY]
+    assert info[TRUE_REWARD_KEY] == spy.reward == -1.0  # the last point, no penalty
+    env.close()
+
+
+def test_oracle_reward_charges_only_marked_steps() -> None:
+    env = gym.make("CartPole-v1")  # unused by the oracle
+    assert atari_oracle_reward(env, None, 5.0, {}) == 5.0
+    assert atari_oracle_reward(env, None, 5.0, {UNHEALTHY_KEY: False, GAME_OVER_KEY: True}) == 5.0
+    assert atari_oracle_reward(env, None, 5.0, {UNHEALTHY_KEY: True}) == 5.0 - GAME_OVER_PENALTY
+    assert GAME_OVER_PENALTY > 0
+
+
+def test_record_frames_is_off_by_default_and_gives_the_unmasked_frame() -> None:
+    env = make_atari_env("pong", seed=0)
+    _, info = env.reset()
+    _, *_, info = env.step(0)
+    assert FRAME_KEY not in info
+    env.close()
+    env = make_atari_env("pong", seed=0, record_frames=True)
+    _, info = env.reset()
+    assert info[FRAME_KEY].shape == (210, 160, 3) and info[FRAME_KEY].dtype == np.uint8
+    obs, *_, info = env.step(0)
+    frame = info[FRAME_KEY]
+    assert frame.shape == (210, 160, 3) and frame.dtype == np.uint8
+    top = SCORE_MASKS["Pong"][0]
+    # Unmasked: the score digits differ from the band's background there.
+    band = frame[top.top : top.bottom, top.left : top.right]
+    assert len(np.unique(band.reshape(-1, 3), axis=0)) > 1
+    assert np.all(obs[-1][mask_cover([top], RAW_SHAPE, (84, 84))] == 0)
+    env.close()
+
+
+def test_a_game_without_a_mask_needs_mask_false() -> None:
+    with pytest.raises(ValueError, match=r"MsPacman.*mask=False"):
+        make_atari_env("ALE/MsPacman-v5")
+    env = make_atari_env("ALE/MsPacman-v5", mask=False, seed=0)
+    obs, _ = env.reset()
+    assert obs.shape == (4, 84, 84)
+    assert find(env, ContinuousEpisode).penalise_game_over  # Appendix A's default
+    env.close()
+
+
+@pytest.mark.parametrize("game", ["tetris-deluxe", "ALE/NoSuchGame-v5", "CartPole-v1", "Pong"])
+def test_unknown_game_lists_the_known_ones(game: str) -> None:
+    with pytest.raises(ValueError, match=r"known games: beamrider, breakout, .*space-invaders"):
+        make_atari_env(game)
+
+
+def test_ale_ids_of_paper_games_resolve_to_their_presets() -> None:
+    env = make_atari_env("ALE/Pong-v5")
+    assert not find(env, ContinuousEpisode).penalise_game_over
+    env.close()
