@@ -326,3 +326,25 @@ def test_ale_ids_of_paper_games_resolve_to_their_presets() -> None:
     env = make_atari_env("ALE/Pong-v5")
     assert not find(env, ContinuousEpisode).penalise_game_over
     env.close()
+
+
+def test_presets_build_the_atari_stack_with_frames_for_clips() -> None:
+    from prefdist.envs.tasks import make_env, resolve_task
+
+    spec = resolve_task("pong")
+    assert (spec.is_atari, spec.learner, spec.segment_length, spec.reward_std) == (
+        True, "a2c", 25, 0.05)
+    assert spec.termination_penalty == 0.0  # Pong: a game over is not penalised
+    assert resolve_task("breakout").termination_penalty == GAME_OVER_PENALTY
+    env = make_env(spec, seed=0)
+    obs, info = env.reset()
+    frame = info[RENDER_STATE_KEY]["frames"]
+    # By default a clip shows what the agent sees: the newest frame of its stack, masked.
+    assert frame.shape == (84, 84) and np.array_equal(frame, obs[-1])
+    obs, _, _, _, info = env.step(0)
+    assert np.array_equal(info[RENDER_STATE_KEY]["frames"], obs[-1])
+    env.close()
+    env = make_env(resolve_task("pong", clip_unmasked=True), seed=0)
+    _, info = env.reset()
+    assert info[RENDER_STATE_KEY]["frames"].shape == (210, 160, 3)  # the console's own frame
+    env.close()

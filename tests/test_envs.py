@@ -19,7 +19,9 @@ from prefdist.envs.tasks import (
 )
 from prefdist.envs.wrappers import UNHEALTHY_KEY, HideReward, NoTermination, OracleReward
 
-MUJOCO_PRESETS = [n for n in PRESETS if n != "pendulum"]
+# Atari presets have tests of their own (tests/test_atari_wrappers.py).
+NON_ATARI = [n for n in PRESETS if not PRESETS[n].is_atari]
+MUJOCO_PRESETS = [n for n in NON_ATARI if n != "pendulum"]
 EARLY_TERMINATION = ["hopper", "walker2d", "ant", "inverted-pendulum", "inverted-double-pendulum"]
 
 
@@ -40,7 +42,7 @@ def spied(name: str, seed: int = 0, **overrides: Any) -> tuple[gym.Env, Spy]:
     return env, spy
 
 
-@pytest.mark.parametrize("name", list(PRESETS))
+@pytest.mark.parametrize("name", NON_ATARI)
 def test_every_preset_hides_reward_and_reports_oracle_reward(name: str) -> None:
     env = make_env(PRESETS[name], seed=0)
     assert isinstance(env, HideReward), "HideReward must be the outermost wrapper"
@@ -82,7 +84,7 @@ def _hidden_costs(name: str, info: dict[str, Any]) -> float:
     return cost
 
 
-@pytest.mark.parametrize("name", list(PRESETS))
+@pytest.mark.parametrize("name", NON_ATARI)
 def test_oracle_reward_is_env_reward_without_control_cost_while_healthy(name: str) -> None:
     env, spy = spied(name, seed=1)
     env.reset()
@@ -204,7 +206,9 @@ def test_segment_lengths_are_one_and_a_half_seconds() -> None:
         k, dt = row["segment_length"], row["dt"]
         print(f"{name:26s} dt={dt:<6} k={k:<4} ({row['clip_seconds']:.3f} s)")
         assert 1 <= k <= row["episode_steps"]
-        if name != "reacher":
+        if PRESETS[name].is_atari:  # the paper's 25 steps: 1.7 s at 15 agent steps a second
+            assert k == 25 and row["clip_seconds"] == pytest.approx(25 / 15)
+        elif name != "reacher":
             assert abs(k * dt - 1.5) <= dt / 2 + 1e-9
     assert rows["half-cheetah"]["dt"] == pytest.approx(0.05)
     assert rows["half-cheetah"]["segment_length"] == 30

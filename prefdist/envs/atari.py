@@ -43,7 +43,7 @@ leaks into them either (tests/test_atari_wrappers.py checks both).
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple, SupportsFloat
 
 import ale_py
@@ -264,6 +264,21 @@ class RecordFrame(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, FRAME_KEY: np.array(obs, np.uint8)}
 
 
+class RecordAgentFrame(gym.Wrapper):
+    """Copies the frame the agent sees (84x84 grayscale, masked) into ``info[FRAME_KEY]``:
+    what a clip shows by default, at a quarter of an observation's memory."""
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        return obs, {**info, FRAME_KEY: np.array(obs, dtype=np.uint8)}
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, FRAME_KEY: np.array(obs, np.uint8)}
+
+
 class MaskScore(gym.ObservationWrapper):
     """Sets to 0 (black) every pixel of the resized frame that can show a masked raw area."""
 
@@ -354,14 +369,18 @@ def _resolve(game: str) -> tuple[str, bool]:
 
 
 def make_atari_env(
-    game: str, *, seed: int | None = None, mask: bool = True, record_frames: bool = False
+    game: str, *, seed: int | None = None, mask: bool = True, record_frames: bool = False,
+    oracle_reward: Callable[[gym.Env, Any, float, Mapping[str, Any]], float] | None = None,
 ) -> gym.Env:
     """The agent-facing env for an Atari game: reward 0 (:class:`HideReward` outermost),
     observations ``(4, 84, 84)`` uint8, never an episode end. See the module docstring.
 
     ``game`` is a preset name (:data:`ATARI_GAMES`) or an ``ALE/<Game>-v5`` id. ``mask=False``
     leaves the score visible (ablations; games without a :data:`SCORE_MASKS` entry).
-    ``record_frames`` puts each step's unmasked RGB frame in ``info[FRAME_KEY]``.
+    ``record_frames`` puts each step's unmasked RGB frame in ``info[FRAME_KEY]``. Either way
+    each step's render state (what clips are drawn from) is ``{"frames": frame}``: the
+    unmasked RGB frame with ``record_frames``, else the masked 84x84 frame the agent sees.
+    ``oracle_reward`` replaces :func:`atari_oracle_reward` (a task's own oracle).
     """
     env_id, penalise = _resolve(game)
     rects: tuple[Rect, ...] = ()
@@ -385,8 +404,11 @@ def make_atari_env(
     env = ResizeObservation(env, (OBS_SIZE, OBS_SIZE))
     if rects:
         env = MaskScore(env, rects)
+    if not record_frames:
+        env = RecordAgentFrame(env)
     env = ContinuousEpisode(env, penalise_game_over=penalise)
     env = FrameStackObservation(env, FRAME_STACK)
     if seed is not None:
         env = SeedOnFirstReset(env, seed)
-    return HideReward(env, atari_oracle_reward, keep_info=(FRAME_KEY,) if record_frames else ())
+    return HideReward(env, oracle_reward or atari_oracle_reward,
+                      keep_info=(FRAME_KEY,) if record_frames else (), frames_key=FRAME_KEY)

@@ -82,6 +82,11 @@ class TaskSpec:
     episode_steps: int = DEFAULT_EPISODE_STEPS
     learner_overrides: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
+    # Atari only (``ALE/...`` ids, built by prefdist.envs.atari.make_atari_env): blank the
+    # score area the agent sees (the paper's default), and draw labellers' clips from the
+    # unmasked RGB frames instead of the masked 84x84 frames the agent sees.
+    score_mask: bool = True
+    clip_unmasked: bool = False
 
     def __post_init__(self) -> None:
         # Own copies, so a caller mutating its dict cannot change a frozen spec (plain dicts
@@ -126,7 +131,12 @@ class TaskSpec:
 
     @property
     def dt(self) -> float | None:
-        """Seconds of simulated time per env step (from the env itself), None if it has none."""
+        """Seconds of simulated time per env step (from the env itself), None if it has none.
+        Atari: 4 frames of the 60 Hz console (the paper's 25-step clips last 1.7 s)."""
+        if self.is_atari:
+            from prefdist.envs.atari import FRAMESKIP
+
+            return FRAMESKIP / 60.0
         return env_dt(self.env_id, self.env_kwargs)
 
     @property
@@ -149,6 +159,10 @@ class TaskSpec:
         steps = max(1, math.floor(self.segment_seconds / dt + 0.5 + 1e-9))
         return min(steps, self.episode_steps)
 
+    @property
+    def is_atari(self) -> bool:
+        return is_atari_id(self.env_id)
+
     def oracle_reward(self) -> OracleReward:
         """The oracle's per-step reward function for this task (penalty only without ends)."""
         penalty = self.termination_penalty if self.no_termination else 0.0
@@ -156,6 +170,10 @@ class TaskSpec:
 
 
 _DT_CACHE: dict[tuple[str, str], float | None] = {}
+
+
+def is_atari_id(env_id: str) -> bool:
+    return env_id.startswith("ALE/")
 
 
 def env_dt(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> float | None:
@@ -260,6 +278,36 @@ PRESETS: dict[str, TaskSpec] = {
 }
 
 
+def _atari_presets() -> dict[str, TaskSpec]:
+    """Appendix A.2: A2C (γ 0.99, entropy 0.01), 25-step clips, r̂ normalised to std 0.05,
+    one endless episode per worker with game overs penalised for the oracle (not in Pong)."""
+    from prefdist.envs.atari import ATARI_GAMES, GAME_OVER_PENALTY
+
+    return {
+        name: TaskSpec(
+            name=name,
+            env_id=game.env_id,
+            description=f"Atari {game.env_id[4:-3]} from pixels; score area blanked",
+            segment_seconds=None,
+            segment_steps=25,
+            learner="a2c",
+            gamma=0.99,
+            lam=1.0,
+            entropy_coef=0.01,
+            reward_std=0.05,
+            oracle="env",  # the unclipped game score
+            no_termination=True,  # the agent never sees a game end (make_atari_env)
+            termination_penalty=GAME_OVER_PENALTY if game.penalise_game_over else 0.0,
+            # The ALE ends every game by 108,000 frames (27,000 agent steps).
+            episode_steps=27_000,
+        )
+        for name, game in ATARI_GAMES.items()
+    }
+
+
+PRESETS.update(_atari_presets())
+
+
 def _type_name(hint: Any) -> str:
     if typing.get_origin(hint) in (typing.Union, types.UnionType):
         return " | ".join(_type_name(a) for a in typing.get_args(hint))
@@ -360,10 +408,17 @@ def resolve_task(name_or_env_id: str, **overrides: Any) -> TaskSpec:
 def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None = None) -> gym.Env:
     """The agent-facing env for ``spec``: its reward is always 0 (:class:`HideReward` outermost).
 
-    Stack, inside out: ``gym.make`` (with ``spec.env_kwargs`` and a TimeLimit of
-    ``spec.episode_steps``), :class:`NoTermination` if ``spec.no_termination``, seeding of the
-    first reset if ``seed`` is given, then :class:`HideReward` with the task's oracle reward.
+    Atari tasks: :func:`prefdist.envs.atari.make_atari_env`. Otherwise the stack, inside out:
+    ``gym.make`` (with ``spec.env_kwargs`` and a TimeLimit of ``spec.episode_steps``),
+    :class:`NoTermination` if ``spec.no_termination``, seeding of the first reset if ``seed``
+    is given, then :class:`HideReward` with the task's oracle reward.
     """
+    if spec.is_atari:
+        from prefdist.envs.atari import make_atari_env
+
+        return make_atari_env(spec.env_id, seed=seed, mask=spec.score_mask,
+                              record_frames=spec.clip_unmasked,
+                              oracle_reward=spec.oracle_reward())
     env = gym.make(
         spec.env_id,
         max_episode_steps=spec.episode_steps,

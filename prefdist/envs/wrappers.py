@@ -149,10 +149,14 @@ class HideReward(gym.Wrapper):
         oracle_reward: OracleRewardFn = env_reward,
         *,
         keep_info: Collection[str] = (),
+        frames_key: str | None = None,
     ) -> None:
         super().__init__(env)
         self.oracle_reward = oracle_reward
         self.keep_info = frozenset(keep_info)
+        # Envs whose state cannot be replayed (Atari) put each step's frame in info under
+        # this key; it becomes the render state ``{"frames": frame}``.
+        self.frames_key = frames_key
         forbidden = self.keep_info & {TRUE_REWARD_KEY, RENDER_STATE_KEY, UNHEALTHY_KEY}
         if forbidden:
             raise ValueError(f"keep_info may not name prefdist's own keys: {sorted(forbidden)}")
@@ -167,15 +171,20 @@ class HideReward(gym.Wrapper):
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         out = self._kept(info)
-        out[RENDER_STATE_KEY] = render_state(self.env)
+        out[RENDER_STATE_KEY] = self._render_state(info)
         return obs, out
+
+    def _render_state(self, info: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        if self.frames_key is not None and self.frames_key in info:
+            return {"frames": np.asarray(info[self.frames_key], dtype=np.uint8)}
+        return render_state(self.env)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         true_reward = float(self.oracle_reward(self.env, obs, float(reward), info))
         out = self._kept(info)
         out[TRUE_REWARD_KEY] = true_reward
-        out[RENDER_STATE_KEY] = render_state(self.env)
+        out[RENDER_STATE_KEY] = self._render_state(info)
         return obs, 0.0, terminated, truncated, out
 
 
