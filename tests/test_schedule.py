@@ -191,3 +191,11 @@ def test_bad_progress_arguments_raise() -> None:
         s.rate(math.nan)
     with pytest.raises(ValueError, match="labels_so_far"):
         s.owed(0, -3)
+
+
+def test_atari_schedule_in_agent_steps_is_the_frame_schedule() -> None:
+    """Runs count agent steps of 4 frames; the paper's schedule counts frames."""
+    frames = LabelSchedule.atari(3300, 50e6)
+    steps = LabelSchedule.atari(3300, 50e6 / 4, frames_per_step=4)
+    for s in (0, 1e5, 1.25e6, 3e6, 12.5e6):
+        assert steps.target(s) == pytest.approx(frames.target(4 * s))

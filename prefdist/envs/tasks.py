@@ -87,6 +87,10 @@ class TaskSpec:
     # unmasked RGB frames instead of the masked 84x84 frames the agent sees.
     score_mask: bool = True
     clip_unmasked: bool = False
+    # Reward-model settings the paper fixes per domain: epochs of fitting on the initial
+    # labels before RL starts, and how many of the latest labels are trained on (None: all).
+    pretrain_epochs: int = 50
+    label_window: int | None = None
 
     def __post_init__(self) -> None:
         # Own copies, so a caller mutating its dict cannot change a frozen spec (plain dicts
@@ -300,6 +304,8 @@ def _atari_presets() -> dict[str, TaskSpec]:
             termination_penalty=GAME_OVER_PENALTY if game.penalise_game_over else 0.0,
             # The ALE ends every game by 108,000 frames (27,000 agent steps).
             episode_steps=27_000,
+            pretrain_epochs=200,
+            label_window=3000,
         )
         for name, game in ATARI_GAMES.items()
     }

@@ -110,19 +110,21 @@ class LabelSchedule:
 
     @classmethod
     def atari(
-        cls, budget: int, total_steps: float, *, mode: ScheduleMode = "anneal"
+        cls, budget: int, total_steps: float, *, mode: ScheduleMode = "anneal",
+        frames_per_step: int = 1,
     ) -> LabelSchedule:
         """Appendix A.2: 500 labels from the random policy, then a rate ∝ 5e6/(T+5e6) that is
         re-evaluated every 5e6 frames. Budgets under 500 (tiny test presets) are taken whole
-        up front rather than rejected."""
+        up front rather than rejected. ``frames_per_step``: count ``total_steps`` and the
+        steps later asked about in agent steps of that many frames (4 with frameskip)."""
         return cls(
             budget,
             total_steps,
             mode=mode,
             initial_fraction=None,
             initial_labels=min(500, budget),
-            horizon=5e6,
-            update_every=5e6,
+            horizon=5e6 / frames_per_step,
+            update_every=5e6 / frames_per_step,
         )
 
     def initial(self) -> int:

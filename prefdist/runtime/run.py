@@ -32,6 +32,7 @@ import torch
 from prefdist.envs.tasks import TaskSpec, make_env, resolve_task
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.queries.schedule import LabelSchedule
+from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.buffers import concat_batches
 from prefdist.rl.train import RLPreset, default_preset
@@ -76,7 +77,7 @@ class RunConfig:
     labels: int = 200
     schedule: str = "anneal"  # "anneal" | "constant" | "offline"
     initial_fraction: float = 0.25
-    pretrain_epochs: int = 50
+    pretrain_epochs: int = 0  # 0: the task's (the paper's 50 MuJoCo... 200 Atari)
     fit_epochs_per_round: float = 1.0
     # 0: fit continuously on the reward model's own thread (the paper's asynchronous
     # processes). N > 0: instead run N fit rounds after each policy update, which makes a
@@ -401,12 +402,22 @@ class Run:
         role = None
         schedule: LabelSchedule | None = None
         if preferences:
-            schedule = LabelSchedule(budget=cfg.labels, total_steps=cfg.steps,
-                                     mode=cfg.schedule,  # type: ignore[arg-type]
-                                     initial_fraction=cfg.initial_fraction)
-            role_config = RewardRoleConfig(selection=cfg.selection,
-                                           lease_seconds=cfg.lease_seconds,
-                                           labels_per_query=cfg.labels_per_query)
+            if self.task.is_atari:  # 500 labels up front, then ∝ 5e6/(T+5e6) frames
+                from prefdist.envs.atari import FRAMESKIP
+
+                schedule = LabelSchedule.atari(cfg.labels, cfg.steps,
+                                               mode=cfg.schedule,  # type: ignore[arg-type]
+                                               frames_per_step=FRAMESKIP)
+            else:
+                schedule = LabelSchedule(budget=cfg.labels, total_steps=cfg.steps,
+                                         mode=cfg.schedule,  # type: ignore[arg-type]
+                                         initial_fraction=cfg.initial_fraction)
+            role_config = RewardRoleConfig(
+                fit=FitConfig(max_labels=self.task.label_window),
+                # An Atari segment is ~0.9 MB (25 stacks of 4x84x84 and their frames).
+                buffer_capacity=500 if self.task.is_atari else 2000,
+                selection=cfg.selection, lease_seconds=cfg.lease_seconds,
+                labels_per_query=cfg.labels_per_query)
             oracle = SyntheticOracle(seed=cfg.seed) if cfg.feedback == "oracle" else None
             role = placement.spawn(RewardModelRole, spec, role_config, schedule,
                                    str(self.run_dir / "labels.sqlite"), cfg.seed, oracle)
@@ -615,11 +626,12 @@ class Run:
             placement.get([role.call("add_segments", segments)])
             have += len(segments)
         human = cfg.feedback == "human"
-        placement.get([role.call("ingest", [], 0, 0 if human else cfg.pretrain_epochs,
+        epochs = cfg.pretrain_epochs or self.task.pretrain_epochs
+        placement.get([role.call("ingest", [], 0, 0 if human else epochs,
                                  cfg.fit_epochs_per_round)])
         if human and cfg.wait_for_initial_labels:
             self._wait_for_labels(placement, role)
-            placement.get([role.call("ingest", [], 0, cfg.pretrain_epochs,
+            placement.get([role.call("ingest", [], 0, epochs,
                                      cfg.fit_epochs_per_round)])
         if cfg.fit_rounds_per_update == 0:
             placement.get([role.call("start_fitting")])
