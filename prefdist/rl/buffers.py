@@ -26,9 +26,11 @@ class RolloutBatch(NamedTuple):
     unfinished episodes.
     """
 
-    obs: np.ndarray  # (T, N, *obs_shape) float32
-    actions: np.ndarray  # (T, N, act_dim) float32, unclipped samples
-    log_probs: np.ndarray  # (T, N) float32, of the unclipped actions
+    obs: np.ndarray  # (T, N, *obs_shape) float32; uint8 for uint8 spaces (image frames)
+    # (T, N, act_dim) float32 unclipped samples for Box actions; (T, N) int64 indices for
+    # Discrete ones (the shape the reward nets take for a Discrete action space)
+    actions: np.ndarray
+    log_probs: np.ndarray  # (T, N) float32, of the (unclipped) actions
     values: np.ndarray  # (T, N) float32
     rewards: np.ndarray  # (T, N) float32, from the reward source only
     dones: np.ndarray  # (T, N) float32
@@ -58,6 +60,8 @@ def compute_gae(
     δ_t = r_t + γ V_next - V(s_t), where V_next is V(s_{t+1}) inside an episode, V(final
     obs) after a time-limit truncation and 0 after a terminal state; A_t = δ_t + γλ A_{t+1}
     with the recursion cut at every episode end. Loops over time, vectorised over envs.
+    With λ = 1 the returns are A2C's n-step returns: the discounted rewards to the end of the
+    batch plus γ^k times the value bootstrapped there (``last_values``, or a truncation's).
     """
     n_steps = rewards.shape[0]
     rewards = rewards.astype(np.float64)
@@ -94,14 +98,16 @@ def prepare_batch(
 ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
     """What every policy-gradient update starts from: GAE advantages and value targets
     ``(T, N)`` (on rewards divided by the running return std when ``scaler`` is given), and
-    the flattened observations, actions and old log-probabilities as tensors."""
+    the flattened observations, actions and old log-probabilities as tensors (discrete
+    actions stay int64 indices, continuous ones are float32)."""
     rewards = batch.rewards if scaler is None else scaler.scale(batch.rewards, batch.dones)
     advantages, returns = compute_gae(
         rewards, batch.values, batch.dones, batch.truncation_values, batch.last_values,
         gamma, gae_lambda,
     )  # fmt: skip
     obs = torch.from_numpy(flatten_steps(batch.obs)).float()
-    actions = torch.from_numpy(flatten_steps(batch.actions)).float()
+    actions = torch.from_numpy(flatten_steps(batch.actions))
+    actions = actions.long() if not actions.is_floating_point() else actions.float()
     old_log_probs = torch.from_numpy(flatten_steps(batch.log_probs)).float()
     return advantages, returns, obs, actions, old_log_probs
 

@@ -1,5 +1,11 @@
 """Stepping envs with a policy and turning the steps into a :class:`RolloutBatch`.
 
+What is stored depends only on the spaces. Observations: uint8 if the observation space is
+uint8 (Atari frame stacks, kept compact), float32 otherwise. Actions: for a Box action space
+``batch.actions`` is ``(T, N, act_dim)`` float32 (the unclipped samples the log-probs refer
+to) and the reward source gets ``(T, N, *action_shape)`` float32 clipped to the bounds; for a
+Discrete space both are ``(T, N)`` int64 indices, the layout the reward nets one-hot.
+
 Invariant 1 lives here: the reward in the batch comes *only* from the collector's
 ``reward_source``. The env's own reward return value is discarded unread (agent-facing envs
 return 0 anyway, see :class:`prefdist.envs.wrappers.HideReward`); the oracle's reward in
@@ -20,7 +26,7 @@ import torch
 from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
 from prefdist.rl.buffers import RolloutBatch
 from prefdist.rl.normalization import RunningMeanStd
-from prefdist.rl.policies import GaussianMlpPolicy
+from prefdist.rl.policies import Policy
 
 Info = Mapping[str, Any]
 
@@ -29,7 +35,8 @@ class RewardSource(Protocol):
     """What the learner is rewarded by, one batched call per env step.
 
     ``obs`` ``(n_envs, *obs_shape)`` are the observations the actions were taken in,
-    ``actions`` ``(n_envs, *act_shape)`` the actions as the envs executed them (clipped),
+    ``actions`` ``(n_envs, *act_shape)`` the actions as the envs executed them (clipped;
+    ``(n_envs,)`` int64 for Discrete actions),
     ``next_obs`` the observations the steps led to (the final observation where an episode
     ended, not the next episode's first) and ``infos`` the step infos. Returns ``(n_envs,)``.
     """
@@ -106,6 +113,12 @@ class EpisodeStats(NamedTuple):
 StepCallback = Callable[[int, np.ndarray, np.ndarray, float, Any], None]
 
 
+def _obs_dtype(space: gym.Space) -> type[np.generic]:
+    """uint8 stays uint8 (frames: a quarter of the memory and what the reward CNN and the
+    recorder keep); everything else is float32, as the MLPs take it."""
+    return np.uint8 if getattr(space, "dtype", None) == np.uint8 else np.float32
+
+
 def _true_reward(info: Info) -> float:
     try:
         return float(info[TRUE_REWARD_KEY])
@@ -124,7 +137,8 @@ class RolloutCollector:
     episode terminates or is truncated, keeps the final observation for bootstrapping a
     truncation, and tracks per-episode true returns. Sampling noise comes from the
     collector's own generator (seeded by ``seed``) and env ``i`` is first reset with seed
-    ``seed + i``, so a seeded run is reproducible.
+    ``seed + i``, so a seeded run is reproducible. It takes any of the policies in
+    :mod:`prefdist.rl.policies`; see the module docstring for what it stores per space.
 
     ``on_step`` receives, per env and step, the observation, the executed action, the
     step's true reward and the render state the observation was taken in (the segment
@@ -134,7 +148,7 @@ class RolloutCollector:
     def __init__(
         self,
         envs: Sequence[gym.Env],
-        policy: GaussianMlpPolicy,
+        policy: Policy,
         n_steps: int,
         reward_source: RewardSource,
         on_step: StepCallback | None = None,
@@ -159,10 +173,11 @@ class RolloutCollector:
         self.total_steps = 0
 
         n = len(self.envs)
+        self.obs_dtype = _obs_dtype(self.envs[0].observation_space)
         first = [
             env.reset(seed=None if seed is None else seed + i) for i, env in enumerate(self.envs)
         ]
-        self._obs = np.stack([np.asarray(o, dtype=np.float32) for o, _ in first])
+        self._obs = np.stack([np.asarray(o, dtype=self.obs_dtype) for o, _ in first])
         self._render_states: list[Any] = [info.get(RENDER_STATE_KEY) for _, info in first]
         self._episode_returns = np.zeros(n, dtype=np.float64)
         self._episode_lengths = np.zeros(n, dtype=np.int64)
@@ -175,14 +190,16 @@ class RolloutCollector:
         """Run ``n_steps`` steps in every env; returns the batch and the episodes that
         finished during it."""
         n_envs, n_steps = self.n_envs, self.n_steps
-        obs_buf = np.empty((n_steps, *self._obs.shape), dtype=np.float32)
-        act_buf = np.empty((n_steps, n_envs, self.policy.act_dim), dtype=np.float32)
+        obs_buf = np.empty((n_steps, *self._obs.shape), dtype=self.obs_dtype)
+        # The action buffers take their shape and dtype from the first step's actions (see
+        # the module docstring): float vectors for Box spaces, int64 indices for Discrete.
+        act_buf: np.ndarray | None = None
+        env_act_buf: np.ndarray | None = None
         logp_buf = np.empty((n_steps, n_envs), dtype=np.float32)
         value_buf = np.empty((n_steps, n_envs), dtype=np.float32)
         reward_buf = np.empty((n_steps, n_envs), dtype=np.float32)
         # Sources that can score a whole rollout at once (the reward model) do so after it.
         batched = hasattr(self.reward_source, "batch_rewards")
-        env_act_buf = np.empty((n_steps, n_envs, *self.policy.action_shape), dtype=np.float32)
         done_buf = np.zeros((n_steps, n_envs), dtype=np.float32)
         trunc_value_buf = np.zeros((n_steps, n_envs), dtype=np.float32)
         episodes: list[EpisodeStats] = []
@@ -191,6 +208,9 @@ class RolloutCollector:
             obs = self._obs
             actions, log_probs, values = self.policy.act(obs, generator=self.generator)
             env_actions = self.policy.clip_actions(actions)
+            if act_buf is None or env_act_buf is None:
+                act_buf = np.empty((n_steps, *actions.shape), dtype=actions.dtype)
+                env_act_buf = np.empty((n_steps, *env_actions.shape), dtype=env_actions.dtype)
             next_obs = np.empty_like(obs)  # what each step led to (final obs at episode end)
             reset_obs = np.empty_like(obs)  # what the next step starts from
             infos: list[Info] = []
@@ -199,7 +219,7 @@ class RolloutCollector:
                 # The env's reward is discarded unread: the learner's reward comes only
                 # from the reward source below.
                 o, _, terminated, truncated, info = env.step(env_actions[i])
-                o = np.asarray(o, dtype=np.float32)
+                o = np.asarray(o, dtype=self.obs_dtype)
                 infos.append(info)
                 true_reward = _true_reward(info)
                 if self.on_step is not None:
@@ -221,7 +241,7 @@ class RolloutCollector:
                     if self.on_episode_end is not None:
                         self.on_episode_end(i)
                     o, info = env.reset()
-                    o = np.asarray(o, dtype=np.float32)
+                    o = np.asarray(o, dtype=self.obs_dtype)
                 reset_obs[i] = o
                 self._render_states[i] = info.get(RENDER_STATE_KEY)
 
@@ -246,6 +266,7 @@ class RolloutCollector:
             env_act_buf[t] = env_actions
             self._obs = reset_obs
 
+        assert act_buf is not None and env_act_buf is not None  # n_steps >= 1
         if batched:
             source: Any = self.reward_source
             reward_buf[:] = source.batch_rewards(obs_buf, env_act_buf)
