@@ -29,6 +29,8 @@ def _progress(row: dict) -> None:
     ret = row["true_return"]
     shown = f"{ret:>9.1f}" if ret == ret else f"{'-':>9}"
     parts = [f"steps {row['env_steps']:>8}", f"return {shown}"]
+    if ret != ret and "true_reward_per_step" in row:  # endless episodes (Atari)
+        parts[1] = f"true r/step {row['true_reward_per_step']:>8.4f}"
     if "labels" in row:
         parts += [f"labels {row['labels']:>5}", f"acc {row['heldout_accuracy']:.2f}",
                   f"r-corr {row['reward_pearson']:.2f}", f"r̂ v{row['reward_version']}"]

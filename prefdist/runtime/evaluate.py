@@ -116,12 +116,13 @@ def _hidden_sizes(state: dict[str, Any]) -> tuple[int, ...]:
 
 
 def build_policy(task: TaskSpec, weights: dict[str, Any]) -> Any:
-    from prefdist.rl.policies import GaussianMlpPolicy
+    from prefdist.rl.policies import make_policy
 
     env = make_env(task)
     try:
-        policy = GaussianMlpPolicy(env.observation_space, env.action_space,
-                                   hidden_sizes=_hidden_sizes(weights["state"]))
+        # The CNN policy has no pi_net: its layout is fixed, whatever the widths say.
+        policy = make_policy(env.observation_space, env.action_space,
+                             hidden_sizes=_hidden_sizes(weights["state"]) or (64, 64))
     finally:
         env.close()
     expected = {k: tuple(v.shape) for k, v in policy.state_dict().items()}

@@ -31,7 +31,7 @@ from prefdist.queries.selection import select_queries
 from prefdist.reward.fitting import FitConfig, FitStats, RewardFitter
 from prefdist.reward.model import RewardModel, RewardNetSpec
 from prefdist.rl.buffers import RolloutBatch
-from prefdist.rl.policies import GaussianMlpPolicy
+from prefdist.rl.policies import make_policy
 from prefdist.rl.rollout import (
     EpisodeStats,
     ModelReward,
@@ -74,8 +74,8 @@ class EnvWorker:
         base = seed + 1000 * worker_index
         self.envs = [make_env(task, seed=base + i) for i in range(rl.n_envs)]
         space_env = self.envs[0]
-        self.policy = GaussianMlpPolicy(space_env.observation_space, space_env.action_space,
-                                        rl.hidden_sizes, rl.log_std_init, seed=seed)
+        self.policy = make_policy(space_env.observation_space, space_env.action_space,
+                                  rl.hidden_sizes, rl.log_std_init, seed=seed)
         self.reward = RewardModel(reward_spec, seed=seed) if reward_spec is not None else None
         source: RewardSource = (
             TrueReward() if self.reward is None else ModelReward(self.reward.predict)
@@ -138,8 +138,8 @@ class LearnerRole:
                  seed: int) -> None:
         from dataclasses import replace
 
-        self.policy = GaussianMlpPolicy(observation_space, action_space, rl.hidden_sizes,
-                                        rl.log_std_init, seed=seed)
+        self.policy = make_policy(observation_space, action_space, rl.hidden_sizes,
+                                  rl.log_std_init, seed=seed)
         self.learner: Learner = make_learner(self.policy, replace(rl.learner, seed=seed))
 
     def update(self, batch: RolloutBatch) -> dict[str, float]:
@@ -155,6 +155,10 @@ class LearnerRole:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.learner.load_state_dict(dict(state))
+
+
+# The continuous fitter's rounds aim at this length (see RewardModelRole.start_fitting).
+MAX_ROUND_SECONDS = 0.5
 
 
 @dataclass
@@ -211,6 +215,10 @@ class RewardModelRole:
         self._clip_store: Any = None
         self._published: Any = None
         self._board: Any = None
+        # The latest weights, readable without waiting for a fit round (which holds _lock
+        # and, for the Atari CNN, may take seconds): env workers must not stall on it.
+        self._snapshot_lock = threading.Lock()
+        self._snapshot = self.model.get_weights()
 
     # -- public services ---------------------------------------------------------------------
     def serve(self, server: Any, tokens: Any, task: Any, run_status: Mapping[str, Any],
@@ -355,11 +363,18 @@ class RewardModelRole:
             self.model.version += 1
             self.last_fit = stats
             self._publish()
+            self._take_snapshot()
             return stats
 
+    def _take_snapshot(self) -> None:
+        snapshot = self.model.get_weights()
+        with self._snapshot_lock:
+            self._snapshot = snapshot
+
     def weights(self) -> dict[str, Any]:
-        with self._lock:
-            return self.model.get_weights()
+        """The latest published weights (at once, even while a fit round runs)."""
+        with self._snapshot_lock:
+            return self._snapshot
 
     def ingest(self, segments: list[Segment], env_steps: int, fit_rounds: int = 0,
                epochs: float = 1.0, run_status: Mapping[str, Any] | None = None
@@ -418,12 +433,18 @@ class RewardModelRole:
             return
 
         def loop() -> None:
+            epochs = 1.0
             while not self._stop.is_set():
                 started = time.perf_counter()
-                if self.fit_round() is None:
+                if self.fit_round(epochs) is None:
                     self._stop.wait(0.05)
                     continue
                 busy = time.perf_counter() - started
+                # A round holds the role's lock (queries, labels, status wait on it): keep
+                # it near MAX_ROUND_SECONDS by fitting a fraction of an epoch per round where
+                # an epoch is slow (the Atari CNN), whole epochs where it is not.
+                epochs = float(np.clip(epochs * MAX_ROUND_SECONDS / max(busy, 1e-3),
+                                       0.02, 1.0))
                 self._stop.wait(busy * (1.0 - duty_cycle) / duty_cycle)
 
         self._thread = threading.Thread(target=loop, daemon=True, name="reward-fit")
@@ -494,6 +515,7 @@ class RewardModelRole:
                 self.labeller.oracle._rng.bit_generator.state = state["oracle_rng"]
             fit = state.get("last_fit")
             self.last_fit = FitStats(**fit) if fit is not None else None
+            self._take_snapshot()
         later = [r for r in records if r.seq not in self._label_seqs]
         pending = [Query(**q) for q in state["pending"]]
         pending_ids = {q.id for q in pending}

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -58,6 +59,8 @@ from prefdist.services.server import DEFAULT_HOST, ServerConfig
 
 FEEDBACK = ("oracle", "true-reward", "human")
 PLACEMENTS = ("local", "ray")
+# The summary's true_reward_per_step_final averages the updates of this many last env steps.
+RATE_WINDOW_STEPS = 10_000
 # How long the driver keeps asking a lost env worker again while its placement restarts it.
 WORKER_RESTART_SECONDS = 120.0
 DEFAULT_LISTEN = f"{DEFAULT_HOST}:50051"
@@ -416,6 +419,9 @@ class Run:
                 fit=FitConfig(max_labels=self.task.label_window),
                 # An Atari segment is ~0.9 MB (25 stacks of 4x84x84 and their frames).
                 buffer_capacity=500 if self.task.is_atari else 2000,
+                # Renormalising r̂ after each round runs it over these steps: CNN forward
+                # passes are costly, and 2,000 stacks already pin a mean and std well.
+                norm_steps=2000 if self.task.is_atari else 20_000,
                 selection=cfg.selection, lease_seconds=cfg.lease_seconds,
                 labels_per_query=cfg.labels_per_query)
             oracle = SyntheticOracle(seed=cfg.seed) if cfg.feedback == "oracle" else None
@@ -450,6 +456,8 @@ class Run:
             update = int(resumed["update"]) if resumed else 0
             first_steps, saved_update = steps, update
             rl_start = time.perf_counter()
+            rates: deque[float] = deque(maxlen=max(1, int(RATE_WINDOW_STEPS // max(
+                1, cfg.workers * self.rl.n_envs * self.rl.n_steps))))
             while steps < cfg.steps:
                 if role is not None:
                     reward_weights = placement.get([role.call("weights")])[0]
@@ -462,11 +470,16 @@ class Run:
                 update += 1
                 episodes = [e.true_return for r in rollouts for e in r.episodes]
                 returns.extend(episodes)
+                # The oracle's reward per env step: the measure where episodes never end
+                # (Atari: the agent plays one endless game), and comparable across runs.
+                rate = float(np.mean([r.true_rewards.mean() for r in rollouts]))
+                rates.append(rate)
                 row = {
                     "update": update,
                     "env_steps": steps,
                     "wall_seconds": round(time.perf_counter() - start, 2),
                     "true_return": _mean(episodes),
+                    "true_reward_per_step": rate,
                     "policy_version": min(r.policy_version for r in rollouts),
                     "worker_restarts": self.worker_restarts,
                     **{f"rl/{k}": v for k, v in stats.items()},
@@ -505,6 +518,7 @@ class Run:
                 "env_steps": steps,
                 "labels": row.get("labels", 0),
                 "true_return_final": _mean(returns[-max(1, 16):]),
+                "true_reward_per_step_final": _mean(list(rates)),
                 "heldout_accuracy": row.get("heldout_accuracy", math.nan),
                 "reward_pearson": row.get("reward_pearson", math.nan),
                 "wall_seconds": round(time.perf_counter() - start, 1),
