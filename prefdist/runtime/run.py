@@ -451,7 +451,8 @@ class Run:
                 self._checkpoint(placement, learner, role, 0, 0, returns, policy_weights,
                                  time.perf_counter() - start)
             elif role is not None and cfg.fit_rounds_per_update == 0:
-                placement.get([role.call("start_fitting")])  # pretrained before the checkpoint
+                # pretrained before the checkpoint
+                placement.get([role.call("start_fitting", self.fit_duty_cycle)])
             steps = int(resumed["env_steps"]) if resumed else 0
             update = int(resumed["update"]) if resumed else 0
             first_steps, saved_update = steps, update
@@ -538,6 +539,16 @@ class Run:
                 # One that died at the very end comes back as a fresh process: nothing to close.
                 with contextlib.suppress(WorkerLost):
                     placement.get([w.call("close")])
+
+    @property
+    def fit_duty_cycle(self) -> float:
+        """The share of wall time the continuous fitter may fit. Half for MLP reward nets;
+        a quarter for the Atari CNN on CPU, whose rounds are heavy enough that at half they
+        take the env stepping's core (tools/bench/atari.py: 0.59 of the true-reward steps/s
+        at half, 0.86 at a quarter, on 2 cores)."""
+        import torch
+
+        return 0.25 if self.task.is_atari and not torch.cuda.is_available() else 0.5
 
     def _render_workers(self, placement: Placement) -> int:
         cfg = self.config
@@ -648,7 +659,7 @@ class Run:
             placement.get([role.call("ingest", [], 0, epochs,
                                      cfg.fit_epochs_per_round)])
         if cfg.fit_rounds_per_update == 0:
-            placement.get([role.call("start_fitting")])
+            placement.get([role.call("start_fitting", self.fit_duty_cycle)])
         return placement.get([role.call("weights")])[0]
 
     def _gather(self, placement: Placement, workers: list[Any], method: str,
