@@ -61,6 +61,8 @@ def assert_refused(result: subprocess.CompletedProcess[str], *fragments: str) ->
     (["pendulum", "--feedback", "true-reward", "--listen", "127.0.0.1:0"],
      ["no labels or reward model to serve"]),
     (["pendulum", "--set", "labels_per_query=2"], ["overlapping labels", "--feedback human"]),
+    (["ALE/MsPacman-v5"], ["no score mask is defined for MsPacman",
+                           "--set task.score_mask=false"]),
     (["pendulum", "--feedback", "human", "--set", "clip_size=huge"],
      ["clip_size must be WIDTHxHEIGHT", "'huge'"]),
     (["pendulum", "--feedback", "human", "--set", "render_gpus=2"],

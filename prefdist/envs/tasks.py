@@ -282,33 +282,50 @@ PRESETS: dict[str, TaskSpec] = {
 }
 
 
-def _atari_presets() -> dict[str, TaskSpec]:
+def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
     """Appendix A.2: A2C (γ 0.99, entropy 0.01), 25-step clips, r̂ normalised to std 0.05,
     one endless episode per worker with game overs penalised for the oracle (not in Pong)."""
-    from prefdist.envs.atari import ATARI_GAMES, GAME_OVER_PENALTY
+    from prefdist.envs.atari import GAME_OVER_PENALTY
 
-    return {
-        name: TaskSpec(
-            name=name,
-            env_id=game.env_id,
-            description=f"Atari {game.env_id[4:-3]} from pixels; score area blanked",
-            segment_seconds=None,
-            segment_steps=25,
-            learner="a2c",
-            gamma=0.99,
-            lam=1.0,
-            entropy_coef=0.01,
-            reward_std=0.05,
-            oracle="env",  # the unclipped game score
-            no_termination=True,  # the agent never sees a game end (make_atari_env)
-            termination_penalty=GAME_OVER_PENALTY if game.penalise_game_over else 0.0,
-            # The ALE ends every game by 108,000 frames (27,000 agent steps).
-            episode_steps=27_000,
-            pretrain_epochs=200,
-            label_window=3000,
-        )
-        for name, game in ATARI_GAMES.items()
-    }
+    return TaskSpec(
+        name=name,
+        env_id=env_id,
+        description=f"Atari {env_id[4:-3]} from pixels; score area blanked",
+        segment_seconds=None,
+        segment_steps=25,
+        learner="a2c",
+        gamma=0.99,
+        lam=1.0,
+        entropy_coef=0.01,
+        reward_std=0.05,
+        oracle="env",  # the unclipped game score
+        no_termination=True,  # the agent never sees a game end (make_atari_env)
+        termination_penalty=GAME_OVER_PENALTY if penalise_game_over else 0.0,
+        # The ALE ends every game by 108,000 frames (27,000 agent steps).
+        episode_steps=27_000,
+        pretrain_epochs=200,
+        label_window=3000,
+    )
+
+
+def _atari_presets() -> dict[str, TaskSpec]:
+    from prefdist.envs.atari import ATARI_GAMES
+
+    return {name: _atari_spec(name, game.env_id, game.penalise_game_over)
+            for name, game in ATARI_GAMES.items()}
+
+
+def _check_atari(spec: TaskSpec) -> None:
+    """Refuse an Atari task whose score would be visible to the agent."""
+    from prefdist.envs.atari import SCORE_MASKS, game_name
+
+    game = game_name(spec.env_id)
+    if spec.score_mask and game not in SCORE_MASKS:
+        raise ValueError(
+            f"no score mask is defined for {game} ({spec.env_id}): the agent would read its "
+            f"reward off the screen. Pass --set task.score_mask=false to run it unmasked, "
+            f"or add its score area to SCORE_MASKS in prefdist/envs/atari.py "
+            f"(masked games: {', '.join(sorted(SCORE_MASKS))})")
 
 
 PRESETS.update(_atari_presets())
@@ -407,8 +424,18 @@ def resolve_task(name_or_env_id: str, **overrides: Any) -> TaskSpec:
     unknown override key, a value of the wrong type, or an invalid resulting spec.
     """
     preset = PRESETS.get(name_or_env_id)
-    spec = preset if preset is not None else _generic_spec(name_or_env_id)
-    return _apply_overrides(spec, overrides)
+    if preset is None and is_atari_id(name_or_env_id):  # a paper game by its ALE id
+        preset = next((p for p in PRESETS.values() if p.env_id == name_or_env_id), None)
+    if preset is not None:
+        spec = preset
+    elif is_atari_id(name_or_env_id) and name_or_env_id in gym.registry:
+        spec = _atari_spec(name_or_env_id, name_or_env_id, penalise_game_over=True)
+    else:
+        spec = _generic_spec(name_or_env_id)
+    spec = _apply_overrides(spec, overrides)
+    if spec.is_atari:
+        _check_atari(spec)
+    return spec
 
 
 def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None = None) -> gym.Env:
