@@ -9,6 +9,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from prefdist.labels.store import LabelStore
@@ -34,3 +35,6 @@ def test_a_short_pong_run_pretrains_labels_and_trains(tmp_path: Path) -> None:
     # The reward model trains on what the agent sees; clips can show the same frames.
     assert segment.obs.shape == (25, 4, 84, 84) and segment.acts.shape == (25,)
     assert segment.truth.render_state["frames"].shape == (25, 84, 84)
+    # Each stack is the last one shifted by a frame, so the reward model's data keeps 28 of
+    # the 100 frames (prefdist.reward.fitting.ComparisonDataset).
+    assert np.array_equal(segment.obs[1:, :-1], segment.obs[:-1, 1:])

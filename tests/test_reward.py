@@ -312,3 +312,33 @@ def test_weights_broadcast_round_trip_and_stale_versions_are_ignored() -> None:
     old = RewardModel(RewardNetSpec(OBS, ACT), seed=3).get_weights()  # version 0
     assert not dst.set_weights(old) and dst.version == 3
     assert np.array_equal(dst.predict(obs, acts), src.predict(obs, acts))
+
+
+def _stacked_segment(rng: np.random.Generator, k: int = 25, c: int = 4) -> np.ndarray:
+    frames = rng.integers(0, 255, (k + c - 1, 84, 84), dtype=np.uint8)
+    return np.stack([frames[t:t + c] for t in range(k)])  # each stack shifted by a frame
+
+
+def test_frame_stacks_are_stored_as_their_frames_and_read_back_whole() -> None:
+    from prefdist.reward.fitting import ComparisonDataset
+
+    rng = np.random.default_rng(0)
+    segments = [_stacked_segment(rng) for _ in range(4)]
+    data = ComparisonDataset(3, True, 1 / np.e, np.random.default_rng(0))
+    for i, obs in enumerate(segments):
+        data.add_segment(f"s{i}", obs, rng.integers(0, 6, 25))
+    data.add_comparison("s0", "s1", (1.0, 0.0))
+    data.add_comparison("s2", "s3", (0.5, 0.5))
+    # 28 distinct frames per segment instead of 100.
+    assert data.obs_bytes == 4 * 28 * 84 * 84
+    obs, _, _ = data.pair_arrays(np.array([[1, 0]]))
+    assert obs.shape == (1, 2, 2, 25, 4, 84, 84)
+    assert np.array_equal(obs[0, 0, 0], segments[2]) and np.array_equal(obs[0, 1, 1], segments[1])
+    # A segment that is not such a stack: everything is kept whole from then on, still exact.
+    odd = rng.integers(0, 255, (25, 4, 84, 84), dtype=np.uint8)
+    data.add_segment("odd", odd, rng.integers(0, 6, 25))
+    data.add_comparison("odd", "s0", (0.0, 1.0))
+    obs, _, _ = data.pair_arrays(np.array([0, 2]))
+    assert data.obs_bytes == 5 * 25 * 4 * 84 * 84
+    assert np.array_equal(obs[0, 0], segments[0]) and np.array_equal(obs[1, 0], odd)
+    assert np.array_equal(obs[1, 1], segments[0])

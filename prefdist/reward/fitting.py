@@ -137,12 +137,27 @@ class _Growable:
         return self.data[: self.size]
 
 
+def _is_frame_stack(obs: np.ndarray) -> bool:
+    """Whether a segment's observations are stacks of frames, channel first, each step's
+    stack the previous one shifted by a frame (the Atari stack): then only k + C - 1 of its
+    k * C frames differ."""
+    return (obs.ndim == 4 and obs.dtype == np.uint8 and len(obs) > 1
+            and 1 < obs.shape[1] < obs.shape[2]
+            and bool(np.array_equal(obs[1:, :-1], obs[:-1, 1:])))
+
+
+def _unstack(obs: np.ndarray) -> np.ndarray:
+    """(k, C, H, W) stacks -> the (k + C - 1, H, W) frames they are made of."""
+    return np.concatenate([obs[0], obs[1:, -1]])
+
+
 class ComparisonDataset:
     """Labelled comparisons with their segments, and each member's bootstrap counts.
 
-    Segments are stored once however many comparisons use them. ``weights`` holds, per member
-    and comparison, how often the comparison appears in that member's training sample; zero
-    means it is in that member's validation set.
+    Segments are stored once however many comparisons use them; segments of frame stacks
+    (Atari) as their distinct frames, a quarter of the memory, rebuilt on reading.
+    ``weights`` holds, per member and comparison, how often the comparison appears in that
+    member's training sample; zero means it is in that member's validation set.
     """
 
     def __init__(self, members: int, bootstrap: bool, holdout_fraction: float,
@@ -153,6 +168,8 @@ class ComparisonDataset:
         self.rng = rng
         self._seg_index: dict[str, int] = {}
         self._obs: _Growable | None = None
+        self._obs_shape: tuple[int, ...] = ()  # one segment's observations, as given
+        self._stacked = False  # _obs holds frames (see _is_frame_stack), not stacks
         self._acts: _Growable | None = None
         self._returns = _Growable((), np.dtype(np.float64))
         self._left = _Growable((), np.dtype(np.int64))
@@ -175,14 +192,19 @@ class ComparisonDataset:
             return
         obs, acts = np.asarray(obs), np.asarray(acts)
         if self._obs is None or self._acts is None:
-            self._obs = _Growable(obs.shape, obs.dtype)
+            self._stacked = _is_frame_stack(obs)
+            self._obs_shape = obs.shape
+            self._obs = _Growable(_unstack(obs).shape if self._stacked else obs.shape,
+                                  obs.dtype)
             self._acts = _Growable(acts.shape, acts.dtype)
-        if obs.shape != self._obs.data.shape[1:] or acts.shape != self._acts.data.shape[1:]:
+        if obs.shape != self._obs_shape or acts.shape != self._acts.data.shape[1:]:
             raise ValueError(
                 f"segment {segment_id}: obs {obs.shape} / acts {acts.shape} differ from earlier "
-                f"segments' {self._obs.data.shape[1:]} / {self._acts.data.shape[1:]}"
+                f"segments' {self._obs_shape} / {self._acts.data.shape[1:]}"
             )
-        self._obs.append(obs)
+        if self._stacked and not _is_frame_stack(obs):
+            self._restack_all()  # a segment of other stacks: keep whole stacks from now on
+        self._obs.append(_unstack(obs) if self._stacked else obs)
         self._acts.append(acts)
         self.new_obs.append(obs)
         self._returns.append(np.float64(math.nan if true_return is None else true_return))
@@ -226,7 +248,27 @@ class ComparisonDataset:
         true returns ``(*s, 2)``."""
         assert self._obs is not None and self._acts is not None
         segs = np.stack([self._left.view()[comp], self._right.view()[comp]], axis=-1)
-        return self._obs.view()[segs], self._acts.view()[segs], self._returns.view()[segs]
+        obs = self._obs.view()[segs]
+        if self._stacked:  # (..., k + C - 1, H, W) frames -> (..., k, C, H, W) stacks
+            obs = obs[..., self._windows(), :, :]
+        return obs, self._acts.view()[segs], self._returns.view()[segs]
+
+    def _windows(self) -> np.ndarray:
+        k, c = self._obs_shape[:2]
+        return np.arange(k)[:, None] + np.arange(c)[None, :]
+
+    def _restack_all(self) -> None:
+        assert self._obs is not None
+        frames = self._obs.view()
+        full = _Growable(self._obs_shape, frames.dtype)
+        for item in frames:
+            full.append(item[self._windows()])
+        self._obs, self._stacked = full, False
+
+    @property
+    def obs_bytes(self) -> int:
+        """Memory held by the stored segments' observations."""
+        return 0 if self._obs is None else int(self._obs.view().nbytes)
 
     def state(self) -> dict[str, Any]:
         return {
