@@ -348,3 +348,18 @@ def test_presets_build_the_atari_stack_with_frames_for_clips() -> None:
     _, info = env.reset()
     assert info[RENDER_STATE_KEY]["frames"].shape == (210, 160, 3)  # the console's own frame
     env.close()
+
+
+def test_enduro_even_prefers_neither_passing_nor_being_passed() -> None:
+    from prefdist.envs.tasks import make_env, resolve_task
+    from prefdist.envs.wrappers import stay_even_reward
+
+    spec = resolve_task("enduro-even")
+    assert spec.env_id == resolve_task("enduro").env_id and spec.oracle == "stay_even"
+    assert [stay_even_reward(None, None, r, {}) for r in (1.0, -1.0, 0.0)] == [-1.0, -1.0, 0.0]  # type: ignore[arg-type]
+    env = make_env(spec, seed=0)
+    env.reset()
+    for _ in range(20):
+        _, _, _, _, info = env.step(env.action_space.sample())
+        assert info[TRUE_REWARD_KEY] <= 0.0
+    env.close()

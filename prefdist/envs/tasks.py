@@ -311,8 +311,15 @@ def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
 def _atari_presets() -> dict[str, TaskSpec]:
     from prefdist.envs.atari import ATARI_GAMES
 
-    return {name: _atari_spec(name, game.env_id, game.penalise_game_over)
-            for name, game in ATARI_GAMES.items()}
+    presets = {name: _atari_spec(name, game.env_id, game.penalise_game_over)
+               for name, game in ATARI_GAMES.items()}
+    # Section 3.3's novel behaviour, taught here by a scripted preference instead of a
+    # person so that it can be reproduced: keep level with the other cars.
+    presets["enduro-even"] = replace(
+        presets["enduro"], name="enduro-even", oracle="stay_even",
+        description="Enduro, novel behaviour: stay even with other cars (scripted oracle: "
+        "every pass, either way, costs 1)")
+    return presets
 
 
 def _check_atari(spec: TaskSpec) -> None:

@@ -75,11 +75,19 @@ def healthy_forward_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[
     return forward + _info_term(info, "reward_survive", "healthy_forward")
 
 
+def stay_even_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """Enduro's novel behaviour, "ride alongside other cars": every pass costs one, whoever
+    passes (Enduro scores +1 for a car passed and -1 for being passed), so the best a
+    driver can do is hold the other cars' speed beside them."""
+    return -abs(float(reward))
+
+
 BASE_ORACLE_REWARDS: dict[str, OracleRewardFn] = {
     "env": env_reward,
     "forward": forward_reward,
     "reacher": reacher_reward,
     "healthy_forward": healthy_forward_reward,
+    "stay_even": stay_even_reward,
 }
 """Oracle reward functions by the name a :class:`~prefdist.envs.tasks.TaskSpec` uses."""
 
