@@ -38,3 +38,9 @@ def test_a_short_pong_run_pretrains_labels_and_trains(tmp_path: Path) -> None:
     # Each stack is the last one shifted by a frame, so the reward model's data keeps 28 of
     # the 100 frames (prefdist.reward.fitting.ComparisonDataset).
     assert np.array_equal(segment.obs[1:, :-1], segment.obs[:-1, 1:])
+    # Evaluation plays whole games (they end there, unlike in training) and scores them.
+    from prefdist.runtime.evaluate import evaluate
+
+    result = evaluate(run_dir, episodes=1)
+    assert -21 <= result.returns[0] <= 21 and result.returns[0] == int(result.returns[0])
+    assert 0 < result.lengths[0] < 27_000

@@ -371,6 +371,7 @@ def _resolve(game: str) -> tuple[str, bool]:
 def make_atari_env(
     game: str, *, seed: int | None = None, mask: bool = True, record_frames: bool = False,
     oracle_reward: Callable[[gym.Env, Any, float, Mapping[str, Any]], float] | None = None,
+    episode_ends: bool = False, render_mode: str | None = None,
 ) -> gym.Env:
     """The agent-facing env for an Atari game: reward 0 (:class:`HideReward` outermost),
     observations ``(4, 84, 84)`` uint8, never an episode end. See the module docstring.
@@ -381,6 +382,8 @@ def make_atari_env(
     each step's render state (what clips are drawn from) is ``{"frames": frame}``: the
     unmasked RGB frame with ``record_frames``, else the masked 84x84 frame the agent sees.
     ``oracle_reward`` replaces :func:`atari_oracle_reward` (a task's own oracle).
+    ``episode_ends=True`` is for evaluation only: each game is an episode that ends, as the
+    agent never sees in training (no :class:`ContinuousEpisode`).
     """
     env_id, penalise = _resolve(game)
     rects: tuple[Rect, ...] = ()
@@ -394,7 +397,8 @@ def make_atari_env(
             )
         rects = SCORE_MASKS[name]
     env: gym.Env = gym.make(
-        env_id, frameskip=1, repeat_action_probability=0.0, full_action_space=False
+        env_id, frameskip=1, repeat_action_probability=0.0, full_action_space=False,
+        render_mode=render_mode,
     )
     env = NoopReset(env, NOOP_MAX)
     env = MaxPoolFrameskip(env, FRAMESKIP)
@@ -406,7 +410,8 @@ def make_atari_env(
         env = MaskScore(env, rects)
     if not record_frames:
         env = RecordAgentFrame(env)
-    env = ContinuousEpisode(env, penalise_game_over=penalise)
+    if not episode_ends:
+        env = ContinuousEpisode(env, penalise_game_over=penalise)
     env = FrameStackObservation(env, FRAME_STACK)
     if seed is not None:
         env = SeedOnFirstReset(env, seed)

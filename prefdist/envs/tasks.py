@@ -445,10 +445,12 @@ def resolve_task(name_or_env_id: str, **overrides: Any) -> TaskSpec:
     return spec
 
 
-def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None = None) -> gym.Env:
+def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None = None,
+             episode_ends: bool = False) -> gym.Env:
     """The agent-facing env for ``spec``: its reward is always 0 (:class:`HideReward` outermost).
 
-    Atari tasks: :func:`prefdist.envs.atari.make_atari_env`. Otherwise the stack, inside out:
+    Atari tasks: :func:`prefdist.envs.atari.make_atari_env`; ``episode_ends`` (evaluation
+    only) makes each game an episode that ends there. Otherwise the stack, inside out:
     ``gym.make`` (with ``spec.env_kwargs`` and a TimeLimit of ``spec.episode_steps``),
     :class:`NoTermination` if ``spec.no_termination``, seeding of the first reset if ``seed``
     is given, then :class:`HideReward` with the task's oracle reward.
@@ -458,7 +460,8 @@ def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None
 
         return make_atari_env(spec.env_id, seed=seed, mask=spec.score_mask,
                               record_frames=spec.clip_unmasked,
-                              oracle_reward=spec.oracle_reward())
+                              oracle_reward=spec.oracle_reward(),
+                              episode_ends=episode_ends, render_mode=render_mode)
     env = gym.make(
         spec.env_id,
         max_episode_steps=spec.episode_steps,

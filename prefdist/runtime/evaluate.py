@@ -178,7 +178,9 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
         except GLUnavailable as e:
             raise RuntimeError(str(e)) from None
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame (classic control)
-    env = make_env(task, seed=seed, render_mode="rgb_array" if video_path else None)
+    # Atari: a game is an episode here (in training the agent plays one endless game).
+    env = make_env(task, seed=seed, render_mode="rgb_array" if video_path else None,
+                   episode_ends=True)
     writer: WebmWriter | None = None
     returns: list[float] = []
     lengths: list[int] = []
@@ -215,7 +217,7 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
 def random_policy_return(task: TaskSpec, episodes: int = 10, seed: int = 12345) -> float:
     """Mean true return of uniformly random actions: the floor every learning figure is
     compared with."""
-    env = make_env(task, seed=seed)
+    env = make_env(task, seed=seed, episode_ends=True)
     env.action_space.seed(seed)
     total = 0.0
     try:
