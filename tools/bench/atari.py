@@ -43,6 +43,25 @@ def raw_sps(game: str, envs: int, steps: int, seed: int) -> float:
     return (steps // envs) * envs / seconds
 
 
+def forward_us_per_obs(game: str, batch: int, repeats: int = 20) -> float:
+    """The CNN policy's act() on ``batch`` observations, in microseconds per observation."""
+    import numpy as np
+
+    from prefdist.envs.tasks import make_env, resolve_task
+    from prefdist.rl.policies import make_policy
+
+    env = make_env(resolve_task(game), seed=0)
+    obs, _ = env.reset()
+    policy = make_policy(env.observation_space, env.action_space, seed=0)
+    env.close()
+    stack = np.repeat(np.asarray(obs)[None], batch, axis=0)
+    policy.act(stack)
+    started = time.perf_counter()
+    for _ in range(repeats):
+        policy.act(stack)
+    return (time.perf_counter() - started) / repeats / batch * 1e6
+
+
 def run_sps(game: str, feedback: str, steps: int, labels: int, workers: int,
             seed: int) -> dict[str, Any]:
     from prefdist.runtime.run import Run, RunConfig
@@ -69,6 +88,13 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}, torch "
           f"{torch.__version__}, {'CUDA' if torch.cuda.is_available() else 'CPU'}", flush=True)
+    torch.set_num_threads(1)
+    # Where to batch the policy: each worker over its 16 envs (as runs do), or one batch on
+    # the learner over every worker's observations (4 workers here).
+    per_worker = forward_us_per_obs(args.game, 16)
+    learner_side = forward_us_per_obs(args.game, 64)
+    print(f"CNN policy forward: {per_worker:.0f} µs/obs batched per worker (16), "
+          f"{learner_side:.0f} µs/obs batched on the learner (64)", flush=True)
     raw = raw_sps(args.game, 16, 1600, args.seed)
     print(f"raw ALE stack: {raw:.0f} steps/s (16 envs in turn, random actions)", flush=True)
     true = run_sps(args.game, "true-reward", args.steps, args.labels, args.workers, args.seed)
@@ -81,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
                "raw_sps": round(raw, 1), "true_sps": round(true["sps"], 1),
                "pref_sps": round(pref["sps"], 1),
                "sps_ratio": round(pref["sps"] / true["sps"], 3),
+               "forward_us_per_obs_16": round(per_worker, 1),
+               "forward_us_per_obs_64": round(learner_side, 1),
                "load_avg": round(os.getloadavg()[0], 2)}
     print(" ".join(f"{k}={v}" for k, v in results.items()), flush=True)
     return 0
