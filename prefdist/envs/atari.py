@@ -9,6 +9,7 @@
     GrayscaleObservation (gymnasium) 210x160
     ResizeObservation    (gymnasium, OpenCV INTER_AREA) 84x84
     MaskScore            score area (and BeamRider's enemy count, Enduro's speedometer) := 0
+    RecordFrame          (record_frames=False) the masked 84x84 frame in info[FRAME_KEY]
     ContinuousEpisode    game over -> reset underneath; the agent never sees an episode end
     FrameStackObservation (gymnasium) 4 frames, shape (4, 84, 84) uint8, newest last
     SeedOnFirstReset     (seed given) as make_env does
@@ -51,14 +52,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FrameStackObservation, GrayscaleObservation, ResizeObservation
 
-from prefdist.envs.wrappers import UNHEALTHY_KEY, HideReward, SeedOnFirstReset
+from prefdist.envs.wrappers import UNHEALTHY_KEY, HideReward, OracleReward, SeedOnFirstReset
 
 gym.register_envs(ale_py)
 
-# Set by RecordFrame (record_frames=True), after reset and every step: the raw RGB frame
-# (210, 160, 3) uint8 after max-pooling and *before* masking, i.e. the screen the returned
-# observation was made from (after a game over: the new game's first frame). For rendering
-# clips for human labellers; make_atari_env keeps it through HideReward.
+# Set by RecordFrame after reset and every step: with record_frames=True the raw RGB frame
+# (210, 160, 3) uint8 after max-pooling and *before* masking, else the masked 84x84 frame
+# the agent sees; either way the screen the returned observation was made from (after a game
+# over: the new game's first frame). HideReward makes it the step's render state, for
+# clips for human labellers; with record_frames=True it also stays in info.
 FRAME_KEY = "prefdist.frame"
 # Set by ContinuousEpisode on every step: True where the game ended (game over, or the ALE's
 # 108k-frame cap) and was reset underneath. A fact for metrics and tests; the oracle's
@@ -251,22 +253,9 @@ class MaxPoolFrameskip(gym.Wrapper):
 
 
 class RecordFrame(gym.Wrapper):
-    """Copies the (RGB) observation into ``info[FRAME_KEY]`` after reset and every step."""
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(seed=seed, options=options)
-        return obs, {**info, FRAME_KEY: np.array(obs, dtype=np.uint8)}
-
-    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, {**info, FRAME_KEY: np.array(obs, np.uint8)}
-
-
-class RecordAgentFrame(gym.Wrapper):
-    """Copies the frame the agent sees (84x84 grayscale, masked) into ``info[FRAME_KEY]``:
-    what a clip shows by default, at a quarter of an observation's memory."""
+    """Copies the observation at this point of the stack into ``info[FRAME_KEY]`` after
+    reset and every step: the unmasked RGB frame right after max-pooling, or the masked
+    84x84 frame the agent sees (a quarter of an observation's memory) after masking."""
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -306,7 +295,7 @@ class ContinuousEpisode(gym.Wrapper):
     The step on which a game ended returns the new game's first observation, with
     ``info[GAME_OVER_KEY]`` True; ``info[UNHEALTHY_KEY]`` is True too when that end was a game
     over (``terminated``) in a game whose end is penalised, so that the oracle charges it
-    (:func:`atari_oracle_reward`). Hitting the ALE's frame cap (``truncated``) is not the
+    (:data:`atari_oracle_reward`). Hitting the ALE's frame cap (``truncated``) is not the
     agent's doing and is never penalised. ``lives`` and ``episode_frame_number`` are dropped
     from info: both reveal life losses and game restarts.
     """
@@ -339,16 +328,11 @@ class ContinuousEpisode(gym.Wrapper):
         return obs, reward, False, False, out
 
 
-def atari_oracle_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
-    """The game's score for the step minus :data:`GAME_OVER_PENALTY` on a penalised game over.
-
-    The score is the ALE's, summed over the skipped frames and not clipped: it is what the
-    paper's curves report. Which game overs are penalised (all games but Pong) is decided by
-    :class:`ContinuousEpisode`, which marks them in ``info[UNHEALTHY_KEY]``.
-    """
-    if info.get(UNHEALTHY_KEY, False):
-        return float(reward) - GAME_OVER_PENALTY
-    return float(reward)
+# The game's score for the step (the ALE's, summed over the skipped frames and not clipped:
+# what the paper's curves report) minus GAME_OVER_PENALTY on a penalised game over. Which
+# game overs are penalised (all games but Pong) is decided by ContinuousEpisode, which marks
+# them in info[UNHEALTHY_KEY]: exactly what OracleReward charges its penalty on.
+atari_oracle_reward = OracleReward("env", GAME_OVER_PENALTY)
 
 
 def _resolve(game: str) -> tuple[str, bool]:
@@ -381,7 +365,7 @@ def make_atari_env(
     ``record_frames`` puts each step's unmasked RGB frame in ``info[FRAME_KEY]``. Either way
     each step's render state (what clips are drawn from) is ``{"frames": frame}``: the
     unmasked RGB frame with ``record_frames``, else the masked 84x84 frame the agent sees.
-    ``oracle_reward`` replaces :func:`atari_oracle_reward` (a task's own oracle).
+    ``oracle_reward`` replaces :data:`atari_oracle_reward` (a task's own oracle).
     ``episode_ends=True`` is for evaluation only: each game is an episode that ends, as the
     agent never sees in training (no :class:`ContinuousEpisode`).
     """
@@ -409,7 +393,7 @@ def make_atari_env(
     if rects:
         env = MaskScore(env, rects)
     if not record_frames:
-        env = RecordAgentFrame(env)
+        env = RecordFrame(env)
     if not episode_ends:
         env = ContinuousEpisode(env, penalise_game_over=penalise)
     env = FrameStackObservation(env, FRAME_STACK)

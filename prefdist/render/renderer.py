@@ -334,9 +334,7 @@ class ClipRenderer:
         if self.workers:
             from prefdist.runtime.placement import resolve
 
-            worker = self.workers[self._next_worker % len(self.workers)]
-            self._next_worker += 1
-            clips = resolve([worker.call("render_pair", *args)])[0]
+            clips = resolve([self._worker().call("render_pair", *args)])[0]
         else:
             clips = draw_pair(self._frame_renderer(), *args)
         for key, clip in zip(self._keys(left_id, right_id), clips, strict=True):
@@ -349,6 +347,12 @@ class ClipRenderer:
         self.clips.put(key, clip.data, width=clip.width, height=clip.height, fps=clip.fps,
                        frames=clip.frames, media_type=clip.media_type)
 
+    def _worker(self) -> Handle:
+        """The next render worker, round robin."""
+        worker = self.workers[self._next_worker % len(self.workers)]
+        self._next_worker += 1
+        return worker
+
     def _draw(self, jobs: list[tuple[Segment, list[int], float]]) -> list[EncodedClip]:
         if not self.workers:
             return [draw_clip(self._frame_renderer(), segment.truth.render_state, steps, fps,
@@ -356,11 +360,9 @@ class ClipRenderer:
         from prefdist.runtime.placement import resolve
 
         futures = []
-        for segment, steps, fps in jobs:  # one worker each, round robin
-            worker = self.workers[self._next_worker % len(self.workers)]
-            self._next_worker += 1
-            futures.append(worker.call("render", segment.truth.render_state, steps, fps,
-                                       self.codecs))
+        for segment, steps, fps in jobs:  # one worker each
+            futures.append(self._worker().call("render", segment.truth.render_state, steps,
+                                               fps, self.codecs))
         return resolve(futures)
 
     def _on_corrupt(self, segment_ids: list[str]) -> None:  # any thread; must be quick
