@@ -282,12 +282,12 @@ class RewardModelRole:
         return store, ""
 
     def _publish(self) -> None:
-        """Hand the new weights to the RewardModelService (the caller holds the lock)."""
+        """Hand the latest snapshot to the RewardModelService (the caller holds the lock)."""
         if self._published is None:
             return
         fit = self.last_fit
         accuracy = float(np.mean(fit.val_accuracy)) if fit and fit.val_accuracy else math.nan
-        self._published.publish(self.model.get_weights(), len(self.fitter.data), accuracy)
+        self._published.publish(self.weights(), len(self.fitter.data), accuracy)
 
     def report(self, run_status: Mapping[str, Any]) -> None:
         """The driver's view of the run, for TrainerService."""
@@ -362,8 +362,8 @@ class RewardModelRole:
                 self.model.update_normalisation(flat_obs, flat_acts, reset=True)
             self.model.version += 1
             self.last_fit = stats
-            self._publish()
             self._take_snapshot()
+            self._publish()
             return stats
 
     def _take_snapshot(self) -> None:
