@@ -11,8 +11,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from prefdist.envs.recorder import random_policy_segments
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
 from prefdist.runtime.evaluate import random_policy_return
@@ -26,6 +28,31 @@ SETTINGS = ["--steps", "40000", "--labels", "100", "--set", "pretrain_epochs=30"
 
 def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "prefdist.cli", *args]
+
+
+def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:
+    """How well a finished run's r̂ (its final checkpoint) matches the true reward on fixed
+    segments: preference accuracy on pairs of them and the per-step Pearson r. Unlike the
+    summary's figures (out-of-bag accuracy on the run's own labels, r on its last round's
+    rollouts) they do not move with what each run's policy happened to do."""
+    from prefdist.envs.tasks import make_env
+    from prefdist.reward.model import RewardModel, RewardNetSpec
+    from prefdist.runtime.checkpoint import CHECKPOINT_FILE, load_checkpoint
+
+    state = load_checkpoint(run_dir / CHECKPOINT_FILE)
+    task = resolve_task("pendulum")
+    env = make_env(task)
+    spec = RewardNetSpec(env.observation_space, env.action_space,
+                         members=state["config"]["members"], target_std=task.reward_std)
+    env.close()
+    model = RewardModel(spec, seed=0)
+    assert model.set_weights(state["reward"]["model"])
+    pred = model.predict(np.stack([s.obs for s in segments]), np.stack([s.acts for s in segments]))
+    true = np.stack([s.truth.rewards for s in segments])
+    half = len(segments) // 2  # segment i against i + half: from different episodes
+    agree = (pred[:half].sum(1) > pred[half:].sum(1)) == (true[:half].sum(1) > true[half:].sum(1))
+    return {"accuracy": float(np.mean(agree)),
+            "pearson": float(np.corrcoef(pred.ravel(), true.ravel())[0, 1])}
 
 
 def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
@@ -74,13 +101,15 @@ def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) ->
     random_return = random_policy_return(resolve_task("pendulum"), episodes=8, seed=123)
     # Both learn by the in-process test's bar (tests/test_runtime.py). Returns of a single
     # seed at 40k steps vary by hundreds between runs (labels arriving over gRPC a moment
-    # later change the run), so "as well as" is judged on the learned reward, which does
-    # not: held-out preference accuracy and correlation with the true reward.
+    # later change the run), so "as well as" is judged on the learned reward: each final r̂'s
+    # preference accuracy and correlation with the true reward on the same fixed segments.
     for summary in (human, in_process):
         assert summary["true_return_final"] > random_return + 400, (summary, random_return)
-    assert human["heldout_accuracy"] > in_process["heldout_accuracy"] - 0.1, (human, in_process)
-    assert human["reward_pearson"] > in_process["reward_pearson"] - 0.1, (human, in_process)
-
+    segments = random_policy_segments(resolve_task("pendulum"), 400, seed=321)
+    human_r, local_r = (learned_reward_quality(d, segments) for d in (human_dir, local_dir))
+    assert human_r["accuracy"] > local_r["accuracy"] - 0.05, (human_r, local_r)
+    assert human_r["pearson"] > local_r["pearson"] - 0.05, (human_r, local_r)
+    assert min(human_r["pearson"], local_r["pearson"]) > 0.6, (human_r, local_r)
 
 def label_one(stub, md, n: int) -> int:
     """Lease, fetch both clips, check them, answer; 1 if a query was answered."""
