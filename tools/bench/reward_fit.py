@@ -20,6 +20,7 @@ import argparse
 import ast
 import sys
 import time
+from importlib.metadata import version
 
 import numpy as np
 import torch
@@ -33,9 +34,13 @@ from prefdist.reward.model import RewardModel, RewardNetSpec
 
 
 def collect(task: str, segment_steps: int, n_segments: int, seed: int) -> list[Segment]:
-    """``n_segments`` segments of the uniformly random policy, one env, consecutive episodes."""
-    return random_policy_segments(resolve_task(task, segment_steps=segment_steps), n_segments,
-                                  seed)
+    """``n_segments`` segments of the uniformly random policy, one env, consecutive episodes,
+    in a random order: consecutive segments of one trajectory are alike, and pairing
+    neighbours would ask only near-ties, which no query pool does."""
+    segments = random_policy_segments(resolve_task(task, segment_steps=segment_steps),
+                                      n_segments, seed)
+    order = np.random.default_rng(seed).permutation(len(segments))
+    return [segments[i] for i in order]
 
 
 def _literal(text: str) -> object:
@@ -127,6 +132,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "infer_us_per_step_batched": round(batched_us, 2),
         "infer_us_per_step_single": round(single_us, 1),
         "collect_seconds": round(collect_seconds, 2),
+        # A seed's figures move by a few hundredths between MuJoCo releases (the simulated
+        # trajectories differ), so they are only comparable under the same versions.
+        **{f"{name}_version": version(name) for name in ("mujoco", "gymnasium", "torch")},
     }
     print(" ".join(f"{k}={v}" for k, v in result.items()))
     return result
