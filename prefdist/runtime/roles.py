@@ -154,7 +154,13 @@ class EnvWorker:
             env.close()
 
 
-class LearnerRole:
+class _Role:
+    def identity(self) -> dict[str, Any]:
+        """Where this role runs: node (Ray node id, or the host name in one process), pid."""
+        return {"node": current_node(), "pid": os.getpid()}
+
+
+class LearnerRole(_Role):
     """Owns the policy and its optimiser; every update bumps the weights' version."""
 
     def __init__(self, observation_space: Any, action_space: Any, rl: RLPreset,
@@ -167,10 +173,6 @@ class LearnerRole:
 
     def update(self, batch: RolloutBatch) -> dict[str, float]:
         return self.learner.update(batch)
-
-    def identity(self) -> dict[str, Any]:
-        """Where this role runs: node (Ray node id, or the host name in one process), pid."""
-        return {"node": current_node(), "pid": os.getpid()}
 
     def weights(self) -> dict[str, Any]:
         return self.policy.get_weights()
@@ -202,7 +204,7 @@ class RewardRoleConfig:
     labels_per_query: int = 1
 
 
-class RewardModelRole:
+class RewardModelRole(_Role):
     """Fits the ensemble on labels as they arrive, selects queries, publishes r̂.
 
     It owns the label store and the query queue. With an ``oracle`` it is also the run's
@@ -397,10 +399,6 @@ class RewardModelRole:
         snapshot = self.model.get_weights()
         with self._snapshot_lock:
             self._snapshot = snapshot
-
-    def identity(self) -> dict[str, Any]:
-        """Where this role runs: node (Ray node id, or the host name in one process), pid."""
-        return {"node": current_node(), "pid": os.getpid()}
 
     def weights(self) -> dict[str, Any]:
         """The latest published weights (at once, even while a fit round runs)."""
