@@ -49,7 +49,7 @@ FORMAT = 1
 _TMP_SUFFIX = ".tmp"
 
 
-def _numpy_globals() -> list[Any]:
+def numpy_globals() -> list[Any]:
     """What unpickling numpy arrays and scalars needs, found portably across numpy 1 and 2."""
     reconstruct = np.zeros(1).__reduce__()[0]
     scalar = np.float64(0).__reduce__()[0]
@@ -103,7 +103,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
             f"{path} does not exist: the run stopped before its first checkpoint (one is "
             "written every checkpoint_every updates); start it again with a new --run-dir")
     try:
-        with torch.serialization.safe_globals(_numpy_globals()):
+        with torch.serialization.safe_globals(numpy_globals()):
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated zip, a pickle with foreign objects, an I/O error
         raise ValueError(

@@ -21,9 +21,7 @@ import numpy as np
 from prefdist.envs import TRUE_REWARD_KEY
 from prefdist.envs.tasks import TaskSpec, make_env, resolve_task
 from prefdist.render.encode import WebmWriter
-
-CONFIG_FILE = "config.json"
-CHECKPOINT_FILE = "checkpoint.pt"
+from prefdist.runtime.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, numpy_globals
 
 
 @dataclass
@@ -91,13 +89,8 @@ def load_policy_weights(run_dir: Path | str) -> dict[str, Any]:
                                 "it trains -- has this run completed a policy update?")
     # weights_only with numpy allowed (as the driver's own resume loads it): opening a run
     # directory someone sent you never runs code from it.
-    reconstruct, scalar = np.zeros(1).__reduce__()[0], np.float64(0).__reduce__()[0]
-    dtypes = {type(np.dtype(t)) for t in (np.bool_, np.int8, np.int16, np.int32, np.int64,
-                                          np.uint8, np.uint16, np.uint32, np.uint64,
-                                          np.float16, np.float32, np.float64)}
     try:
-        with torch.serialization.safe_globals([reconstruct, scalar, np.ndarray, np.dtype,
-                                               *dtypes]):
+        with torch.serialization.safe_globals(numpy_globals()):
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a torn or foreign file: say which, not a pickle traceback
         reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
