@@ -36,23 +36,30 @@ def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:
     summary's figures (out-of-bag accuracy on the run's own labels, r on its last round's
     rollouts) they do not move with what each run's policy happened to do."""
     from prefdist.envs.tasks import make_env
+    from prefdist.labels.oracle import SyntheticOracle
+    from prefdist.reward.fitting import preference_accuracy
     from prefdist.reward.model import RewardModel, RewardNetSpec
     from prefdist.runtime.checkpoint import CHECKPOINT_FILE, load_checkpoint
+    from prefdist.runtime.evaluate import load_task
 
     state = load_checkpoint(run_dir / CHECKPOINT_FILE)
-    task = resolve_task("pendulum")
+    task = load_task(run_dir)
     env = make_env(task)
     spec = RewardNetSpec(env.observation_space, env.action_space,
                          members=state["config"]["members"], target_std=task.reward_std)
     env.close()
     model = RewardModel(spec, seed=0)
     assert model.set_weights(state["reward"]["model"])
-    pred = model.predict(np.stack([s.obs for s in segments]), np.stack([s.acts for s in segments]))
-    true = np.stack([s.truth.rewards for s in segments])
     half = len(segments) // 2  # segment i against i + half: from different episodes
-    agree = (pred[:half].sum(1) > pred[half:].sum(1)) == (true[:half].sum(1) > true[half:].sum(1))
-    return {"accuracy": float(np.mean(agree)),
-            "pearson": float(np.corrcoef(pred.ravel(), true.ravel())[0, 1])}
+    left, right = segments[:half], segments[half:]
+    mu = [c.mu for c in SyntheticOracle(seed=0).label_batch(left, right)]
+    accuracy = preference_accuracy(
+        model, np.stack([s.obs for s in left]), np.stack([s.acts for s in left]),
+        np.stack([s.obs for s in right]), np.stack([s.acts for s in right]), np.array(mu))
+    pred = model.predict(np.concatenate([s.obs for s in segments]),
+                         np.concatenate([s.acts for s in segments]))
+    true = np.concatenate([s.truth.rewards for s in segments])
+    return {"accuracy": accuracy, "pearson": float(np.corrcoef(pred, true)[0, 1])}
 
 
 def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
@@ -110,6 +117,7 @@ def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) ->
     assert human_r["accuracy"] > local_r["accuracy"] - 0.05, (human_r, local_r)
     assert human_r["pearson"] > local_r["pearson"] - 0.05, (human_r, local_r)
     assert min(human_r["pearson"], local_r["pearson"]) > 0.6, (human_r, local_r)
+
 
 def label_one(stub, md, n: int) -> int:
     """Lease, fetch both clips, check them, answer; 1 if a query was answered."""
