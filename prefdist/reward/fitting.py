@@ -136,6 +136,12 @@ class _Growable:
     def view(self) -> np.ndarray:
         return self.data[: self.size]
 
+    def take(self, rows: np.ndarray) -> _Growable:
+        """A new array of just these rows, in this order."""
+        new = _Growable(self.data.shape[1:], self.data.dtype)
+        new.data, new.size = self.view()[rows].copy(), len(rows)
+        return new
+
 
 def _is_frame_stack(obs: np.ndarray) -> bool:
     """Whether a segment's observations are stacks of frames, channel first, each step's
@@ -206,20 +212,14 @@ class ComparisonDataset:
         used = np.flatnonzero(stays)  # old segment indices, ascending
         renumber = np.full(self._obs.size, -1, dtype=np.int64)
         renumber[used] = np.arange(len(used))
-
-        def rows(old: _Growable, pick: np.ndarray) -> _Growable:
-            new = _Growable(old.data.shape[1:], old.data.dtype)
-            new.data, new.size = old.view()[pick].copy(), len(pick)
-            return new
-
-        self._obs, self._acts = rows(self._obs, used), rows(self._acts, used)
-        self._returns = rows(self._returns, used)
+        self._obs, self._acts = self._obs.take(used), self._acts.take(used)
+        self._returns = self._returns.take(used)
         self._seg_index = {sid: int(renumber[i]) for sid, i in self._seg_index.items()
                            if renumber[i] >= 0}
         kept = np.arange(start, n)
-        self._left, self._right = rows(self._left, kept), rows(self._right, kept)
+        self._left, self._right = self._left.take(kept), self._right.take(kept)
         self._left.data, self._right.data = renumber[self._left.data], renumber[self._right.data]
-        self._mu, self._weights = rows(self._mu, kept), rows(self._weights, kept)
+        self._mu, self._weights = self._mu.take(kept), self._weights.take(kept)
         self.dropped += start
 
     def has_segment(self, segment_id: str) -> bool:
