@@ -221,12 +221,7 @@ class RayPlacement:
     def spawn(self, role: type, *args: Any, kind: str = "role", **kwargs: Any) -> RayHandle:
         ray = self._ray
         if kind == "worker":
-            total = ray.cluster_resources().get("CPU", 0.0)
-            if self.worker_cpus > total:
-                raise NotEnoughCapacity(
-                    f"an env worker asks for {self.worker_cpus} CPU but the Ray cluster has "
-                    f"{total:g}; lower worker_cpus"
-                )
+            self.check_capacity(workers=1)  # one Ray could never place would stall the run
             options = {"num_cpus": self.worker_cpus, "max_restarts": -1,
                        "max_task_retries": 0, "scheduling_strategy": "SPREAD"}
         elif kind == "render":
