@@ -287,6 +287,7 @@ class Run:
         if self.config.envs_per_worker:
             self.rl = replace(self.rl, n_envs=self.config.envs_per_worker)
         self.worker_identities: list[dict[str, Any]] = []
+        self.worker_nodes: set[str] = set()  # every node an env worker ran on
         self.worker_restarts = 0
         # Env workers lost (their process or node died) and not back yet: index -> the
         # probe call whose answer says the worker is up again.
@@ -468,7 +469,7 @@ class Run:
             role = placement.spawn(RewardModelRole, spec, role_config, schedule,
                                    str(self.run_dir / "labels.sqlite"), cfg.seed, oracle)
         self.worker_identities = placement.get([w.call("identity") for w in workers])
-        self.worker_nodes = {w["node"] for w in self.worker_identities}  # all ever used
+        self.worker_nodes = {w["node"] for w in self.worker_identities}
         # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
         # truncate_metrics did for metrics.jsonl.
         metrics = MetricsLog(self.run_dir, purge_step=int(resumed["env_steps"]) + 1

@@ -81,7 +81,6 @@ def main(argv: list[str] | None = None) -> dict[str, tuple[float, float]]:
     w_ret = np.linalg.lstsq(sums, rewards.reshape(-1, k).sum(axis=1), rcond=None)[0]
     results["linear_returns"] = score(lambda o, a: _linear_features(o, a) @ w_ret, test, k)
 
-    torch.manual_seed(args.seed)
     env = make_env(resolve_task(args.task, segment_steps=k))
     model = RewardModel(RewardNetSpec(env.observation_space, env.action_space, members=1,
                                       normalise=False), seed=args.seed)
