@@ -32,12 +32,11 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
 )
 from grpc_tools import protoc
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, ClipMeta, Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import Query, QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable, metadata
-from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription
+from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
 from prefdist.v1 import labeling_pb2
 

@@ -17,9 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.store import ComparisonRecord, LabelStore
-from prefdist.queries.segments import Segment, SegmentTruth
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -430,9 +429,9 @@ _WRITER = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from prefdist.labels.choice import Choice
+    from prefdist.core.types import Choice
     from prefdist.labels.store import LabelStore
-    from prefdist.queries.segments import Segment, SegmentTruth
+    from prefdist.core.types import Segment, SegmentTruth
 
     store = LabelStore(sys.argv[1])
     choices = list(Choice)

@@ -28,10 +28,9 @@ import pytest
 from google.protobuf import duration_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, ClipMeta, Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import Query, QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import (
     MIN_TOKEN_LENGTH,
     TOKENS_ENV,
@@ -41,7 +40,7 @@ from prefdist.services.auth import (
     generate_tokens,
     metadata,
 )
-from prefdist.services.labeling import CHUNK_BYTES, ClipMeta, LabelingServicer, TaskDescription
+from prefdist.services.labeling import CHUNK_BYTES, LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.oracle import SyntheticOracle
-from prefdist.queries.segments import Segment, SegmentTruth
 
 K = 10  # steps per segment
 

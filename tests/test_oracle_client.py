@@ -11,11 +11,10 @@ import grpc
 import numpy as np
 import pytest
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.oracle_client import OracleClientError, run_oracle

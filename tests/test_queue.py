@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import (
     AlreadyLabelled,
@@ -18,7 +18,6 @@ from prefdist.queries.queue import (
     QueryQueue,
     QueueCounts,
 )
-from prefdist.queries.segments import Segment, SegmentTruth
 
 
 def seg(sid: str) -> Segment:

@@ -13,13 +13,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
 from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import resolve_task
-from prefdist.labels.choice import Choice
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.render import gl
 from prefdist.render.clip_store import ClipStore
 from prefdist.render.encode import (
@@ -565,9 +564,10 @@ def test_a_corrupt_clip_on_disk_is_refused_withheld_and_drawn_again(run: Run) ->
 def test_side_by_side_composites_are_drawn_with_the_pair_and_served(run: Run) -> None:
     import grpc
 
+    from prefdist.core.types import pair_key
     from prefdist.render.encode import decode_webm, side_by_side
     from prefdist.services.auth import Identity, Role, TokenTable, metadata
-    from prefdist.services.labeling import LabelingServicer, TaskDescription, pair_key
+    from prefdist.services.labeling import LabelingServicer, TaskDescription
     from prefdist.services.server import ServerConfig, ServiceHost
     from prefdist.v1 import labeling_pb2 as pb
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc

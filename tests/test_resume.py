@@ -22,12 +22,11 @@ import pytest
 import torch
 
 from prefdist.cli import main
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.envs.tasks import make_env, resolve_task
-from prefdist.labels.choice import Choice
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import LabelStore
 from prefdist.queries.schedule import LabelSchedule
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.runtime.checkpoint import load_checkpoint
 from prefdist.runtime.roles import LearnerRole, RewardModelRole, RewardRoleConfig

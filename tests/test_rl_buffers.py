@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from prefdist.core.stats import RunningMeanStd
 from prefdist.rl.buffers import compute_gae, explained_variance
-from prefdist.rl.normalization import ReturnScaler, RunningMeanStd
+from prefdist.rl.normalization import ReturnScaler
 
 
 def test_gae_matches_hand_computation_with_truncation_and_termination() -> None:

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from prefdist.core.types import Segment, SegmentTruth
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.train import default_preset
 from prefdist.runtime.evaluate import random_policy_return

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prefdist.queries.segments import Segment, SegmentBuffer, SegmentTruth
+from prefdist.core.types import Segment, SegmentTruth
+from prefdist.queries.segments import SegmentBuffer
 
 
 def seg(value: float, k: int = 4, sid: str | None = None) -> Segment:

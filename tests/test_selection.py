@@ -6,7 +6,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from prefdist.queries.segments import Segment, SegmentBuffer, SegmentTruth
+from prefdist.core.types import Segment, SegmentTruth
+from prefdist.queries.segments import SegmentBuffer
 from prefdist.queries.selection import disagreement, select_queries
 from prefdist.reward.model import RewardModel, RewardNetSpec
 

@@ -31,13 +31,12 @@ import cv2
 import numpy as np
 import pytest
 
+from prefdist.core.types import Choice, ClipMeta, Segment, SegmentTruth, pair_key
 from prefdist.envs.instructions import instructions_for
-from prefdist.labels.choice import Choice
 from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.queue import QueryQueue, QueueCounts
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable
-from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription, pair_key
+from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -2,7 +2,7 @@
 
 The recorder sits beside the agent, not in front of it: it is where the true reward (read from
 ``info[TRUE_REWARD_KEY]`` by the worker) and the render state meet the observations, and it
-hands them on only inside :class:`~prefdist.queries.segments.Segment` objects, whose ``truth``
+hands them on only inside :class:`~prefdist.core.types.Segment` objects, whose ``truth``
 side a learner never reads.
 """
 
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from prefdist.queries.segments import Segment, SegmentTruth
+from prefdist.core.types import Segment, SegmentTruth
 
 
 class _Episode:

@@ -14,7 +14,7 @@ deviates, so that robustness can be studied without people:
 
 The core works on arrays of scores (:meth:`SyntheticOracle.preference_from_returns`), because
 an oracle behind the gRPC labelling API receives only the segments' true returns; labelling
-:class:`~prefdist.queries.segments.Segment` objects just scores them first.
+:class:`~prefdist.core.types.Segment` objects just scores them first.
 
 Novel behaviours (Section 3.2) need a score other than the task reward. For example, to
 prefer Hopper clips that rotate backwards (a backflip), reading the torso's angular velocity
@@ -33,8 +33,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from prefdist.labels.choice import Choice
-from prefdist.queries.segments import Segment
+from prefdist.core.types import Choice, Segment
 
 SegmentScore = Callable[[Segment], float]
 

@@ -32,8 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from prefdist.labels.choice import Choice, validate_mu
-from prefdist.queries.segments import Segment, SegmentTruth
+from prefdist.core.types import Choice, Segment, SegmentTruth, validate_mu
 
 # Written into the SQLite header so that a foreign database is recognised before we touch it.
 APPLICATION_ID = int.from_bytes(b"pfds", "big")

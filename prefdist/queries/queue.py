@@ -33,9 +33,8 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, Segment
 from prefdist.labels.store import ComparisonRecord, LabelStore
-from prefdist.queries.segments import Segment
 
 # A submission batch is capped so that one huge burst cannot hold the store's lock for long.
 _MAX_BATCH = 512

@@ -1,76 +1,18 @@
-"""Trajectory segments and the bounded buffer they wait in until a query picks them.
+"""The bounded buffer trajectory segments wait in until a query picks them.
 
-A segment is k consecutive (observation, action) steps of one trajectory. What a learner or
-reward model may read (``obs``, ``acts``) is kept apart from what only the synthetic oracle,
-evaluation and the clip renderer may read (``truth``: the oracle's per-step rewards and the
-state needed to render the clip later), so that the true reward cannot leak by accident.
+Segments themselves (:class:`prefdist.core.types.Segment`, with their hidden truth kept
+apart) are a ground-floor type: env workers record them, the oracle and the label store read
+them.
 """
 
 from __future__ import annotations
 
 import threading
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def new_segment_id() -> str:
-    return uuid.uuid4().hex
-
-
-@dataclass(frozen=True)
-class SegmentTruth:
-    """The hidden side of a segment: never given to a learner or to the reward model.
-
-    ``rewards`` are the oracle's per-step rewards (for MuJoCo tasks: without control costs).
-    ``render_state`` holds per-step arrays a renderer replays: ``qpos``/``qvel`` for MuJoCo,
-    ``frames`` for Atari. Every array in it has the segment's length as its first dimension.
-    """
-
-    rewards: np.ndarray
-    render_state: Mapping[str, np.ndarray] = field(default_factory=dict)
-
-    @property
-    def ret(self) -> float:
-        """Undiscounted true return over the segment."""
-        return float(np.sum(self.rewards, dtype=np.float64))
-
-
-@dataclass(frozen=True)
-class Segment:
-    """k consecutive steps of one trajectory, with its hidden truth kept apart."""
-
-    obs: np.ndarray
-    acts: np.ndarray
-    truth: SegmentTruth
-    id: str = field(default_factory=new_segment_id)
-    # Free-form provenance (env steps when recorded, policy version, worker id, ...).
-    info: Mapping[str, float | int | str] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.id, str) or not self.id:
-            raise ValueError(f"segment id must be a non-empty string, got {self.id!r}")
-        obs, acts = np.asarray(self.obs), np.asarray(self.acts)
-        if obs.ndim < 1 or len(obs) == 0:
-            raise ValueError(f"segment {self.id}: needs at least one step, got obs {obs.shape}")
-        k = len(obs)
-        if len(acts) != k:
-            raise ValueError(f"segment {self.id}: {k} observations but {len(acts)} actions")
-        rewards = np.asarray(self.truth.rewards)
-        if rewards.shape != (k,):
-            raise ValueError(
-                f"segment {self.id}: true rewards must have shape ({k},), got {rewards.shape}"
-            )
-        for key, value in self.truth.render_state.items():
-            if len(np.asarray(value)) != k:
-                raise ValueError(
-                    f"segment {self.id}: render state {key!r} has {len(value)} steps, expected {k}"
-                )
-
-    def __len__(self) -> int:
-        return len(self.obs)
+from prefdist.core.types import Segment, SegmentTruth
 
 
 class SegmentBuffer:

@@ -31,8 +31,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from prefdist.core.types import ClipMeta
 from prefdist.render.encode import WEBM_MEDIA_TYPE
-from prefdist.services.labeling import ClipMeta
 
 log = logging.getLogger(__name__)
 

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from prefdist.core.types import pair_key
 from prefdist.render.encode import DEFAULT_DISPLAY_FPS, WEBM_FOURCCS, plan_steps
 from prefdist.render.frames import (
     DEFAULT_RENDER_SETTINGS,
@@ -38,15 +39,14 @@ from prefdist.render.frames import (
 )
 from prefdist.render.gl import GLUnavailable, ensure_gl
 from prefdist.render.worker import draw_clip, draw_pair
-from prefdist.services.labeling import pair_key
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
+    from prefdist.core.types import Segment
     from prefdist.envs.tasks import TaskSpec
     from prefdist.labels.store import LabelStore
     from prefdist.queries.queue import Query, QueryQueue
-    from prefdist.queries.segments import Segment
     from prefdist.render.clip_store import ClipStore
     from prefdist.render.encode import EncodedClip
     from prefdist.runtime.placement import Handle

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from prefdist.labels.choice import validate_mu
+from prefdist.core.types import validate_mu
 from prefdist.reward.model import RewardModel
 
 OBJECTIVES = ("preference", "target")

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from prefdist.rl.normalization import RunningMeanStd
+from prefdist.core.stats import RunningMeanStd
 
 
 def _space_dim(space: gym.Space, what: str) -> int:

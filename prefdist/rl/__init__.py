@@ -3,7 +3,7 @@ whose rewards come only from a reward source (the reward model, or the true rewa
 baseline)."""
 
 from prefdist.rl.buffers import RolloutBatch, compute_gae
-from prefdist.rl.normalization import ReturnScaler, RunningMeanStd
+from prefdist.rl.normalization import ReturnScaler
 from prefdist.rl.policies import GaussianMlpPolicy
 from prefdist.rl.ppo import PPO, PPOConfig
 from prefdist.rl.rollout import (
@@ -26,7 +26,6 @@ __all__ = [
     "RewardSource",
     "RolloutBatch",
     "RolloutCollector",
-    "RunningMeanStd",
     "TRPOConfig",
     "TrueReward",
     "compute_gae",

@@ -32,14 +32,13 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from prefdist.rl.normalization import RunningMeanStd
+from prefdist.core.stats import RunningMeanStd
 
 __all__ = [
     "CategoricalCnnPolicy",
     "CategoricalMlpPolicy",
     "GaussianMlpPolicy",
     "Policy",
-    "RunningMeanStd",
     "Weights",
     "make_policy",
 ]

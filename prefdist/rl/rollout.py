@@ -23,9 +23,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from prefdist.core.stats import RunningMeanStd
 from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
 from prefdist.rl.buffers import RolloutBatch
-from prefdist.rl.normalization import RunningMeanStd
 from prefdist.rl.policies import Policy
 
 Info = Mapping[str, Any]

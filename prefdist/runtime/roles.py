@@ -21,13 +21,14 @@ from typing import Any
 
 import numpy as np
 
+from prefdist.core.types import Segment
 from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import TaskSpec, make_env
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.queue import Query, QueryQueue
 from prefdist.queries.schedule import LabelSchedule
-from prefdist.queries.segments import Segment, SegmentBuffer
+from prefdist.queries.segments import SegmentBuffer
 from prefdist.queries.selection import select_queries
 from prefdist.reward.fitting import FitConfig, FitStats, RewardFitter
 from prefdist.reward.model import RewardModel, RewardNetSpec

@@ -19,7 +19,7 @@ from typing import Protocol
 
 import grpc
 
-from prefdist.labels.choice import Choice
+from prefdist.core.types import Choice, ClipMeta, pair_key
 from prefdist.labels.store import ComparisonRecord
 from prefdist.queries.queue import (
     AlreadyLabelled,
@@ -41,27 +41,6 @@ MAX_PAGE = 1000
 _RETRY_AFTER_S = 1.0
 _WATCH_COALESCE_S = 0.05
 _WATCH_TICK_S = 0.5  # also re-count this often: leases run out without any call
-
-
-@dataclass(frozen=True)
-class ClipMeta:
-    """A rendered clip of one segment."""
-
-    clip_id: str
-    segment_id: str
-    media_type: str
-    width: int
-    height: int
-    fps: float
-    frames: int
-    size_bytes: int
-    sha256: str
-
-
-def pair_key(left_id: str, right_id: str) -> str:
-    """What a ClipSource keeps the side-by-side composite of two segments' clips under, in
-    place of a segment id (the clip store needs, labels and prunes it as one)."""
-    return f"{left_id}+{right_id}"
 
 
 class ClipSource(Protocol):

@@ -41,9 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
+from prefdist.core.types import Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import TokenTable
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost

@@ -30,8 +30,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reward_fit import collect
 
+from prefdist.core.types import Segment
 from prefdist.envs.tasks import make_env, resolve_task
-from prefdist.queries.segments import Segment
 from prefdist.reward.model import RewardModel, RewardNetSpec
 
 

@@ -25,10 +25,10 @@ from importlib.metadata import version
 import numpy as np
 import torch
 
+from prefdist.core.types import Segment
 from prefdist.envs.recorder import random_policy_segments
 from prefdist.envs.tasks import make_env, resolve_task
 from prefdist.labels.oracle import SyntheticOracle
-from prefdist.queries.segments import Segment
 from prefdist.reward.fitting import FitConfig, RewardFitter, preference_accuracy
 from prefdist.reward.model import RewardModel, RewardNetSpec
 
