@@ -5,7 +5,6 @@ learning CartPole from the true reward."""
 from __future__ import annotations
 
 import copy
-import json
 import math
 import time
 from collections.abc import Sequence
@@ -21,6 +20,7 @@ from prefdist.envs.wrappers import HideReward
 from prefdist.reward.nets import CnnRewardEnsemble
 from prefdist.rl.a2c import A2C, A2CConfig, TFRMSprop
 from prefdist.rl.buffers import RolloutBatch, concat_batches
+from prefdist.rl.loop import train
 from prefdist.rl.policies import (
     CategoricalCnnPolicy,
     CategoricalMlpPolicy,
@@ -28,8 +28,8 @@ from prefdist.rl.policies import (
     make_policy,
 )
 from prefdist.rl.ppo import PPOConfig
+from prefdist.rl.registry import RLPreset, default_preset, make_learner
 from prefdist.rl.rollout import ModelReward, RolloutCollector, TrueReward
-from prefdist.rl.train import RLPreset, default_preset, main, make_learner, train
 
 VEC = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
 FRAMES = gym.spaces.Box(0, 255, shape=(84, 84, 4), dtype=np.uint8)
@@ -435,12 +435,6 @@ def test_presets_and_learner_choice() -> None:
         default_preset("CartPole-v1", "dqn")
     with pytest.raises(TypeError, match="GaussianMlpPolicy"):
         make_learner(_mlp_policy(), PPOConfig())
-
-
-def test_cli_runs_a2c(capsys: pytest.CaptureFixture[str]) -> None:
-    main(["--algo", "a2c", "--env", "CartPole-v1", "--total-steps", "200", "--quiet"])
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["algo"] == "a2c" and summary["env_steps"] == 200
 
 
 def test_a2c_steps_the_projects_atari_env() -> None:

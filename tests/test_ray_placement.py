@@ -21,7 +21,7 @@ import pytest
 
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
-from prefdist.rl.train import default_preset
+from prefdist.rl.registry import default_preset
 from prefdist.runtime.placement import (
     ClusterUnreachable,
     NotEnoughCapacity,

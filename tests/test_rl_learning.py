@@ -7,7 +7,9 @@ import numpy as np
 import torch
 
 from prefdist.envs.wrappers import HideReward
-from prefdist.rl.train import PENDULUM_PPO, evaluate, train
+from prefdist.rl.loop import mean_true_return as evaluate
+from prefdist.rl.loop import train
+from prefdist.rl.registry import PENDULUM_PPO
 
 # A random (initial) policy scores about -1200..-1400 on Pendulum-v1, a swing-up policy
 # about -150. With this budget (~14 s on one core) seeds 0-5 reach -190..-500 on their last

@@ -13,7 +13,7 @@ from prefdist.core.types import Segment, SegmentTruth
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
 from prefdist.reward.model import RewardNetSpec
-from prefdist.rl.train import default_preset
+from prefdist.rl.registry import default_preset
 from prefdist.runtime.evaluate import random_policy_return
 from prefdist.runtime.roles import EnvWorker
 from prefdist.runtime.run import Run, RunConfig, override

@@ -207,7 +207,7 @@ PRESETS: dict[str, TaskSpec] = {
             description="quick non-paper task: swing up and balance; env reward unchanged",
             learner="ppo",
             # Pendulum needs a short horizon; these are the values PPO was tuned with on the
-            # true reward (prefdist.rl.train.PENDULUM_PPO), and no entropy bonus.
+            # true reward (prefdist.rl.registry.PENDULUM_PPO), and no entropy bonus.
             gamma=0.95,
             lam=0.95,
             entropy_coef=0.0,

@@ -2,9 +2,9 @@
 
 The task comes from the run directory's ``config.json`` and the policy from its
 ``checkpoint.pt`` (``torch.load(...)["policy"]`` is :meth:`GaussianMlpPolicy.get_weights`
-output). Episodes use the deterministic policy (the action mean) and are scored with the
-oracle's reward, ``info[TRUE_REWARD_KEY]`` -- the number the paper's plots report, which the
-agent itself never saw.
+output). Episodes are :func:`prefdist.rl.evaluate.evaluate_policy`'s: the deterministic
+policy (the action mean), scored with the oracle's reward, ``info[TRUE_REWARD_KEY]`` -- the
+number the paper's plots report, which the agent itself never saw.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import numpy as np
 from prefdist.envs import TRUE_REWARD_KEY
 from prefdist.envs.tasks import TaskSpec, make_env, resolve_task
 from prefdist.render.encode import WebmWriter
+from prefdist.rl.evaluate import evaluate_policy
 from prefdist.runtime.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, numpy_globals
 
 
@@ -175,36 +176,34 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
     env = make_env(task, seed=seed, render_mode="rgb_array" if video_path else None,
                    episode_ends=True)
     writer: WebmWriter | None = None
-    returns: list[float] = []
-    lengths: list[int] = []
-    try:
-        for episode in range(episodes):
-            obs, _ = env.reset()
-            if episode == 0 and video_path is not None:
-                frame = _render(env, task)
-                writer = WebmWriter(video_path, _fps(env, task), (frame.shape[1], frame.shape[0]))
-                writer.write(frame)
-            total, steps, done = 0.0, 0, False
-            while not done:
-                actions, _, _ = policy.act(np.asarray(obs)[None], deterministic=True)
-                obs, _, terminated, truncated, info = env.step(policy.clip_actions(actions)[0])
-                total += float(info[TRUE_REWARD_KEY])
-                steps += 1
-                done = terminated or truncated
-                if writer is not None and episode == 0:
-                    writer.write(_render(env, task))
-            returns.append(total)
-            lengths.append(steps)
-            if writer is not None and episode == 0:
+    video_frames = 0
+
+    def record(episode: int) -> None:  # the first episode: the frame after reset and each step
+        nonlocal writer, video_frames
+        if episode > 0:  # the first episode is over
+            if writer is not None:
                 writer.close()
+                writer = None
+            return
+        assert video_path is not None  # record is only passed with a video to write
+        frame = _render(env, task)
+        if writer is None:
+            writer = WebmWriter(video_path, _fps(env, task), (frame.shape[1], frame.shape[0]))
+        writer.write(frame)
+        video_frames += 1
+
+    try:
+        played = evaluate_policy(policy, env, episodes,
+                                 on_step=record if video_path is not None else None)
     finally:
         if writer is not None:
             writer.close()
         env.close()
+    returns, lengths = played.returns, played.lengths
     return EvalResult(task=task.name, episodes=episodes, seed=seed, returns=returns,
                       lengths=lengths, policy_version=int(weights.get("version", 0)),
                       video=str(video_path) if video_path is not None else None,
-                      video_frames=writer.frames if writer is not None else 0)
+                      video_frames=video_frames)
 
 
 def random_policy_return(task: TaskSpec, episodes: int = 10, seed: int = 12345) -> float:

@@ -34,6 +34,7 @@ from prefdist.reward.fitting import FitConfig, FitStats, RewardFitter
 from prefdist.reward.model import RewardModel, RewardNetSpec
 from prefdist.rl.buffers import RolloutBatch
 from prefdist.rl.policies import make_policy
+from prefdist.rl.registry import Learner, RLPreset, make_learner
 from prefdist.rl.rollout import (
     EpisodeStats,
     ModelReward,
@@ -41,7 +42,6 @@ from prefdist.rl.rollout import (
     RolloutCollector,
     TrueReward,
 )
-from prefdist.rl.train import Learner, RLPreset, make_learner
 from prefdist.runtime.placement import current_node
 
 

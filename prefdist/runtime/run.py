@@ -36,7 +36,7 @@ from prefdist.queries.schedule import LabelSchedule
 from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.buffers import concat_batches
-from prefdist.rl.train import RLPreset, default_preset
+from prefdist.rl.registry import RLPreset, default_preset
 from prefdist.runtime.checkpoint import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
