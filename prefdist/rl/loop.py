@@ -1,9 +1,9 @@
 """The true-reward loop: the same learners and collector as a run, rewarded by the env's
 hidden reward, in one process and without a run directory.
 
-Tests and benchmarks use it to check that a learner learns a task at all.
-``prefdist train PRESET --feedback true-reward`` is the product's true-reward baseline (a run
-like any other: checkpoints, metrics, resume); this loop is not.
+Tests use it to check that a learner learns a task at all (``reward_source`` swaps in
+another reward). ``prefdist train PRESET --feedback true-reward`` is the product's
+true-reward baseline (a run like any other: checkpoints, metrics, resume); this loop is not.
 """
 
 from __future__ import annotations
