@@ -20,7 +20,8 @@ class RunningMeanStd(nn.Module):
     the initial state (mean 0, var 1) is the identity transform.
     """
 
-    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4, clip: float = 10.0):
+    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4,
+                 clip: float = 10.0) -> None:
         super().__init__()
         self.clip = clip
         self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))

@@ -22,6 +22,7 @@ import numpy as np
 
 
 def new_segment_id() -> str:
+    """A fresh, globally unique segment id."""
     return uuid.uuid4().hex
 
 
