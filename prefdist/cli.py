@@ -60,7 +60,6 @@ def _start(run: Run) -> dict[str, Any] | None:
     """``run.run()``; the errors it raises before touching the run directory (no Ray cluster
     at the address, fewer CPUs than the workers ask for) become one line on stderr and
     None. Anything raised by training itself propagates with its traceback."""
-    from prefdist.runtime.checkpoint import CHECKPOINT_FILE
     from prefdist.runtime.placement import ClusterUnreachable, NotEnoughCapacity
     from prefdist.runtime.run import RunStopped
     from prefdist.services.server import PortInUse
@@ -75,7 +74,7 @@ def _start(run: Run) -> dict[str, Any] | None:
         raise SystemExit(1) from None
     except KeyboardInterrupt:
         # The roles were closed on the way out; labels are committed as they arrive.
-        has = (run.run_dir / CHECKPOINT_FILE).exists()
+        has = run.dir.checkpoint.exists()
         print(f"prefdist: interrupted; {run.run_dir} keeps every stored label" + (
             f" and the latest checkpoint: continue with prefdist train --resume {run.run_dir}"
             if has else " (no checkpoint yet: the run stopped before its first)"),
@@ -139,13 +138,10 @@ def _train(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
-    if (run_dir / "config.json").exists():
-        print(f"prefdist: {run_dir} already holds a run; pass another --run-dir, or "
-              f"--resume {run_dir} to continue it", file=sys.stderr)
-        return 2
-    if run_dir.exists() and not run_dir.is_dir():
-        print(f"prefdist: {run_dir} is a file, not a directory; pass another --run-dir",
-              file=sys.stderr)
+    try:
+        run.dir.check_new()
+    except FileExistsError as e:
+        print(f"prefdist: {e}", file=sys.stderr)
         return 2
     print(f"training {run.task.name} with {config.feedback} feedback for {config.steps} steps"
           f" -> {run_dir}", flush=True)
@@ -193,11 +189,14 @@ def _oracle(args: argparse.Namespace) -> int:
 
     target, token = args.target, args.token or os.environ.get("PREFDIST_TOKEN")
     if args.run_dir is not None:
+        from prefdist.runtime.run_dir import RunDir
+
+        run_dir = RunDir(args.run_dir)
         try:
-            services = json.loads((args.run_dir / "services.json").read_text())
+            services = json.loads(run_dir.services.read_text())
             target = target or services["address"]
             if token is None:
-                tokens = json.loads((args.run_dir / "tokens.json").read_text())["tokens"]
+                tokens = json.loads(run_dir.tokens.read_text())["tokens"]
                 token = next(t["token"] for t in tokens if t["role"] == "oracle")
         except (OSError, ValueError, KeyError, StopIteration) as e:
             print(f"prefdist: {args.run_dir} has no usable services.json / tokens.json with an "

@@ -172,7 +172,7 @@ def test_configs_run_the_image_and_start_ray_alike() -> None:
 def test_labelling_and_dashboard_ports_stay_closed() -> None:
     """Only SSH is open to the world on AWS (the README's tunnels and TLS option rely on
     it); the local provider has no firewall, so its dashboard stays on localhost."""
-    from prefdist.runtime.run import DEFAULT_LISTEN
+    from prefdist.runtime.config import DEFAULT_LISTEN
 
     assert DEFAULT_LISTEN.startswith("127.0.0.1:")
     aws = load(DEPLOY / "aws.yaml")

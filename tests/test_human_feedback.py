@@ -39,8 +39,9 @@ def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:
     from prefdist.labels.oracle import SyntheticOracle
     from prefdist.reward.fitting import preference_accuracy
     from prefdist.reward.model import RewardModel, RewardNetSpec
-    from prefdist.runtime.checkpoint import CHECKPOINT_FILE, load_checkpoint
+    from prefdist.runtime.checkpoint import load_checkpoint
     from prefdist.runtime.evaluate import load_task
+    from prefdist.runtime.run_dir import CHECKPOINT_FILE
 
     state = load_checkpoint(run_dir / CHECKPOINT_FILE)
     task = load_task(run_dir)

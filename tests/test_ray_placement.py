@@ -19,11 +19,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from prefdist.core.calls import gather
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
 from prefdist.rl.train import default_preset
 from prefdist.runtime.placement import (
     ClusterUnreachable,
+    Kind,
     NotEnoughCapacity,
     RayPlacement,
     WorkerLost,
@@ -236,15 +238,15 @@ def test_a_worker_with_large_constructor_arguments_restarts(ray_session: Any) ->
 
     placement = RayPlacement(worker_cpus=0.5)
     big = np.ones(500_000, dtype=np.float32)  # 2 MB
-    handle = placement.spawn(Holder, big, kind="worker")
-    pid, total = placement.get([handle.call("state")])[0]
+    handle = placement.spawn(Kind.WORKER, Holder, big)
+    pid, total = handle.ask(Holder.state)
     assert total == 500_000.0
     time.sleep(2)  # Ray frees the arguments it holds shortly after the actor starts
     os.kill(pid, signal.SIGKILL)
     deadline = time.monotonic() + 30
     while True:
         try:
-            new_pid, total = placement.get([handle.call("state")])[0]
+            new_pid, total = handle.ask(Holder.state)
             break
         except WorkerLost:
             assert time.monotonic() < deadline, "the worker never came back"
@@ -262,8 +264,8 @@ def test_ray_placement_kills_its_actors_in_a_session_it_joined(ray_session: Any)
         def ping(self, x: int) -> int:
             return x
 
-    handle = placement.spawn(Echo, kind="worker")
-    assert placement.get([handle.call("ping", 3)]) == [3]
+    handle = placement.spawn(Kind.WORKER, Echo)
+    assert gather([handle.call(Echo.ping, 3)]) == [3]
     placement.shutdown()
     assert ray.is_initialized()
     assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS

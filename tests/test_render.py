@@ -480,10 +480,10 @@ def test_renderer_mujoco_clip_end_to_end(gl_choice: gl.GLChoice, run: Run) -> No
 def test_renderer_draws_on_render_workers_as_on_its_own_thread(run: Run) -> None:
     from prefdist.render.encode import decode_webm
     from prefdist.render.worker import RenderWorker
-    from prefdist.runtime.placement import LocalPlacement
+    from prefdist.runtime.placement import Kind, LocalPlacement
 
     labels, queue, clips = run
-    workers = [LocalPlacement().spawn(RenderWorker, None, TINY) for _ in range(2)]
+    workers = [LocalPlacement().spawn(Kind.RENDER, RenderWorker, None, TINY) for _ in range(2)]
     renderer = ClipRenderer(labels, clips, None, queue, depth=2, step_rate=10.0,
                             settings=TINY, workers=workers)
     segments = [_frames_segment(i) for i in range(4)]
@@ -508,7 +508,7 @@ def test_renderer_draws_on_render_workers_as_on_its_own_thread(run: Run) -> None
     assert renderer.status().queries_skipped == 1 and renderer.state == "idle"
     renderer.close()
     for w in workers:
-        w.call("close")
+        w.ask(RenderWorker.close)
 
 
 def test_a_corrupt_clip_on_disk_is_refused_withheld_and_drawn_again(run: Run) -> None:

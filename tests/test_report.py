@@ -18,10 +18,11 @@ import torch
 from prefdist.cli import main
 from prefdist.envs.tasks import make_env, resolve_task
 from prefdist.rl.policies import GaussianMlpPolicy
+from prefdist.runtime.config import rl_preset_for
 from prefdist.runtime.evaluate import CHECKPOINT_FILE, evaluate
 from prefdist.runtime.metrics import MetricsLog, read_metrics
 from prefdist.runtime.report import PANELS, write_report
-from prefdist.runtime.run import Run, RunConfig, rl_preset_for
+from prefdist.runtime.run import Run, RunConfig
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 PREFERENCE_KEYS = ("predicted_reward_mean", "labels", "heldout_accuracy", "reward_pearson",

@@ -30,8 +30,10 @@ from prefdist.queries.schedule import LabelSchedule
 from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.runtime.checkpoint import load_checkpoint
-from prefdist.runtime.roles import LearnerRole, RewardModelRole, RewardRoleConfig
-from prefdist.runtime.run import Run, RunConfig, rl_preset_for
+from prefdist.runtime.config import rl_preset_for
+from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
+from prefdist.runtime.roles import LearnerRole
+from prefdist.runtime.run import Run, RunConfig
 
 TINY = RunConfig(task="pendulum", steps=3072, labels=20, pretrain_epochs=3,
                  fit_rounds_per_update=1, checkpoint_every=2)

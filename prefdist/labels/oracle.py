@@ -28,8 +28,10 @@ from the render state the segment keeps (negative = rotating backwards)::
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -81,6 +83,13 @@ class SyntheticOracle:
         self.cant_tell_rate = float(cant_tell_rate)
         self.tie_tolerance = float(tie_tolerance)
         self._rng = np.random.default_rng(seed)
+
+    def rng_state(self) -> dict[str, Any]:
+        """Where the oracle's random draws stand (a copy), for a checkpoint."""
+        return copy.deepcopy(self._rng.bit_generator.state)
+
+    def set_rng_state(self, state: Mapping[str, Any]) -> None:
+        self._rng.bit_generator.state = dict(state)
 
     def label(self, left: Segment, right: Segment) -> Choice:
         """The oracle's answer for one query."""

@@ -23,21 +23,18 @@ oracle-role labellers need no clips and carry on.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from prefdist.core.calls import Handle, LocalHandle, WorkerLost, gather
 from prefdist.render.encode import DEFAULT_DISPLAY_FPS, WEBM_FOURCCS, plan_steps
-from prefdist.render.frames import (
-    DEFAULT_RENDER_SETTINGS,
-    FrameRenderer,
-    RenderSettings,
-    is_mujoco_task,
-)
-from prefdist.render.gl import GLUnavailable, ensure_gl
-from prefdist.render.worker import draw_clip, draw_pair
+from prefdist.render.frames import DEFAULT_RENDER_SETTINGS, RenderSettings
+from prefdist.render.gl import GLUnavailable
+from prefdist.render.worker import RenderWorker
 from prefdist.services.labeling import pair_key
 
 if TYPE_CHECKING:
@@ -49,7 +46,6 @@ if TYPE_CHECKING:
     from prefdist.queries.segments import Segment
     from prefdist.render.clip_store import ClipStore
     from prefdist.render.encode import EncodedClip
-    from prefdist.runtime.placement import Handle
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +89,7 @@ class ClipRenderer:
                  settings: RenderSettings = DEFAULT_RENDER_SETTINGS,
                  display_fps: float = DEFAULT_DISPLAY_FPS, step_rate: float | None = None,
                  codecs: Sequence[str] = WEBM_FOURCCS, poll_seconds: float = 1.0,
-                 workers: Sequence[Handle] = (), side_by_side: bool = False) -> None:
+                 workers: Sequence[Handle[RenderWorker]] = (), side_by_side: bool = False) -> None:
         if depth < 1:
             raise ValueError(f"render-ahead depth must be at least 1, got {depth}")
         if not display_fps > 0:
@@ -109,7 +105,8 @@ class ClipRenderer:
         self.display_fps = display_fps
         self.codecs = tuple(codecs)
         self.poll_seconds = poll_seconds
-        self.workers = list(workers)
+        # Without render workers (a caller with no placement) one draws in this process.
+        self.workers = list(workers) or [LocalHandle(RenderWorker(spec, settings))]
         self.side_by_side = side_by_side
         self._next_worker = 0
         self._worker_names: tuple[str, ...] = ()
@@ -126,7 +123,6 @@ class ClipRenderer:
         self._skipped: set[str] = set()
         self._rendered = 0
         self._render_seconds = 0.0
-        self._local = threading.local()  # one FrameRenderer per thread (GL contexts)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -166,14 +162,9 @@ class ClipRenderer:
 
     def _first_check(self) -> None:
         try:
-            if self.workers:
-                from prefdist.runtime.placement import resolve
-
-                found = resolve([w.call("check") for w in self.workers])
-                self._gl = found[0]["gl"]
-                self._worker_names = tuple(f"pid {w['pid']} on {w['host']}" for w in found)
-            elif self.spec is not None and is_mujoco_task(self.spec):
-                self._gl = ensure_gl().describe()
+            found = gather([w.call(RenderWorker.check) for w in self.workers])
+            self._gl = found[0]["gl"]
+            self._worker_names = tuple(f"pid {w['pid']} on {w['host']}" for w in found)
             if self._step_rate is None and self.spec is not None:
                 dt = self.spec.dt  # makes the env once: after ensure_gl, which must be first
                 self._step_rate = 1.0 / dt if dt else None
@@ -293,13 +284,6 @@ class ClipRenderer:
             self._attempts.pop(query_id, None)
         return True
 
-    def _frame_renderer(self) -> FrameRenderer:
-        renderer = getattr(self._local, "renderer", None)
-        if renderer is None:
-            renderer = FrameRenderer(self.spec, self.settings)
-            self._local.renderer = renderer
-        return renderer
-
     def render_segment(self, segment_id: str) -> None:
         """Render one stored segment's clip into the clip store (replacing any)."""
         if not self.check():
@@ -331,12 +315,7 @@ class ClipRenderer:
         (left, left_steps, fps), (right, right_steps, _) = self._job(left_id), self._job(right_id)
         args = (left.truth.render_state, right.truth.render_state, (left_steps, right_steps),
                 fps, self.codecs)
-        if self.workers:
-            from prefdist.runtime.placement import resolve
-
-            clips = resolve([self._worker().call("render_pair", *args)])[0]
-        else:
-            clips = draw_pair(self._frame_renderer(), *args)
+        clips = self._worker().ask(RenderWorker.render_pair, *args)
         for key, clip in zip(self._keys(left_id, right_id), clips, strict=True):
             self._put(key, clip)
         with self._lock:
@@ -347,23 +326,16 @@ class ClipRenderer:
         self.clips.put(key, clip.data, width=clip.width, height=clip.height, fps=clip.fps,
                        frames=clip.frames, media_type=clip.media_type)
 
-    def _worker(self) -> Handle:
+    def _worker(self) -> Handle[RenderWorker]:
         """The next render worker, round robin."""
         worker = self.workers[self._next_worker % len(self.workers)]
         self._next_worker += 1
         return worker
 
     def _draw(self, jobs: list[tuple[Segment, list[int], float]]) -> list[EncodedClip]:
-        if not self.workers:
-            return [draw_clip(self._frame_renderer(), segment.truth.render_state, steps, fps,
-                              self.codecs) for segment, steps, fps in jobs]
-        from prefdist.runtime.placement import resolve
-
-        futures = []
-        for segment, steps, fps in jobs:  # one worker each
-            futures.append(self._worker().call("render", segment.truth.render_state, steps,
-                                               fps, self.codecs))
-        return resolve(futures)
+        return gather([self._worker().call(RenderWorker.render, segment.truth.render_state,
+                                           steps, fps, self.codecs)
+                       for segment, steps, fps in jobs])  # one worker each
 
     def _on_corrupt(self, segment_ids: list[str]) -> None:  # any thread; must be quick
         dropped = set(segment_ids)
@@ -404,7 +376,7 @@ class ClipRenderer:
                 # Our own mark_ready wakes us once more; that pass finds nothing to do.
                 self._wake.wait(self.poll_seconds)
         finally:
-            self._close_local()  # its GL context is current on this thread only
+            self._close_workers()
 
     def stop(self, timeout: float = 30.0) -> None:
         """Stop the background thread (after the clip it is drawing, if any)."""
@@ -421,14 +393,14 @@ class ClipRenderer:
             self._state = "stopped"
 
     def close(self) -> None:
-        """Stop, and free this thread's renderer. Other threads' renderers are freed by
-        those threads (their GL contexts are current there)."""
+        """Stop, and free the workers' renderers this thread drew with. The renderer
+        thread frees its own as it ends (an in-process worker's GL contexts are current on
+        the thread that drew)."""
         self.stop()
         self.clips.remove_listener(self._on_corrupt)
-        self._close_local()
+        self._close_workers()
 
-    def _close_local(self) -> None:
-        renderer = getattr(self._local, "renderer", None)
-        if renderer is not None:
-            self._local.renderer = None
-            renderer.close()
+    def _close_workers(self) -> None:
+        for worker in self.workers:
+            with contextlib.suppress(WorkerLost):  # a lost one has nothing left to free
+                worker.ask(RenderWorker.close)

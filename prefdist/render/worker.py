@@ -43,15 +43,16 @@ def draw_pair(renderer: FrameRenderer, left: Mapping[str, np.ndarray],
 class RenderWorker:
     """Draws clips for the clip renderer (see the module docstring).
 
-    Its GL context belongs to the thread that first renders; Ray runs an actor's calls on
-    one thread, and a lock keeps other callers (one process) to one call at a time.
+    A GL context belongs to the thread that made it: Ray runs an actor's calls on one
+    thread; in one process each calling thread draws with a renderer of its own, and a lock
+    keeps callers to one call at a time.
     """
 
     def __init__(self, spec: TaskSpec | None,
                  settings: RenderSettings = DEFAULT_RENDER_SETTINGS) -> None:
         self.spec = spec
         self.settings = settings
-        self._renderer: FrameRenderer | None = None
+        self._local = threading.local()  # .renderer: this thread's FrameRenderer
         self._lock = threading.Lock()
 
     def check(self) -> dict[str, object]:
@@ -79,13 +80,16 @@ class RenderWorker:
             return draw_pair(self._frame_renderer(), left, right, steps, fps, codecs)
 
     def _frame_renderer(self) -> FrameRenderer:
-        if self._renderer is None:
+        renderer: FrameRenderer | None = getattr(self._local, "renderer", None)
+        if renderer is None:
             self.check()  # MUJOCO_GL chosen before the renderer imports mujoco
-            self._renderer = FrameRenderer(self.spec, self.settings)
-        return self._renderer
+            renderer = self._local.renderer = FrameRenderer(self.spec, self.settings)
+        return renderer
 
     def close(self) -> None:
+        """Free the calling thread's renderer (its GL context is current there only)."""
         with self._lock:
-            if self._renderer is not None:
-                self._renderer.close()
-                self._renderer = None
+            renderer = getattr(self._local, "renderer", None)
+            if renderer is not None:
+                self._local.renderer = None
+                renderer.close()

@@ -111,6 +111,12 @@ class RewardModel:
             self.norm_var = m2 / total
             self.norm_count = min(total, float(self.spec.norm_horizon))
 
+    def new_version(self) -> int:
+        """Mark the weights as changed (after a fit round); receivers of the next snapshot
+        take it over the one they hold. Returns the new version."""
+        self.version += 1
+        return self.version
+
     # -- weights ------------------------------------------------------------------------------
     def get_weights(self) -> dict[str, Any]:
         """A picklable snapshot (numpy arrays) for broadcasts and checkpoints."""

@@ -1,4 +1,5 @@
-"""A run's checkpoint: everything a resume needs, in ``RUN_DIR/checkpoint.pt``.
+"""A run's checkpoint: everything a resume needs (``RUN_DIR/checkpoint.pt``, see
+:mod:`prefdist.runtime.run_dir`).
 
 The driver writes it every ``checkpoint_every`` policy updates and at the end of the run.
 Writes are atomic (a temporary file in the same directory, fsynced, then ``os.replace``), so
@@ -40,11 +41,6 @@ from typing import Any
 import numpy as np
 import torch
 
-CHECKPOINT_FILE = "checkpoint.pt"
-CONFIG_FILE = "config.json"
-LABELS_FILE = "labels.sqlite"
-METRICS_FILE = "metrics.jsonl"
-SUMMARY_FILE = "summary.json"
 FORMAT = 1
 _TMP_SUFFIX = ".tmp"
 
@@ -146,52 +142,6 @@ def set_global_rng_state(state: Mapping[str, Any] | None) -> None:
         return
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
-
-
-def read_run_dir(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Check that ``run_dir`` can be resumed, touching nothing: returns the run settings
-    from ``config.json`` and the checkpoint. Any problem is a ValueError saying what to do."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ValueError(f"no run directory at {run_dir}; check the path, or start a new run "
-                         "without --resume")
-    cfg_path = run_dir / CONFIG_FILE
-    if not cfg_path.is_file():
-        raise ValueError(f"{run_dir} is not a prefdist run directory (no {CONFIG_FILE}); pass "
-                         "the --run-dir of an earlier `prefdist train`")
-    try:
-        resolved = json.loads(cfg_path.read_text())
-        run = resolved["run"]
-        if not isinstance(run, dict):
-            raise TypeError("'run' is not an object")
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{cfg_path} is corrupt ({type(e).__name__}: {e}); restore it, or start "
-                         "the run afresh with a new --run-dir") from None
-    checkpoint = load_checkpoint(run_dir / CHECKPOINT_FILE)
-    reward = checkpoint.get("reward")
-    if reward is not None:
-        _check_label_store(run_dir / LABELS_FILE, reward.get("label_seqs", []))
-    return run, checkpoint
-
-
-def _check_label_store(path: Path, seqs: list[int]) -> None:
-    """The store must hold every label the checkpoint was trained on."""
-    from prefdist.labels.store import LabelStore
-
-    if not path.is_file():
-        raise ValueError(f"{path} is missing: a resume needs the run's labels; restore the "
-                         "file, or start the run afresh with a new --run-dir")
-    try:
-        with LabelStore(path) as store:
-            have = {r.seq for r in store.comparisons()}
-    except ValueError as e:
-        raise ValueError(f"{e}; restore the run's label store, or start afresh with a new "
-                         "--run-dir") from None
-    missing = set(seqs) - have
-    if missing:
-        raise ValueError(
-            f"{path} lacks {len(missing)} of the {len(seqs)} labels in the checkpoint (it is not "
-            "this run's label store, or an older copy); restore the right file")
 
 
 def truncate_metrics(path: Path, update: int) -> int:

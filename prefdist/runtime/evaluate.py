@@ -21,7 +21,8 @@ import numpy as np
 from prefdist.envs import TRUE_REWARD_KEY
 from prefdist.envs.tasks import TaskSpec, make_env, resolve_task
 from prefdist.render.encode import WebmWriter
-from prefdist.runtime.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, numpy_globals
+from prefdist.runtime.checkpoint import numpy_globals
+from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE
 
 
 @dataclass

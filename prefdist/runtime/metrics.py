@@ -17,8 +17,12 @@ from typing import Any
 
 import numpy as np
 
-METRICS_FILE = "metrics.jsonl"
-TENSORBOARD_DIR = "tensorboard"
+from prefdist.rl.buffers import RolloutBatch
+from prefdist.runtime.roles import Rollout
+from prefdist.runtime.run_dir import METRICS_FILE, TENSORBOARD_DIR
+
+# The summary's true_reward_per_step_final averages the updates of this many last env steps.
+RATE_WINDOW_STEPS = 10_000
 
 
 def _finite_number(value: Any) -> float | None:
@@ -106,3 +110,45 @@ def read_metrics(run_dir: Path | str) -> list[dict[str, Any]]:
             raise ValueError(f"{path}:{i + 1} is not a JSON object")
         rows.append(row)
     return rows
+
+
+def mean(xs: list[float]) -> float:
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def update_row(update: int, env_steps: int, rollouts: list[Rollout], batch: RolloutBatch,
+               stats: dict[str, float], timings: dict[str, float], worker_restarts: int,
+               workers_live: int) -> dict[str, Any]:
+    """The metrics row of one policy update: progress, true return and reward per step (the
+    oracle's, never given to the learner), where the round's time went, the learner's
+    figures and, where the rewards were r̂, how r̂ compares with the true reward."""
+    episodes = [e.true_return for r in rollouts for e in r.episodes]
+    row: dict[str, Any] = {
+        "update": update,
+        "env_steps": env_steps,
+        "wall_seconds": round(timings["wall"], 2),
+        "true_return": mean(episodes),
+        # The oracle's reward per env step: the measure where episodes never end (Atari: the
+        # agent plays one endless game), and comparable across runs.
+        "true_reward_per_step": float(np.mean([r.true_rewards.mean() for r in rollouts])),
+        "policy_version": min(r.policy_version for r in rollouts),
+        "worker_restarts": worker_restarts,
+        "workers_live": workers_live,
+        # Where a round's time goes (tools/bench/scaling.py): waiting for the rollouts, of
+        # that the slowest worker's own time and its r̂ inference, and the learner's update
+        # with the weights fetch.
+        "time/gather": round(timings["gather"], 4),
+        "time/worker": round(max(r.seconds for r in rollouts), 4),
+        "time/reward_inference": round(max(r.reward_seconds for r in rollouts), 4),
+        "time/update": round(timings["update"], 4),
+        **{f"rl/{k}": v for k, v in stats.items()},
+        "steps_per_second": round(timings["steps_per_second"], 1),
+    }
+    if min(r.reward_version for r in rollouts) >= 0:  # rewards from r̂
+        pred = batch.rewards.ravel()
+        true = np.concatenate([r.true_rewards for r in rollouts], axis=1).ravel()
+        row["reward_version_used"] = min(r.reward_version for r in rollouts)
+        row["predicted_reward_mean"] = float(pred.mean())
+        row["reward_pearson"] = (float(np.corrcoef(pred, true)[0, 1])
+                                 if pred.std() > 0 and true.std() > 0 else math.nan)
+    return row

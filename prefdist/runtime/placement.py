@@ -1,41 +1,50 @@
 """Where roles run: in this process, or as Ray actors. The only place that knows which.
 
-A placement turns a role class into a handle; ``handle.call(method, *args)`` returns a
-future and ``placement.get(futures)`` waits for results. The run's driver is written once
-against handles, so the same role classes and the same loop serve both placements
-(invariant 2 of DESIGN.md).
+A placement turns a role class into a typed handle (:mod:`prefdist.core.calls`):
+``handle.call(Role.method, *args)`` returns a future, and :func:`prefdist.core.calls.gather`
+waits for many. The run is wired once against handles, so the same role classes and the
+same loop serve both placements (invariant 2 of DESIGN.md).
 """
 
 from __future__ import annotations
 
+import enum
 import os
 import socket
 import sys
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from collections.abc import Callable, Sequence
+from typing import Any, Concatenate, ParamSpec, Protocol, TypeVar
+
+from prefdist.core.calls import Future, Handle, LocalHandle, WorkerLost
+
+T = TypeVar("T")
+R = TypeVar("R")
+P = ParamSpec("P")
+
+__all__ = ["ClusterUnreachable", "Kind", "LocalPlacement", "NotEnoughCapacity", "Placement",
+           "RayPlacement", "WorkerLost", "current_node"]
 
 
-class Handle(Protocol):
-    def call(self, method: str, *args: Any) -> Any: ...
+class Kind(enum.Enum):
+    """What a spawned role is, which decides how a placement runs it."""
+
+    WORKER = "worker"  # an env worker: spread over nodes, restarted when lost
+    RENDER = "render"  # a render worker: spread, on GPU nodes with a GPU share, restarted
+    ROLE = "role"  # learner, reward model: on the driver's node, never restarted
 
 
 class Placement(Protocol):
     name: str
 
-    def spawn(self, role: type, *args: Any, kind: str = "role", **kwargs: Any) -> Handle: ...
+    def spawn(self, kind: Kind, role: Callable[P, T], *args: P.args,
+              **kwargs: P.kwargs) -> Handle[T]: ...
 
-    def get(self, futures: Sequence[Any]) -> list[Any]: ...
+    def share(self, value: T) -> T: ...
 
-    def done(self, future: Any) -> bool: ...
-
-    def share(self, value: Any) -> Any: ...
+    def check_capacity(self, workers: int, render_workers: int = 0,
+                       render_gpus: float = 0.0) -> None: ...
 
     def shutdown(self) -> None: ...
-
-
-class WorkerLost(RuntimeError):
-    """A role's process died; its handle restarts it (Ray) and the caller should retry."""
 
 
 class ClusterUnreachable(ConnectionError):
@@ -105,69 +114,57 @@ def check_reachable(address: str, timeout: float = 3.0) -> None:
 
 
 # -- one process ----------------------------------------------------------------------------
-@dataclass
-class _Done:
-    value: Any = None
-    error: BaseException | None = None
-
-
-def resolve(futures: Sequence[Any]) -> list[Any]:
-    """The results of calls on handles of either placement, from any process: where one
-    role calls another (the clip renderer on render workers) it has the handles but not the
-    placement that made them."""
-    if all(isinstance(f, _Done) for f in futures):
-        return LocalPlacement().get(futures)
-    import ray
-
-    try:
-        return list(ray.get(list(futures)))
-    except ray.exceptions.RayActorError as e:
-        raise WorkerLost(str(e).splitlines()[0]) from None
-
-
-class LocalHandle:
-    def __init__(self, obj: Any) -> None:
-        self.obj = obj
-
-    def call(self, method: str, *args: Any) -> _Done:
-        # Errors surface at get(), as they would from a remote call.
-        try:
-            return _Done(getattr(self.obj, method)(*args))
-        except Exception as e:
-            return _Done(error=e)
-
-
 class LocalPlacement:
     """Every role an ordinary object in this process; calls run immediately, in order."""
 
     name = "local"
 
-    def spawn(self, role: type, *args: Any, kind: str = "role", **kwargs: Any) -> LocalHandle:
+    def spawn(self, kind: Kind, role: Callable[P, T], *args: P.args,
+              **kwargs: P.kwargs) -> Handle[T]:
         return LocalHandle(role(*args, **kwargs))
 
-    def get(self, futures: Sequence[_Done]) -> list[Any]:
-        for f in futures:
-            if f.error is not None:
-                raise f.error
-        return [f.value for f in futures]
-
-    def done(self, future: _Done) -> bool:
-        return True
-
-    def share(self, value: Any) -> Any:
+    def share(self, value: T) -> T:
         return value
+
+    def check_capacity(self, workers: int, render_workers: int = 0,
+                       render_gpus: float = 0.0) -> None:
+        """Nothing to check: every role is an object of this process."""
 
     def shutdown(self) -> None:
         pass
 
 
 # -- Ray -------------------------------------------------------------------------------------
-class RayHandle:
-    def __init__(self, actor: Any) -> None:
+class RayFuture(Future[R]):
+    """An actor call's object reference."""
+
+    def __init__(self, ref: Any) -> None:
+        self.ref = ref
+
+    def done(self) -> bool:
+        import ray
+
+        ready, _ = ray.wait([self.ref], timeout=0)
+        return bool(ready)
+
+    @classmethod
+    def wait_all(cls, futures: Sequence[Future[Any]]) -> list[Any]:
+        import ray
+
+        try:
+            return list(ray.get([f.ref for f in futures]))  # type: ignore[attr-defined]
+        except ray.exceptions.RayActorError as e:
+            raise WorkerLost(str(e).splitlines()[0]) from None
+
+
+class RayHandle(Handle[T]):
+    def __init__(self, role: type[T], actor: Any) -> None:
+        self.role = role
         self.actor = actor
 
-    def call(self, method: str, *args: Any) -> Any:
-        return getattr(self.actor, method).remote(*args)
+    def call(self, method: Callable[Concatenate[T, P], R], *args: P.args,
+             **kwargs: P.kwargs) -> Future[R]:
+        return RayFuture(getattr(self.actor, self._method_name(method)).remote(*args, **kwargs))
 
 
 class RayPlacement:
@@ -184,11 +181,12 @@ class RayPlacement:
     name = "ray"
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None,
-                 worker_cpus: float = 1.0) -> None:
+                 worker_cpus: float = 1.0, render_gpus: float = 0.0) -> None:
         import ray
 
         self._ray = ray
         self.worker_cpus = worker_cpus
+        self.render_gpus = render_gpus
         # Shut Ray down at the end only if this placement started it: a caller (a notebook,
         # a test) that initialised Ray itself keeps its session.
         self.owned = False
@@ -218,17 +216,19 @@ class RayPlacement:
         self._pinned.append(ref)
         return ref
 
-    def spawn(self, role: type, *args: Any, kind: str = "role", **kwargs: Any) -> RayHandle:
+    def spawn(self, kind: Kind, role: Callable[P, T], *args: P.args,
+              **kwargs: P.kwargs) -> Handle[T]:
         ray = self._ray
-        if kind == "worker":
+        options: dict[str, Any]
+        if kind is Kind.WORKER:
             self.check_capacity(workers=1)  # one Ray could never place would stall the run
             options = {"num_cpus": self.worker_cpus, "max_restarts": -1,
                        "max_task_retries": 0, "scheduling_strategy": "SPREAD"}
-        elif kind == "render":
+        elif kind is Kind.RENDER:
             # The CPU an env worker has, and the GPU share asked for (EGL then draws on the
-            # card); restarted
-            # if its process dies (the clip it was drawing fails once and is drawn again).
-            options = {"num_cpus": self.worker_cpus, "num_gpus": kwargs.pop("num_gpus", 0.0),
+            # card); restarted if its process dies (the clip it was drawing fails once and
+            # is drawn again).
+            options = {"num_cpus": self.worker_cpus, "num_gpus": self.render_gpus,
                        "max_restarts": -1, "max_task_retries": 0, "scheduling_strategy": "SPREAD"}
         else:
             # Learner and reward model: concurrency so the reward model can fit on its own
@@ -245,28 +245,18 @@ class RayPlacement:
             # over 100 kB (an Atari worker's spaces and nets' spec) only until the actor
             # first starts, so a restart would fail (ray-project/ray#53727): hold them in
             # the object store, referenced from here, for as long as this placement lives.
-            args = tuple(self._pin(a) for a in args)
-            kwargs = {k: self._pin(v) for k, v in kwargs.items()}
-        actor_cls = ray.remote(role).options(**options)
-        actor = actor_cls.remote(*args, **kwargs)
+            args = tuple(self._pin(a) for a in args)  # type: ignore[assignment]
+            kwargs = {k: self._pin(v) for k, v in kwargs.items()}  # type: ignore[assignment]
+        assert isinstance(role, type)
+        actor = ray.remote(role).options(**options).remote(*args, **kwargs)
         self._actors.append(actor)
-        return RayHandle(actor)
+        return RayHandle(role, actor)
 
-    def get(self, futures: Sequence[Any]) -> list[Any]:
-        try:
-            return list(self._ray.get(list(futures)))
-        except self._ray.exceptions.RayActorError as e:
-            raise WorkerLost(str(e).splitlines()[0]) from None
-
-    def share(self, value: Any) -> Any:
+    def share(self, value: T) -> T:
         """``value`` in the object store, to pass to many calls: serialised and shipped to
-        each node once, not once per call (Atari policy weights are 7.5 MB a round)."""
-        return self._ray.put(value)
-
-    def done(self, future: Any) -> bool:
-        """Whether ``future`` has its result (or its error) now, without waiting."""
-        ready, _ = self._ray.wait([future], timeout=0)
-        return bool(ready)
+        each node once, not once per call (Atari policy weights are 7.5 MB a round). Ray
+        hands the value itself to the role it is passed to."""
+        return self._ray.put(value)  # type: ignore[no-any-return]
 
     def check_capacity(self, workers: int, render_workers: int = 0,
                        render_gpus: float = 0.0) -> None:

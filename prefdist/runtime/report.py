@@ -8,7 +8,6 @@ are skipped, not drawn as zeros.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -16,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from prefdist.runtime.metrics import read_metrics
+from prefdist.runtime.run_dir import RunDir
 
 
 @dataclass(frozen=True)
@@ -64,10 +64,10 @@ def series(rows: Sequence[dict[str, Any]], key: str) -> tuple[list[float], list[
 
 def _title(run_dir: Path) -> str:
     try:
-        run = json.loads((run_dir / "config.json").read_text()).get("run", {})
+        run = RunDir(run_dir).read_config().get("run", {})
         return (f"{run.get('task', '?')} · {run.get('feedback', '?')} feedback · "
                 f"seed {run.get('seed', '?')} · {run_dir.name}")
-    except (OSError, ValueError, AttributeError):
+    except (OSError, ValueError, AttributeError):  # FileNotFoundError is an OSError
         return run_dir.name
 
 

@@ -201,7 +201,7 @@ def weights_of(preset: str) -> tuple[dict[str, Any], dict[str, Any]]:
     from prefdist.envs.tasks import make_env, resolve_task
     from prefdist.reward.model import RewardModel, RewardNetSpec
     from prefdist.rl.policies import make_policy
-    from prefdist.runtime.run import rl_preset_for
+    from prefdist.runtime.config import rl_preset_for
 
     task = resolve_task(preset)
     env = make_env(task)

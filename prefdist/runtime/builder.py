@@ -1,0 +1,182 @@
+"""Builds a run's roles from its :class:`RunConfig`, for whichever placement it runs on.
+
+The only place that decides what a run is made of: env workers, the learner, the reward
+model (unless the run learns from the true reward) with its label schedule and in-process
+oracle, render workers for human feedback, and the public services. The placement decides
+where each runs; nothing here depends on which.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+from prefdist.core.calls import Handle, WorkerLost, gather
+from prefdist.envs.tasks import TaskSpec, make_env
+from prefdist.labels.oracle import SyntheticOracle
+from prefdist.queries.schedule import LabelSchedule
+from prefdist.render.worker import RenderWorker
+from prefdist.reward.fitting import FitConfig
+from prefdist.reward.model import RewardNetSpec
+from prefdist.rl.train import RLPreset
+from prefdist.runtime.config import RunConfig, rl_preset_for
+from prefdist.runtime.placement import Kind, LocalPlacement, Placement, RayPlacement
+from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
+from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
+from prefdist.runtime.run_dir import RunDir
+from prefdist.runtime.workers import WorkerGroup
+from prefdist.services.auth import TokenTable
+
+
+def make_placement(config: RunConfig) -> Placement:
+    """One process, or Ray (a local one, or the cluster at ``address``)."""
+    if config.placement == "ray" or config.address:
+        return RayPlacement(config.address or None, worker_cpus=config.worker_cpus,
+                            render_gpus=config.render_gpus)
+    return LocalPlacement()
+
+
+def render_workers(config: RunConfig) -> int:
+    """Render workers a run draws its clips on (human feedback only)."""
+    return config.render_workers if config.feedback == "human" else 0
+
+
+def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
+    """The task's label schedule for the run's budget and length (Appendix A)."""
+    mode: Any = config.schedule
+    if task.label_schedule == "atari":  # 500 labels up front, then ∝ 5e6/(T+5e6) frames
+        from prefdist.envs.atari import FRAMESKIP
+
+        return LabelSchedule.atari(config.labels, config.steps, mode=mode,
+                                   frames_per_step=FRAMESKIP)
+    return LabelSchedule(budget=config.labels, total_steps=config.steps, mode=mode,
+                         initial_fraction=config.initial_fraction)
+
+
+def fit_duty_cycle(task: TaskSpec) -> float:
+    """The share of wall time the continuous fitter may fit: the task's, or half where a
+    GPU does the fitting's work."""
+    import torch
+
+    return 0.5 if torch.cuda.is_available() else task.fit_duty_cycle
+
+
+@dataclass
+class Roles:
+    """The handles of one run's roles."""
+
+    workers: WorkerGroup
+    learner: Handle[LearnerRole]
+    reward: Handle[RewardModelRole] | None  # None: the run learns from the true reward
+    schedule: LabelSchedule | None
+    identities: dict[str, dict[str, Any]]  # learner, reward_model: node and pid
+
+    def close(self) -> None:
+        if self.reward is not None:
+            with contextlib.suppress(WorkerLost):  # lost with its node: nothing to close
+                self.reward.ask(RewardModelRole.close)
+        self.workers.close()
+
+
+def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Placement,
+                run_dir: RunDir, resumed: dict[str, Any] | None,
+                notice: Callable[[str], None]) -> Roles:
+    probe = make_env(task)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    preferences = config.feedback != "true-reward"
+    spec = (RewardNetSpec(obs_space, act_space, members=config.members,
+                          target_std=task.reward_std) if preferences else None)
+    # Resumed workers get fresh env and action-noise streams rather than replaying the ones
+    # the run started with (still a function of the seed and the checkpoint).
+    worker_seed = config.seed if resumed is None else config.seed + 7919 * int(resumed["update"])
+    workers = [placement.spawn(Kind.WORKER, EnvWorker, task, rl, spec, worker_seed, i)
+               for i in range(config.workers)]
+    learner = placement.spawn(Kind.ROLE, LearnerRole, obs_space, act_space, rl, config.seed)
+    reward, schedule = None, None
+    if spec is not None:
+        schedule = label_schedule(config, task)
+        role_config = RewardRoleConfig(
+            fit=FitConfig(max_labels=task.label_window),
+            buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
+            selection=config.selection, lease_seconds=config.lease_seconds,
+            labels_per_query=config.labels_per_query)
+        oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
+        reward = placement.spawn(Kind.ROLE, RewardModelRole, spec, role_config, schedule,
+                                 str(run_dir.labels), config.seed, oracle)
+    group = WorkerGroup(workers, placement.share,
+                        restarts=int(resumed.get("worker_restarts", 0)) if resumed else 0,
+                        notice=notice)
+    named: dict[str, Handle[Any]] = {"learner": learner}
+    if reward is not None:
+        named["reward_model"] = reward
+    identities = dict(zip(named, gather([h.call(RoleIdentity.identity)
+                                         for h in named.values()]), strict=True))
+    return Roles(group, learner, reward, schedule, identities)
+
+
+def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_dir: RunDir,
+                   reward: Handle[RewardModelRole], tokens: TokenTable | None,
+                   run_status: dict[str, Any], node: str,
+                   notice: Callable[[str], None]) -> dict[str, Any]:
+    """Start the public services in the reward model's process (with render workers for
+    human feedback); write services.json (address, where the tokens are), say how to
+    connect, and return what services.json holds."""
+    from prefdist.envs.instructions import instructions_for
+    from prefdist.render.frames import RenderSettings
+    from prefdist.runtime.serving import ClipSettings, ServeSettings
+    from prefdist.services.auth import TOKENS_ENV, generate_tokens
+    from prefdist.services.labeling import TaskDescription
+
+    generated: dict[str, str] = {}
+    if tokens is not None:
+        where = config.tokens_file
+    elif os.environ.get(TOKENS_ENV):
+        tokens, where = TokenTable.from_env(), f"${TOKENS_ENV}"
+    else:
+        generated = generate_tokens(run_dir.tokens)
+        tokens, where = TokenTable.from_file(run_dir.tokens), str(run_dir.tokens)
+    clips, renderers = None, []
+    if config.feedback == "human":
+        width, height = config.clip_dimensions()
+        settings = RenderSettings(width=width, height=height)
+        renderers = [placement.spawn(Kind.RENDER, RenderWorker, task, settings)
+                     for _ in range(render_workers(config))]
+        clips = ClipSettings(
+            root=str(run_dir.clips), task=task, render=settings, depth=config.render_depth,
+            fps=config.clip_fps,
+            max_bytes=int(config.clip_store_mb * 1e6) if config.clip_store_mb else None,
+            keep_labelled=config.keep_labelled_clips, side_by_side=config.side_by_side_clips)
+    serve = ServeSettings(config.server_config(), tokens,
+                          TaskDescription(task.name, task.env_id, instructions_for(task.env_id)),
+                          clips)
+    address = reward.ask(RewardModelRole.serve, serve, run_status, renderers)
+    services = {"address": address, "tokens": where, "tls": bool(config.tls_cert), "node": node}
+    run_dir.write_services(services)
+    lines = [f"serving LabelingService, RewardModelService and TrainerService on {address}"
+             f" (tokens: {where})"]
+    if "oracle" in generated:
+        lines.append(f"  synthetic oracle: prefdist oracle --target {address} "
+                     f"--token {generated['oracle']}")
+    if "local" in generated:
+        lines.append(f"  your admin token: {generated['local']}")
+    if config.feedback == "human":
+        lines.append(f"  label it yourself: python tools/labeller/serve.py --target "
+                     f"{address}, then open http://127.0.0.1:8080/ and sign in with a "
+                     "labeller or admin token")
+    notice("\n".join(lines))
+    return services
+
+
+def resolved_config(config: RunConfig, task: TaskSpec, rl: RLPreset) -> dict[str, Any]:
+    """What config.json records of a new run."""
+    return {"run": asdict(config), "task": asdict(task), "rl": repr(rl)}
+
+
+def learner_preset(config: RunConfig, task: TaskSpec) -> RLPreset:
+    """The learner's collection shape and settings for the run (``envs_per_worker``)."""
+    rl = rl_preset_for(task)
+    return replace(rl, n_envs=config.envs_per_worker) if config.envs_per_worker else rl

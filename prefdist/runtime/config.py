@@ -1,0 +1,194 @@
+"""A run's settings: :class:`RunConfig`, what a resume may change, and ``--set`` overrides."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from prefdist.envs.tasks import TaskSpec
+from prefdist.rl.train import RLPreset, default_preset
+from prefdist.services.server import DEFAULT_HOST, ServerConfig
+
+FEEDBACK = ("oracle", "true-reward", "human")
+PLACEMENTS = ("local", "ray")
+DEFAULT_LISTEN = f"{DEFAULT_HOST}:50051"
+
+
+
+@dataclass
+class RunConfig:
+    """Everything a run is decided by; stored as ``config.json`` in the run directory."""
+
+    task: str = "pendulum"
+    feedback: str = "oracle"
+    seed: int = 0
+    steps: int = 100_000
+    labels: int = 200
+    schedule: str = "anneal"  # "anneal" | "constant" | "offline"
+    initial_fraction: float = 0.25
+    pretrain_epochs: int = 0  # 0: the task's (the paper's 50 MuJoCo... 200 Atari)
+    fit_epochs_per_round: float = 1.0
+    # 0: fit continuously on the reward model's own thread (the paper's asynchronous
+    # processes). N > 0: instead run N fit rounds after each policy update, which makes a
+    # seeded run exactly reproducible and independent of machine load.
+    fit_rounds_per_update: int = 0
+    selection: str = "disagreement"
+    members: int = 3
+    placement: str = "local"  # "local": one process; "ray": roles as Ray actors
+    address: str = ""  # Ray cluster to join ("auto", HOST:PORT, ray://...); "" starts one
+    workers: int = 1
+    # Envs each worker steps (and batches one policy forward over); 0: the learner preset's
+    # (16 for A2C: one worker is the paper's 16 x 5 batch; 16 workers of 1 env are too).
+    envs_per_worker: int = 0
+    worker_cpus: float = 1.0
+    # Write checkpoint.pt every this many policy updates (and always at the end); 0: only
+    # at the end. A killed run resumes from its latest checkpoint (`train --resume`).
+    checkpoint_every: int = 10
+    # The public gRPC services (LabelingService, RewardModelService, TrainerService), served
+    # from the reward model's process. "": none with oracle feedback, DEFAULT_LISTEN with
+    # human feedback. Port 0 picks a free port (see RUN_DIR/services.json).
+    listen: str = ""
+    # Bearer tokens: a JSON token file; "" uses $PREFDIST_TOKENS when set, else writes
+    # RUN_DIR/tokens.json with fresh tokens (kept across resumes).
+    tokens_file: str = ""
+    tls_cert: str = ""  # PEM certificate and key: serve over TLS
+    tls_key: str = ""
+    reflection: bool = True  # gRPC server reflection
+    lease_seconds: float = 60.0  # how long a labeller holds a query
+    labels_per_query: int = 1  # >1: overlapping labels from different labellers (human only)
+    # With human feedback, RL starts only once the initial queries are answered (the paper's
+    # pretraining); False starts at once and fits on labels as they come.
+    wait_for_initial_labels: bool = True
+    render_depth: int = 4  # queries kept rendered ahead of human labellers
+    # Ray placement, human feedback: render-worker actors that draw the clips (each with
+    # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the
+    # local placement: the reward model's process draws them on a thread of its own.
+    render_workers: int = 2
+    render_gpus: float = 0.0
+    clip_size: str = "320x240"  # WIDTHxHEIGHT of rendered MuJoCo clips (Atari: as recorded)
+    clip_fps: float = 30.0  # display rate; a simulator stepping faster is subsampled
+    # RUN_DIR/clips is pruned (oldest first) to this many MB; clips of pending queries stay.
+    # 0: no bound. keep_labelled_clips keeps labelled queries' clips out of pruning.
+    clip_store_mb: float = 1024.0
+    keep_labelled_clips: bool = False
+    # Also render both clips of each query side by side in one video (Query.side_by_side),
+    # which the web labeller then plays: two clips in one player cannot drift apart.
+    side_by_side_clips: bool = False
+    task_overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.feedback not in FEEDBACK:
+            raise ValueError(f"feedback must be one of {FEEDBACK}, got {self.feedback!r}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
+        if self.steps < 1:
+            raise ValueError(f"steps must be positive, got {self.steps}")
+        if self.envs_per_worker < 0:
+            raise ValueError(f"envs_per_worker must be >= 0 (0: the preset's), got "
+                             f"{self.envs_per_worker}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be at least 1, got {self.workers}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        if self.labels < 2 and self.feedback != "true-reward":
+            raise ValueError(f"labels must be >= 2 with preference feedback, got {self.labels}")
+        if self.labels_per_query < 1:
+            raise ValueError(f"labels_per_query must be >= 1, got {self.labels_per_query}")
+        if self.labels_per_query > 1 and self.feedback != "human":
+            raise ValueError("labels_per_query > 1 (overlapping labels) needs --feedback human")
+        if self.render_depth < 1:
+            raise ValueError(f"render_depth must be >= 1, got {self.render_depth}")
+        self.clip_dimensions()  # raises on a malformed size
+        if not self.clip_fps > 0:
+            raise ValueError(f"clip_fps must be positive, got {self.clip_fps}")
+        if self.clip_store_mb < 0:
+            raise ValueError(f"clip_store_mb must be >= 0 (0: no bound), got "
+                             f"{self.clip_store_mb}")
+        if self.render_workers < 0:
+            raise ValueError(f"render_workers must be >= 0, got {self.render_workers}")
+        if not 0 <= self.render_gpus <= 1:
+            raise ValueError(f"render_gpus is a share of one GPU per render worker, from 0 "
+                             f"to 1; got {self.render_gpus}")
+        if self.lease_seconds <= 0:
+            raise ValueError(f"lease_seconds must be positive, got {self.lease_seconds}")
+        if self.listen and self.feedback == "true-reward":
+            raise ValueError("--feedback true-reward has no labels or reward model to serve; "
+                             "drop --listen")
+        self.server_config()  # a malformed address or half a TLS pair fails here
+
+    def clip_dimensions(self) -> tuple[int, int]:
+        """``clip_size`` as (width, height)."""
+        w, sep, h = self.clip_size.lower().partition("x")
+        if not (sep and w.isdigit() and h.isdigit() and int(w) >= 16 and int(h) >= 16):
+            raise ValueError(f"clip_size must be WIDTHxHEIGHT with both at least 16, e.g. "
+                             f"320x240; got {self.clip_size!r}")
+        return int(w), int(h)
+
+    @property
+    def serves(self) -> bool:
+        return self.feedback == "human" or bool(self.listen)
+
+    def server_config(self) -> ServerConfig:
+        return ServerConfig(listen=self.listen or DEFAULT_LISTEN,
+                            tls_cert=self.tls_cert or None, tls_key=self.tls_key or None,
+                            reflection=self.reflection,
+                            # Health checkers get a second to see NOT_SERVING at shutdown.
+                            drain_seconds=1.0)
+
+
+def override(config: RunConfig, pairs: list[str]) -> RunConfig:
+    """Apply ``key=value`` strings to ``config``, checking keys and types."""
+    known = {f.name for f in fields(RunConfig)} - {"task_overrides"}
+    changes: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep:
+            raise ValueError(f"override {pair!r} is not key=value")
+        if key.startswith("task."):
+            try:
+                value: Any = json.loads(text)
+            except json.JSONDecodeError:
+                value = text
+            changes.setdefault("task_overrides", dict(config.task_overrides))[key[5:]] = value
+            continue
+        if key not in known or key == "task_overrides":
+            raise ValueError(f"unknown setting {key!r}; known: {', '.join(sorted(known))}, "
+                             "or task.FIELD for the task")
+        current = getattr(config, key)
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                value = text.lower() in ("true", "1")
+            elif isinstance(current, int):
+                value = int(text)
+            elif isinstance(current, float):
+                value = float(text)
+            else:
+                value = text
+        except ValueError:
+            raise ValueError(f"setting {key!r} takes a {type(current).__name__}, got {text!r}"
+                             ) from None
+        changes[key] = value
+    return replace(config, **changes)
+
+
+# Settings a resume may change: how long, how many labels, and where and how the work runs.
+# The others fix what the checkpointed state means (task, seed, nets, selection, ...).
+RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
+                   "fit_rounds_per_update", "fit_epochs_per_round", "placement", "address",
+                   "workers", "worker_cpus",
+                   "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
+                   "lease_seconds", "wait_for_initial_labels", "render_depth",
+                   "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
+                   "keep_labelled_clips", "side_by_side_clips")
+
+
+def rl_preset_for(task: TaskSpec) -> RLPreset:
+    """The learner's collection shape and settings, with the task's γ, λ and entropy bonus
+    (the paper's 0.995 / 0.97 / 0.01 for MuJoCo, 0.001 for Swimmer)."""
+    preset = default_preset(task.env_id, task.learner)
+    learner = replace(preset.learner, gamma=task.gamma, gae_lambda=task.lam,
+                      ent_coef=task.entropy_coef)
+    return replace(preset, learner=learner)

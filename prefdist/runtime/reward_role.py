@@ -1,0 +1,187 @@
+"""The reward-model role: query source, continuous fitter and serving, over one label store.
+
+- :class:`~prefdist.runtime.query_source.QuerySource`: the segment buffer, the label
+  schedule, selection by ensemble disagreement and the query queue (the paper's process 2).
+- :class:`~prefdist.runtime.continuous_fitter.ContinuousFitter`: fits the ensemble on labels
+  as they arrive and publishes normalised weights (process 3), on a thread of its own.
+- :class:`~prefdist.runtime.serving.Serving`: the public gRPC services and clip rendering.
+- :class:`OracleLabeler`: the in-process synthetic oracle, leasing from the same queue a gRPC
+  labeler would.
+
+The role only wires the parts together and orders the driver's calls; each part owns its
+state. A label reaches the fitter by the queue's ``on_label`` callback, once it is durable.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from prefdist.core.calls import Handle
+from prefdist.labels.oracle import SyntheticOracle
+from prefdist.labels.store import LabelStore
+from prefdist.queries.queue import QueryQueue
+from prefdist.queries.schedule import LabelSchedule
+from prefdist.queries.segments import Segment
+from prefdist.render.worker import RenderWorker
+from prefdist.reward.fitting import FitStats
+from prefdist.reward.model import RewardModel, RewardNetSpec
+from prefdist.runtime.continuous_fitter import ContinuousFitter
+from prefdist.runtime.query_source import QuerySource, RewardRoleConfig
+from prefdist.runtime.roles import RoleIdentity
+from prefdist.runtime.serving import ServeSettings, Serving
+
+__all__ = ["OracleLabeler", "RewardModelRole", "RewardRoleConfig"]
+
+
+class RewardModelRole(RoleIdentity):
+    """Fits the ensemble on labels as they arrive, selects queries, publishes r̂; with an
+    ``oracle``, also the run's in-process label source."""
+
+    def __init__(self, spec: RewardNetSpec, config: RewardRoleConfig, schedule: LabelSchedule,
+                 store_path: str, seed: int, oracle: SyntheticOracle | None = None) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        self.spec = spec
+        self.store = LabelStore(store_path)
+        model = RewardModel(spec, seed=seed)
+        self.fitting = ContinuousFitter(model, config.fit, self.store, seed,
+                                        recent_steps=self._recent_steps,
+                                        norm_steps=config.norm_steps)
+        self.queries = QuerySource(config, schedule, self.store, seed,
+                                   on_label=self.fitting.on_label)
+        self.oracle = OracleLabeler(self.queries.queue, oracle, self.store) if oracle else None
+        self.serving: Serving | None = None
+
+    def _recent_steps(self, n: int) -> Any:
+        return self.queries.recent_steps(n)
+
+    @property
+    def queue(self) -> QueryQueue:
+        return self.queries.queue
+
+    @property
+    def labels(self) -> int:
+        return self.fitting.labels
+
+    # -- the driver's calls -----------------------------------------------------------------
+    def serve(self, settings: ServeSettings, run_status: Mapping[str, Any],
+              render_workers: Sequence[Handle[RenderWorker]] = ()) -> str:
+        """Start the public services (and, with clip settings, the clip renderer) in this
+        process; returns the address bound."""
+        if self.serving is None:
+            self.serving = Serving(settings, self.spec, self.queue, self.store, run_status,
+                                   render_workers)
+            self.fitting.add_publisher(self.serving.publish)
+        return self.serving.start()
+
+    def report(self, run_status: Mapping[str, Any]) -> None:
+        """The driver's view of the run, with this role's figures, for TrainerService."""
+        if self.serving is None:
+            return
+        own = self.status()
+        self.serving.report({**run_status, "labels": own["labels"],
+                             "reward_model_version": own["reward_version"],
+                             "heldout_accuracy": own["heldout_accuracy"],
+                             "labels_per_second": own["labels_per_second"],
+                             "queries_pending": own["queries_pending"]})
+
+    def add_segments(self, segments: list[Segment]) -> None:
+        self.queries.add_segments(segments)
+
+    def request_labels(self, env_steps: int) -> int:
+        """Offer as many new queries as the schedule owes; returns how many."""
+        return self.queries.request_labels(env_steps, self.fitting.holding_model)
+
+    def fit_round(self, epochs: float = 1.0) -> FitStats | None:
+        return self.fitting.fit_round(epochs)
+
+    def ingest(self, segments: list[Segment], env_steps: int, fit_rounds: int = 0,
+               epochs: float = 1.0, run_status: Mapping[str, Any] | None = None
+               ) -> dict[str, Any]:
+        """After a rollout, in order: take the driver's run status (for TrainerService),
+        keep the rollout's segments, offer the queries now owed, let the in-process oracle
+        answer them, optionally fit; returns :meth:`status`. One call, so a remote reward
+        model sees the steps in this order (actor calls may interleave)."""
+        if run_status is not None:
+            self.report(run_status)
+        self.add_segments(segments)
+        self.request_labels(env_steps)
+        if self.oracle is not None:
+            self.oracle.drain()
+        for _ in range(fit_rounds):
+            self.fitting.fit_round(epochs)
+        return self.status()
+
+    def weights(self) -> dict[str, Any]:
+        """The latest published weights (at once, even while a fit round runs)."""
+        return self.fitting.weights()
+
+    def status(self) -> dict[str, Any]:
+        """What the driver logs: labels, queries, r̂ version and the latest fit's figures."""
+        return {"labels": self.labels, **self.queries.status(), **self.fitting.figures(),
+                **(self.serving.renderer_status() if self.serving is not None else {})}
+
+    def start_fitting(self, duty_cycle: float = 0.5) -> None:
+        """Fit continuously on a thread of this role's (see ContinuousFitter.start)."""
+        self.fitting.start(duty_cycle)
+
+    def close(self) -> None:
+        if self.serving is not None:
+            self.serving.close()
+            self.serving = None
+        self.fitting.stop()
+        self.queue.close()
+        self.store.close()
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """For a checkpoint: the fitter's state (model, fitter, label seqs, last fit), the
+        query source's (offered, pending, asked, selection RNG) and the oracle's RNG.
+        Segments are not copied: every labelled or offered segment is durable in the store."""
+        fitting = self.fitting.state_dict()
+        queries = self.queries.state_dict()
+        return {"model": fitting["model"], "fitter": fitting["fitter"],
+                "label_seqs": fitting["label_seqs"], "offered": queries["offered"],
+                "pending": queries["pending"], "asked": queries["asked"],
+                "rng": queries["rng"],
+                "oracle_rng": self.oracle.oracle.rng_state() if self.oracle else None,
+                "last_fit": fitting["last_fit"]}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> int:
+        """Restore :meth:`state_dict` on a freshly built role over the same label store, then
+        take in every stored label the checkpoint lacks (committed after it was written), in
+        store order, with fresh bootstrap draws. Returns how many such labels there were."""
+        records = self.store.comparisons()
+        later = self.fitting.load_state_dict(state, records)
+        self.queries.load_asked(dict(state))
+        if self.oracle is not None and state.get("oracle_rng") is not None:
+            self.oracle.oracle.set_rng_state(state["oracle_rng"])
+        self.queries.resume_queue(dict(state), records, later)
+        self.fitting.take_in(later)
+        return len(later)
+
+
+class OracleLabeler:
+    """The in-process synthetic oracle: leases from the same queue a gRPC client would."""
+
+    def __init__(self, queue: QueryQueue, oracle: SyntheticOracle, store: LabelStore,
+                 labeler: str = "oracle") -> None:
+        self.queue, self.oracle, self.store, self.labeler = queue, oracle, store, labeler
+
+    def drain(self) -> int:
+        """Answer every pending query; returns how many were answered. All the answers are
+        submitted before any is awaited, so they share one group commit."""
+        futures = []
+        while (lease := self.queue.lease(self.labeler)) is not None:
+            query = lease.query
+            left = self.store.get_segment(query.left_id)
+            right = self.store.get_segment(query.right_id)
+            choice = self.oracle.label(left, right)
+            futures.append(self.queue.submit_async(query.id, choice, self.labeler,
+                                                   uuid.uuid4().hex, "oracle"))
+        for future in futures:
+            future.result()
+        return len(futures)

@@ -1,0 +1,124 @@
+"""Serving: the public gRPC services and the clips they show, inside the reward-model role.
+
+LabelingService, RewardModelService and TrainerService run in the reward model's process,
+which owns the query queue and the model, so no call crosses a process boundary. With clip
+settings, a clip renderer draws the offered queries' clips (on render-worker handles) into a
+clip store, so that labeller-role callers can label; without, or where clips cannot be drawn
+here, only oracle-role callers can, and labellers are told why.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from prefdist.core.calls import Handle
+from prefdist.envs.tasks import TaskSpec
+from prefdist.labels.store import LabelStore
+from prefdist.queries.queue import QueryQueue
+from prefdist.render.clip_store import ClipStore
+from prefdist.render.frames import RenderSettings
+from prefdist.render.renderer import ClipRenderer
+from prefdist.render.worker import RenderWorker
+from prefdist.reward.model import RewardNetSpec
+from prefdist.services.auth import TokenTable
+from prefdist.services.labeling import LabelingServicer, TaskDescription
+from prefdist.services.reward_model import PublishedModel, RewardModelServicer
+from prefdist.services.server import ServerConfig, ServiceHost
+from prefdist.services.trainer import RunStatusBoard, TrainerServicer
+
+
+@dataclass(frozen=True)
+class ClipSettings:
+    """What clips a human-feedback run draws and how long it keeps them."""
+
+    root: str  # the clip store's directory (RUN_DIR/clips)
+    task: TaskSpec
+    render: RenderSettings
+    depth: int = 4  # queries kept rendered ahead of the labellers
+    fps: float = 30.0  # display rate; a simulator stepping faster is subsampled
+    max_bytes: int | None = None  # the clip store's bound (oldest answered pruned first)
+    keep_labelled: bool = False
+    side_by_side: bool = False  # also both clips of a query in one video
+    # VP8 first, else VP9 (the encoder's default order is VP9 first).
+    codecs: tuple[str, ...] = ("VP80", "VP90")
+
+
+@dataclass(frozen=True)
+class ServeSettings:
+    server: ServerConfig
+    tokens: TokenTable
+    task: TaskDescription
+    clips: ClipSettings | None = None  # None: no clips (oracle-role callers only)
+
+
+class Serving:
+    """The services over ``queue`` and ``store`` (see the module docstring)."""
+
+    def __init__(self, settings: ServeSettings, spec: RewardNetSpec, queue: QueryQueue,
+                 store: LabelStore, run_status: Mapping[str, Any],
+                 render_workers: Sequence[Handle[RenderWorker]] = ()) -> None:
+        self.published = PublishedModel(spec)
+        self.board = RunStatusBoard()
+        self.board.update(**run_status)
+        self.renderer: ClipRenderer | None = None
+        self.clip_store: ClipStore | None = None
+        reason = "this run renders no clips (started without --feedback human)"
+        if settings.clips is not None:
+            reason = self._start_renderer(settings.clips, queue, store, render_workers)
+        self._servicers = [
+            LabelingServicer(queue, settings.tokens, settings.task, clips=self.clip_store,
+                             no_clips_reason=reason),
+            RewardModelServicer(self.published, settings.tokens),
+            TrainerServicer(self.board, settings.tokens),
+        ]
+        self._server = settings.server
+        self.host: ServiceHost | None = None
+
+    def start(self) -> str:
+        """Start serving; returns the address bound."""
+        if self.host is None:
+            self.host = ServiceHost(self._servicers, self._server)
+        return str(self.host.address)
+
+    def _start_renderer(self, clips: ClipSettings, queue: QueryQueue, store: LabelStore,
+                        workers: Sequence[Handle[RenderWorker]]) -> str:
+        """The clip store and its renderer thread; why not, if clips cannot be drawn here."""
+        clip_store = ClipStore(clips.root, max_bytes=clips.max_bytes,
+                               keep_labelled=clips.keep_labelled)
+        renderer = ClipRenderer(store, clip_store, clips.task, queue, depth=clips.depth,
+                                settings=clips.render, display_fps=clips.fps,
+                                codecs=clips.codecs, workers=workers,
+                                side_by_side=clips.side_by_side)
+        if not renderer.check():
+            renderer.close()
+            clip_store.close()
+            return str(renderer.error)
+        renderer.start()
+        self.renderer, self.clip_store = renderer, clip_store
+        return ""
+
+    def publish(self, weights: dict[str, Any], labels: int, heldout_accuracy: float) -> None:
+        """New weights for RewardModelService's readers and watchers."""
+        self.published.publish(weights, labels, heldout_accuracy)
+
+    def report(self, run_status: Mapping[str, Any]) -> None:
+        """The run's figures for TrainerService."""
+        self.board.update(**run_status)
+
+    def renderer_status(self) -> dict[str, Any]:
+        if self.renderer is None:
+            return {}
+        s = self.renderer.status()
+        return {"clips_rendered": s.clips_rendered, "clip_ms": round(s.mean_ms_per_clip, 1),
+                "queries_ready": s.queries_ready, "render_workers": len(set(s.workers))}
+
+    def close(self) -> None:
+        if self.host is not None:
+            self.host.stop()
+            self.host = None
+        if self.renderer is not None and self.clip_store is not None:
+            self.renderer.close()
+            self.clip_store.close()
+            self.renderer = self.clip_store = None
