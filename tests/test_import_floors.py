@@ -34,10 +34,7 @@ FLOORS: dict[str, int] = {
 SAME_UNIT: dict[str, str] = {"prefdist.__main__": "prefdist.cli"}
 
 # (importing file, imported package) pairs tolerated for now.
-ALLOWED: set[tuple[str, str]] = {
-    # removed by the handles change (prefdist.core.calls replaces runtime.placement's resolve)
-    ("prefdist/render/renderer.py", "prefdist.runtime.placement"),
-}
+ALLOWED: set[tuple[str, str]] = set()
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "prefdist"
