@@ -440,12 +440,11 @@ def test_renderer_thread_keeps_up(run: Run) -> None:
 def test_renderer_reports_missing_gl_instead_of_crashing(run: Run, monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
     labels, queue, clips = run
-    import prefdist.render.renderer as renderer_module
 
     def no_gl() -> gl.GLChoice:
         raise gl.GLUnavailable("no headless OpenGL (install libosmesa6)")
 
-    monkeypatch.setattr(renderer_module, "ensure_gl", no_gl)
+    monkeypatch.setattr(gl, "ensure_gl", no_gl)  # where the render worker looks it up
     queue.offer(_frames_segment(0), _frames_segment(1))
     renderer = ClipRenderer(labels, clips, resolve_task("half-cheetah"), queue)
     assert renderer.render_pending() == 0
