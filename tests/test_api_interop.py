@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 import sys
@@ -21,8 +20,8 @@ from pathlib import Path
 import google.protobuf
 import grpc
 import grpc_tools
-import numpy as np
 import pytest
+from fakes import MemoryClips, fake_segment
 from google.protobuf import descriptor_pool
 from google.protobuf.message_factory import GetMessageClass
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -35,9 +34,8 @@ from grpc_tools import protoc
 from prefdist.labels.choice import Choice
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import Query, QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable, metadata
-from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription
+from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
 from prefdist.v1 import labeling_pb2
 
@@ -51,31 +49,6 @@ LABELING = "prefdist.v1.LabelingService"
 TIMEOUT = 10.0
 
 
-class MemoryClips:
-    """A ClipSource of random bytes, a clip per segment, checked by SHA-256 on read."""
-
-    def __init__(self) -> None:
-        self.by_segment: dict[str, ClipMeta] = {}
-        self.by_clip: dict[str, tuple[ClipMeta, bytes]] = {}
-        self._rng = np.random.default_rng(1)
-
-    def add(self, segment_id: str, size: int) -> None:
-        data = self._rng.bytes(size)
-        meta = ClipMeta(f"clip-{segment_id}", segment_id, "video/webm", 32, 32, 20.0, 4,
-                        len(data), hashlib.sha256(data).hexdigest())
-        self.by_segment[segment_id] = meta
-        self.by_clip[meta.clip_id] = (meta, data)
-
-    def clip_for(self, segment_id: str) -> ClipMeta | None:
-        return self.by_segment.get(segment_id)
-
-    def read(self, clip_id: str) -> tuple[ClipMeta, bytes]:
-        meta, data = self.by_clip[clip_id]
-        if hashlib.sha256(data).hexdigest() != meta.sha256:
-            raise ValueError("checksum mismatch")
-        return meta, data
-
-
 @dataclass
 class Live:
     store: LabelStore
@@ -85,9 +58,7 @@ class Live:
 
     def offer(self, clip_bytes: int = 100_000) -> Query:
         n = self.queue.pending() + self.store.comparison_count() + 1
-        segs = [Segment(np.zeros((4, 2), np.float32), np.zeros((4, 1), np.float32),
-                        SegmentTruth(np.full(4, v, np.float32)), id=f"{side}{n}")
-                for side, v in (("L", 1.0), ("R", 2.0))]
+        segs = [fake_segment(f"{side}{n}", v, steps=4) for side, v in (("L", 1.0), ("R", 2.0))]
         for seg in segs:
             self.clips.add(seg.id, clip_bytes)
         query = self.queue.offer(*segs)
@@ -98,7 +69,7 @@ class Live:
 def start(tmp_path: Path, config: ServerConfig) -> Live:
     store = LabelStore(tmp_path / "labels.sqlite")
     queue = QueryQueue(store)
-    clips = MemoryClips()
+    clips = MemoryClips(seed=1, width=32, height=32, fps=20.0, frames=4)
     servicer = LabelingServicer(queue, TOKENS, TaskDescription("t", "Pendulum-v1", "up"), clips)
     return Live(store, queue, clips, ServiceHost([servicer], config))
 

@@ -25,6 +25,7 @@ from typing import Any
 import grpc
 import numpy as np
 import pytest
+from fakes import MemoryClips, fake_segment
 from google.protobuf import duration_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -41,7 +42,7 @@ from prefdist.services.auth import (
     generate_tokens,
     metadata,
 )
-from prefdist.services.labeling import CHUNK_BYTES, ClipMeta, LabelingServicer, TaskDescription
+from prefdist.services.labeling import CHUNK_BYTES, LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
@@ -72,42 +73,6 @@ def secs(seconds: float) -> duration_pb2.Duration:
     return d
 
 
-class MemoryClips:
-    """A ClipSource holding real bytes in memory, checked by SHA-256 on read."""
-
-    def __init__(self) -> None:
-        self._meta: dict[str, ClipMeta] = {}  # by segment id
-        self._data: dict[str, tuple[ClipMeta, bytes]] = {}  # by clip id
-        self._rng = np.random.default_rng(0)
-        self.reads = 0
-
-    def add(self, segment_id: str, size: int = 3000) -> ClipMeta:
-        data = self._rng.bytes(size)
-        meta = ClipMeta(clip_id=f"clip-{segment_id}", segment_id=segment_id,
-                        media_type="video/webm", width=64, height=48, fps=25.0, frames=3,
-                        size_bytes=len(data), sha256=hashlib.sha256(data).hexdigest())
-        self._meta[segment_id] = meta
-        self._data[meta.clip_id] = (meta, data)
-        return meta
-
-    def data(self, clip_id: str) -> bytes:
-        return self._data[clip_id][1]
-
-    def corrupt(self, clip_id: str) -> None:
-        meta, data = self._data[clip_id]
-        self._data[clip_id] = (meta, bytes([data[0] ^ 0xFF]) + data[1:])
-
-    def clip_for(self, segment_id: str) -> ClipMeta | None:
-        return self._meta.get(segment_id)
-
-    def read(self, clip_id: str) -> tuple[ClipMeta, bytes]:
-        self.reads += 1
-        meta, data = self._data[clip_id]  # KeyError for an unknown clip
-        if hashlib.sha256(data).hexdigest() != meta.sha256:
-            raise ValueError(f"sha256 mismatch for {clip_id}")
-        return meta, data
-
-
 @dataclass
 class Server:
     store: LabelStore
@@ -121,8 +86,7 @@ class Server:
 
     def segment(self, sid: str, value: float) -> Segment:
         self.returns[sid] = 3 * value
-        return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
-                       SegmentTruth(np.full(3, value, np.float32)), id=sid)
+        return fake_segment(sid, value)
 
     def offer(self, ready: bool = True, clip_bytes: int = 3000) -> Query:
         """Offer a query; with clips, render both of them (and mark it ready unless told)."""

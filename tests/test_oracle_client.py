@@ -10,23 +10,18 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from fakes import fake_segment
 
 from prefdist.labels.choice import Choice
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.oracle_client import OracleClientError, run_oracle
 from prefdist.services.server import ServiceHost
 
 ORACLE, LABELLER = "o" * 32, "l" * 32
-
-
-def seg(sid: str, ret: float) -> Segment:
-    return Segment(np.zeros((5, 3), np.float32), np.zeros((5, 1), np.float32),
-                   SegmentTruth(np.full(5, ret / 5, np.float32)), id=sid)
 
 
 @pytest.fixture
@@ -49,7 +44,8 @@ def test_oracle_client_labels_by_true_return(served) -> None:
     rng = np.random.default_rng(0)
     returns = rng.normal(size=(6, 2))
     for i, (a, b) in enumerate(returns):
-        queue.offer(seg(f"l{i}", a), seg(f"r{i}", b))
+        queue.offer(fake_segment(f"l{i}", a / 5, steps=5, obs_dim=3),
+                    fake_segment(f"r{i}", b / 5, steps=5, obs_dim=3))
     report = run_oracle(channel, ORACLE, SyntheticOracle(seed=0), max_labels=6)
     assert report.labels == 6 and report.duplicates == 0
     got = {r.left_id: r for r in store.comparisons()}

@@ -6,8 +6,8 @@ import math
 import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
+from fakes import fake_segment
 
 from prefdist.labels.choice import Choice
 from prefdist.labels.store import LabelStore
@@ -18,12 +18,6 @@ from prefdist.queries.queue import (
     QueryQueue,
     QueueCounts,
 )
-from prefdist.queries.segments import Segment, SegmentTruth
-
-
-def seg(sid: str) -> Segment:
-    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
-                   SegmentTruth(np.ones(3, np.float32)), id=sid)
 
 
 class Clock:
@@ -48,7 +42,7 @@ def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(store: LabelStor
     clock = Clock()
     got = []
     queue = make_queue(store, lease_seconds=10, on_label=got.append, clock=clock)
-    q = queue.offer(seg("a"), seg("b"))
+    q = queue.offer(fake_segment("a"), fake_segment("b"))
     assert store.has_segment("a") and store.has_segment("b")  # durable before labelling
     lease = queue.lease("alice")
     assert lease is not None and lease.query == q and lease.expires_at == 10
@@ -75,7 +69,7 @@ def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(store: LabelStor
 def test_expired_but_not_reassigned_lease_still_accepts_the_label(store: LabelStore) -> None:
     clock = Clock()
     queue = make_queue(store, lease_seconds=5, clock=clock)
-    q = queue.offer(seg("a"), seg("b"))
+    q = queue.offer(fake_segment("a"), fake_segment("b"))
     queue.lease("alice")
     clock.now = 100
     assert queue.submit(q.id, Choice.TIE, "alice", "r1", "human").mu == (0.5, 0.5)
@@ -84,8 +78,8 @@ def test_expired_but_not_reassigned_lease_still_accepts_the_label(store: LabelSt
 
 def test_a_labeller_holds_several_leases_and_release_returns_one(store: LabelStore) -> None:
     queue = make_queue(store)
-    q1 = queue.offer(seg("a"), seg("b"))
-    q2 = queue.offer(seg("c"), seg("d"))
+    q1 = queue.offer(fake_segment("a"), fake_segment("b"))
+    q2 = queue.offer(fake_segment("c"), fake_segment("d"))
     assert queue.lease("alice").query == q1
     assert queue.lease("alice").query == q2
     assert queue.lease("alice") is None
@@ -100,8 +94,8 @@ def test_a_labeller_holds_several_leases_and_release_returns_one(store: LabelSto
 
 def test_ready_only_leases_skip_queries_without_clips(store: LabelStore) -> None:
     queue = make_queue(store)
-    q1 = queue.offer(seg("a"), seg("b"))
-    q2 = queue.offer(seg("c"), seg("d"))
+    q1 = queue.offer(fake_segment("a"), fake_segment("b"))
+    q2 = queue.offer(fake_segment("c"), fake_segment("d"))
     queue.mark_ready(q2.id)
     assert queue.counts("x", ready_only=True).available == 1
     assert queue.lease("human", ready_only=True).query == q2
@@ -113,7 +107,7 @@ def test_ready_only_leases_skip_queries_without_clips(store: LabelStore) -> None
 def test_a_query_made_unready_is_withheld_from_clip_labellers_until_ready_again(
         store: LabelStore) -> None:
     queue = make_queue(store)
-    q = queue.offer(seg("a"), seg("b"))
+    q = queue.offer(fake_segment("a"), fake_segment("b"))
     queue.mark_ready(q.id)
     assert queue.mark_unready(q.id) and not queue.mark_unready(q.id)
     assert queue.lease("human", ready_only=True) is None
@@ -124,7 +118,7 @@ def test_a_query_made_unready_is_withheld_from_clip_labellers_until_ready_again(
 
 def test_overlapping_labels_come_from_different_labellers(store: LabelStore) -> None:
     queue = make_queue(store, labels_per_query=2)
-    q = queue.offer(seg("a"), seg("b"))
+    q = queue.offer(fake_segment("a"), fake_segment("b"))
     assert queue.lease("alice").query == q
     assert queue.lease("bob") is None  # one labeller at a time
     queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
@@ -145,7 +139,7 @@ def test_overlapping_labels_come_from_different_labellers(store: LabelStore) -> 
 def test_concurrent_submissions_are_group_committed_exactly_once(store: LabelStore) -> None:
     got = []
     queue = make_queue(store, on_label=got.append)
-    queries = [queue.offer(seg(f"l{i}"), seg(f"r{i}")) for i in range(200)]
+    queries = [queue.offer(fake_segment(f"l{i}"), fake_segment(f"r{i}")) for i in range(200)]
     barrier = threading.Barrier(8)
     results: dict[str, list] = {}
 
@@ -175,7 +169,7 @@ def test_a_retry_after_restart_returns_the_original(tmp_path: Path) -> None:
     path = tmp_path / "l.sqlite"
     with LabelStore(path) as store:
         queue = make_queue(store)
-        q = queue.offer(seg("a"), seg("b"))
+        q = queue.offer(fake_segment("a"), fake_segment("b"))
         original = queue.submit(q.id, Choice.RIGHT, "alice", "req", "human")
         queue.close()
     with LabelStore(path) as store:
@@ -189,7 +183,7 @@ def test_a_retry_after_restart_returns_the_original(tmp_path: Path) -> None:
 
 def test_malformed_submissions_raise_at_once(store: LabelStore) -> None:
     queue = make_queue(store)
-    q = queue.offer(seg("a"), seg("b"))
+    q = queue.offer(fake_segment("a"), fake_segment("b"))
     with pytest.raises(ValueError, match="choice"):
         queue.submit_async(q.id, 0, "alice", "r", "human")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="request_id"):
@@ -203,7 +197,7 @@ def test_malformed_submissions_raise_at_once(store: LabelStore) -> None:
 def test_statistics_rate_and_empty_agreement(store: LabelStore) -> None:
     queue = make_queue(store)
     for i in range(5):
-        q = queue.offer(seg(f"a{i}"), seg(f"b{i}"))
+        q = queue.offer(fake_segment(f"a{i}"), fake_segment(f"b{i}"))
         queue.submit(q.id, Choice.TIE, "alice", f"r{i}", "human")
     stats = queue.statistics()
     assert stats.labelled == 5 and stats.offered == 5 and stats.labels_per_second > 0

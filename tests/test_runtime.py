@@ -11,17 +11,11 @@ import pytest
 
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.train import default_preset
 from prefdist.runtime.evaluate import random_policy_return
 from prefdist.runtime.roles import EnvWorker
 from prefdist.runtime.run import Run, RunConfig, override
-
-
-def seg(sid: str) -> Segment:
-    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
-                   SegmentTruth(np.ones(3, np.float32)), id=sid)
 
 
 def test_env_worker_rewards_the_learner_with_r_hat_only() -> None:

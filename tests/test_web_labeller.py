@@ -30,12 +30,12 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from fakes import fake_segment
 
 from prefdist.envs.instructions import instructions_for
 from prefdist.labels.choice import Choice
 from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.queue import QueryQueue, QueueCounts
-from prefdist.queries.segments import Segment, SegmentTruth
 from prefdist.services.auth import Identity, Role, TokenTable
 from prefdist.services.labeling import ClipMeta, LabelingServicer, TaskDescription, pair_key
 from prefdist.services.server import ServerConfig, ServiceHost
@@ -211,7 +211,8 @@ class Env:
                 pair_key(left, right), max(FRAMES), width=2 * WIDTH + GAP).clip_id
         if broken is not None:
             self.clips.forget(clip_ids[broken])
-        query = self.queue.offer(segment(left, 0.1 * self.n), segment(right, -0.1 * self.n))
+        query = self.queue.offer(fake_segment(left, 0.1 * self.n),
+                                 fake_segment(right, -0.1 * self.n))
         self.queue.mark_ready(query.id)
         self.offered.append(query.id)
         return query.id, clip_ids
@@ -225,11 +226,6 @@ class Env:
                  f"labels for {query_ids}")
         labels = self.labels()
         return {q: labels[q] for q in query_ids}
-
-
-def segment(sid: str, value: float) -> Segment:
-    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
-                   SegmentTruth(np.full(3, value, np.float32)), id=sid)
 
 
 def wait_for(condition: Callable[[], Any], timeout: float = 10.0, what: str = "it") -> Any:
@@ -889,7 +885,7 @@ def test_a_run_that_cannot_render_says_why_and_keeps_asking(tmp_path: Path,
     thread = threading.Thread(target=web.serve_forever, daemon=True)
     thread.start()
     try:
-        queue.offer(segment("A", 1.0), segment("B", 0.0))
+        queue.offer(fake_segment("A", 1.0), fake_segment("B", 0.0))
         page = Page(browsers(), web.url)
         page.sign_in(ALICE)
         wait_for(lambda: "libosmesa6" in page.text("error"), 15, "the renderer's error")
