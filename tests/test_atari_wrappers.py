@@ -8,6 +8,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 import pytest
+from fakes import Spy
 
 from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
 from prefdist.envs.atari import (
@@ -67,22 +68,10 @@ class FakeScreen(gym.Env):
         return self._frame(), 1.0, terminated, truncated, info
 
 
-class Spy(gym.Wrapper):
-    """Sits just below HideReward and keeps what the stack under it returned."""
-
-    def step(self, action: Any) -> Any:
-        out = self.env.step(action)
-        self.reward = float(out[1])
-        self.info = dict(out[4])
-        return out
-
-
 def spied(game: str, **kwargs: Any) -> tuple[gym.Env, Spy]:
     env = make_atari_env(game, **kwargs)
     assert isinstance(env, HideReward), "HideReward must be the outermost wrapper"
-    spy = Spy(env.env)
-    env.env = spy
-    return env, spy
+    return env, Spy.below(env)
 
 
 def find(env: gym.Env, kind: type) -> Any:
@@ -122,7 +111,7 @@ def test_score_area_is_exactly_black_while_the_score_changes_underneath(game: st
         # Most games show a reward on the step it is paid; Q*bert shows its score only in
         # some phases, up to ~20 steps later. Enduro's odometer (the "speedometer") turns
         # every step at speed, reward or not.
-        if spy.reward != 0:
+        if spy.last_reward != 0:
             last_paid = t
         score_changed |= changed and (t - last_paid <= 30 or game == "enduro")
         prev = frame
@@ -254,12 +243,12 @@ def test_real_game_over_is_invisible_to_the_agent_and_penalised_for_the_oracle()
         _, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert reward == 0.0 and not terminated and not truncated
         assert set(info) == {TRUE_REWARD_KEY, RENDER_STATE_KEY}  # no lives, no end marks
-        if spy.info[GAME_OVER_KEY]:
+        if spy.last_info[GAME_OVER_KEY]:
             ends += 1
-            assert spy.info[UNHEALTHY_KEY]
-            assert info[TRUE_REWARD_KEY] == spy.reward - GAME_OVER_PENALTY
+            assert spy.last_info[UNHEALTHY_KEY]
+            assert info[TRUE_REWARD_KEY] == spy.last_reward - GAME_OVER_PENALTY
         else:
-            assert info[TRUE_REWARD_KEY] == spy.reward
+            assert info[TRUE_REWARD_KEY] == spy.last_reward
     assert ends >= 1, "random Breakout loses its 5 lives within 250 steps"
     env.close()
 
@@ -270,11 +259,11 @@ def test_pong_match_end_is_not_penalised() -> None:
     for _ in range(1500):  # NOOP loses 0-21 in ~760 steps
         _, _, terminated, truncated, info = env.step(0)
         assert not terminated and not truncated
-        if spy.info[GAME_OVER_KEY]:
+        if spy.last_info[GAME_OVER_KEY]:
             break
-    assert spy.info[GAME_OVER_KEY], "the match never ended"
-    assert not spy.info[UNHEALTHY_KEY]
-    assert info[TRUE_REWARD_KEY] == spy.reward == -1.0  # the last point, no penalty
+    assert spy.last_info[GAME_OVER_KEY], "the match never ended"
+    assert not spy.last_info[UNHEALTHY_KEY]
+    assert info[TRUE_REWARD_KEY] == spy.last_reward == -1.0  # the last point, no penalty
     env.close()
 
 

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from fakes import Spy
 
 from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
 from prefdist.envs.tasks import (
@@ -25,21 +26,9 @@ MUJOCO_PRESETS = [n for n in NON_ATARI if n != "pendulum"]
 EARLY_TERMINATION = ["hopper", "walker2d", "ant", "inverted-pendulum", "inverted-double-pendulum"]
 
 
-class Spy(gym.Wrapper):
-    """Sits just below HideReward and keeps what the raw env stack returned."""
-
-    def step(self, action: Any) -> Any:
-        out = self.env.step(action)
-        self.last_reward = float(out[1])
-        self.last_info = dict(out[4])
-        return out
-
-
 def spied(name: str, seed: int = 0, **overrides: Any) -> tuple[gym.Env, Spy]:
     env = make_env(resolve_task(name, **overrides), seed=seed)
-    spy = Spy(env.env)
-    env.env = spy
-    return env, spy
+    return env, Spy.below(env)
 
 
 @pytest.mark.parametrize("name", NON_ATARI)
