@@ -35,9 +35,7 @@ VEC = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
 FRAMES = gym.spaces.Box(0, 255, shape=(84, 84, 4), dtype=np.uint8)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _batch(

@@ -21,9 +21,7 @@ CONFIGS = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _setup(algo: str, seed: int = 5) -> tuple[PPO | TRPO, RolloutCollector]:

@@ -14,10 +14,7 @@ from prefdist.rl.policies import GaussianMlpPolicy
 from prefdist.rl.rollout import RolloutCollector, TrueReward
 from prefdist.rl.trpo import TRPO, TRPOConfig, conjugate_gradient
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _pendulum_setup(seed: int = 0) -> tuple[GaussianMlpPolicy, RolloutCollector]:
