@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import metrics_rows
 
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
@@ -45,13 +46,6 @@ def tiny(steps: int, **changes: Any) -> RunConfig:
                                 "worker_cpus": 0.5}
     settings.update(changes)
     return RunConfig(**settings)
-
-
-def rows(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +128,7 @@ def test_ray_run_spreads_workers_over_processes(ray_session: Any, tmp_path: Path
     assert sorted(w["worker"] for w in identities) == [0, 1]
     pids = {w["pid"] for w in identities}
     assert len(pids) == 2 and os.getpid() not in pids
-    steps = [row["env_steps"] for row in rows(run_dir)]
+    steps = [row["env_steps"] for row in metrics_rows(run_dir, missing_ok=True)]
     assert steps == sorted(steps) and steps[-1] == summary["env_steps"]
     # The run ended its actors (they held 0.5 CPU each) but not the caller's session.
     assert ray.is_initialized()
@@ -151,12 +145,13 @@ def test_killed_worker_is_left_out_until_restarted_then_rejoins_with_current_wei
 
     def kill_one_worker_mid_run() -> None:
         deadline = time.monotonic() + 60
-        while len(rows(run_dir)) < 2:  # a few updates in, with weights well past version 0
+        # A few updates in, with weights well past version 0.
+        while len(metrics_rows(run_dir, missing_ok=True)) < 2:
             if time.monotonic() > deadline:
                 return
             time.sleep(0.05)
         killed["pid"] = run.worker_identities[1]["pid"]
-        killed["rows"] = len(rows(run_dir))
+        killed["rows"] = len(metrics_rows(run_dir, missing_ok=True))
         os.kill(killed["pid"], signal.SIGKILL)
 
     killer = threading.Thread(target=kill_one_worker_mid_run, daemon=True)
@@ -165,7 +160,7 @@ def test_killed_worker_is_left_out_until_restarted_then_rejoins_with_current_wei
     killer.join(timeout=5)
     assert killed, "the run ended before a worker could be killed"
 
-    metrics = rows(run_dir)
+    metrics = metrics_rows(run_dir, missing_ok=True)
     assert summary["env_steps"] >= config.steps
     assert summary["worker_restarts"] >= 1
     # The run did not wait for the restart: it went on with the other worker, then took the
@@ -201,7 +196,7 @@ def test_losing_the_reward_model_or_learner_stops_the_run_and_resume_loses_no_la
 
     def kill_role_mid_run() -> None:
         deadline = time.monotonic() + 60
-        while len(rows(run_dir)) < 3 and time.monotonic() < deadline:
+        while len(metrics_rows(run_dir, missing_ok=True)) < 3 and time.monotonic() < deadline:
             time.sleep(0.05)
         with LabelStore(run_dir / "labels.sqlite") as store:
             killed["labels"] = [c.request_id for c in store.comparisons()]
@@ -280,7 +275,8 @@ def test_local_run_with_three_workers_steps_them_in_turn(tmp_path: Path) -> None
     task = resolve_task("pendulum")
     rl = default_preset(task.env_id, task.learner)
     per_update = [b["env_steps"] - a["env_steps"] for a, b in zip(
-        [{"env_steps": 0}, *rows(run_dir)], rows(run_dir), strict=False)]
+        [{"env_steps": 0}, *metrics_rows(run_dir, missing_ok=True)],
+        metrics_rows(run_dir, missing_ok=True), strict=False)]
     assert per_update and set(per_update) == {3 * rl.n_steps * rl.n_envs}
     assert summary["env_steps"] >= 3000
 
@@ -354,6 +350,6 @@ def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
         thread.join(timeout=120)
     assert not thread.is_alive() and summary["env_steps"] >= 3000
     assert answered >= 2  # the initial queries (25% of 6), then online ones
-    last = [row for row in rows(run_dir) if "clips_rendered" in row][-1]
+    last = [row for row in metrics_rows(run_dir, missing_ok=True) if "clips_rendered" in row][-1]
     assert last["render_workers"] == 2 and last["clips_rendered"] >= 2
     assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS  # the render workers were ended too

@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import metrics_rows
 
 from prefdist.cli import main
 from prefdist.envs.tasks import make_env, resolve_task
@@ -48,10 +49,6 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def copy_run(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
-
-
-def rows(run_dir: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in (run_dir / "metrics.jsonl").open()]
 
 
 def assert_same(a: Any, b: Any, where: str = "state") -> None:
@@ -163,7 +160,7 @@ def test_resume_takes_in_labels_stored_after_the_checkpoint(finished_run: Path,
     summary = run.run()
     assert run.labels_after_checkpoint == 2
     assert summary["env_steps"] == 5120 and (run_dir / "summary.json").exists()
-    got = rows(run_dir)
+    got = metrics_rows(run_dir)
     assert [r["update"] for r in got] == [1, 2, 3, 4, 5]
     assert all(a["env_steps"] < b["env_steps"] for a, b in itertools.pairwise(got))
     assert got[3]["labels"] == 21  # 20 + the late comparable label; budget already spent
@@ -210,7 +207,7 @@ def test_a_sigkilled_run_resumes_with_its_labels_and_curve(tmp_path: Path) -> No
     # The schedule asks for a label nearly every update, so the killed run had committed
     # some after its checkpoint: the resume must have taken them in.
     assert run.labels_after_checkpoint == labels_at_kill - len(saved["reward"]["label_seqs"]) > 0
-    got = rows(run_dir)
+    got = metrics_rows(run_dir)
     updates = [r["update"] for r in got]
     assert updates == list(range(1, len(got) + 1))  # rows after the checkpoint were dropped
     after = got[saved["update"]]
@@ -246,7 +243,7 @@ def test_a_run_killed_while_pretraining_resumes_with_the_initial_labels_it_had(
     finally:
         proc.kill()
         proc.wait()
-    assert not rows(run_dir)  # RL had not started
+    assert not metrics_rows(run_dir)  # RL had not started
     saved = load_checkpoint(run_dir / "checkpoint.pt")
     assert saved["pretraining"] and saved["reward"]["label_seqs"] == []
     with LabelStore(run_dir / "labels.sqlite") as store:

@@ -1,0 +1,22 @@
+"""Plain helpers that several test modules share (fixtures live in conftest.py, stand-ins
+in fakes.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+
+def metrics_rows(run_dir: Path, *, missing_ok: bool = False) -> list[dict[str, Any]]:
+    """The rows of a run's ``metrics.jsonl``, one per policy update, in order.
+
+    A finished run must have the file: without ``missing_ok`` its absence, or a line that
+    is not JSON, is an error. Tests that poll a run still going pass ``missing_ok``: a run
+    that has not written the file yet has no rows, and blank lines are skipped."""
+    path = run_dir / "metrics.jsonl"
+    if not missing_ok:
+        return [json.loads(line) for line in path.read_text().splitlines()]
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
