@@ -4,6 +4,7 @@ in fakes.py)."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -20,3 +21,10 @@ def metrics_rows(run_dir: Path, *, missing_ok: bool = False) -> list[dict[str, A
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def prefdist_command(*args: str) -> list[str]:
+    """The argv of ``prefdist ARGS`` run by this interpreter, as a user runs the CLI, for
+    tests that start it as a subprocess (and so need no installed ``prefdist`` script)."""
+    return [sys.executable, "-m", "prefdist.cli", *args]
+

@@ -10,13 +10,14 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import prefdist_command
 
 TIMEOUT = 120
 
 
 def prefdist(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "prefdist.cli", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    return subprocess.run(prefdist_command(*args), cwd=cwd, capture_output=True, text=True,
+                          timeout=TIMEOUT)
 
 
 def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:

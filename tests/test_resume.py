@@ -11,7 +11,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from helpers import metrics_rows
+from helpers import metrics_rows, prefdist_command
 
 from prefdist.cli import main
 from prefdist.envs.tasks import make_env, resolve_task
@@ -178,9 +177,9 @@ def test_a_sigkilled_run_resumes_with_its_labels_and_curve(tmp_path: Path) -> No
     update it had not checkpointed yet, then resume it to the end."""
     run_dir = tmp_path / "run"
     ckpt = run_dir / "checkpoint.pt"
-    cmd = [sys.executable, "-m", "prefdist.cli", "train", "pendulum", "--steps", "60000",
-           "--labels", "60", "--run-dir", str(run_dir), "--quiet",
-           "--set", "checkpoint_every=2", "--set", "pretrain_epochs=5"]
+    cmd = prefdist_command("train", "pendulum", "--steps", "60000",
+                           "--labels", "60", "--run-dir", str(run_dir), "--quiet",
+                           "--set", "checkpoint_every=2", "--set", "pretrain_epochs=5")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 45
@@ -225,9 +224,10 @@ def test_a_run_killed_while_pretraining_resumes_with_the_initial_labels_it_had(
     """Kill -9 a CLI run during its reward-model pretraining, after its initial labels were
     stored: the resume pretrains again on those labels instead of asking for them anew."""
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "prefdist.cli", "train", "pendulum", "--steps", "4096",
-           "--labels", "40", "--run-dir", str(run_dir), "--quiet",
-           "--set", "pretrain_epochs=2000"]  # minutes of pretraining: killed long before
+    cmd = prefdist_command("train", "pendulum", "--steps", "4096",
+                           "--labels", "40", "--run-dir", str(run_dir), "--quiet",
+                           # minutes of pretraining: killed long before
+                           "--set", "pretrain_epochs=2000")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 60
