@@ -4,7 +4,10 @@ in fakes.py)."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,3 +31,18 @@ def prefdist_command(*args: str) -> list[str]:
     tests that start it as a subprocess (and so need no installed ``prefdist`` script)."""
     return [sys.executable, "-m", "prefdist.cli", *args]
 
+
+def wait_while_running(check: Callable[[], Any], proc: subprocess.Popen, what: str,
+                       timeout: float = 120.0) -> None:
+    """Poll ``check`` until it is true while ``proc`` (a training started by the test) runs.
+
+    If the training exits first the test fails at once with its output, instead of waiting
+    out the timeout with nothing to show why."""
+    deadline = time.monotonic() + timeout
+    while not check():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            raise AssertionError(f"training exited ({proc.returncode}) before {what}:\n"
+                                 f"{out}\n{err}")
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.1)

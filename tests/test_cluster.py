@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers import metrics_rows, prefdist_command, wait_while_running
 
 from prefdist.labels.store import LabelStore
 
@@ -132,28 +133,6 @@ class RayCluster:
         shutil.rmtree(self.temp, ignore_errors=True)
 
 
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "prefdist.cli", *args]
-
-
-def rows(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def wait_until(check: Any, proc: subprocess.Popen, what: str, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not check():
-        if proc.poll() is not None:
-            out, err = proc.communicate()
-            raise AssertionError(f"training exited ({proc.returncode}) before {what}:\n"
-                                 f"{out}\n{err}")
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.1)
-
-
 @pytest.fixture(scope="module")
 def two_nodes() -> Iterator[RayCluster]:
     """A head with 1 CPU and a worker node with 2."""
@@ -169,19 +148,20 @@ def test_run_spreads_workers_over_nodes_and_serves_an_external_oracle_from_the_h
         two_nodes: RayCluster, tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     train = subprocess.Popen(
-        cli("train", "pendulum", "--feedback", "human", "--address", two_nodes.address,
+        prefdist_command(
+            "train", "pendulum", "--feedback", "human", "--address", two_nodes.address,
             "--listen", "127.0.0.1:0", "--steps", "8192", "--labels", "10",
             "--run-dir", str(run_dir), "--set", "workers=2", "--set", "worker_cpus=1",
             "--set", "render_workers=0", "--set", "pretrain_epochs=2", "--quiet"),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     oracle = None
     try:
-        wait_until((run_dir / "services.json").exists, train, "the services came up")
+        wait_while_running((run_dir / "services.json").exists, train, "the services came up")
         services = json.loads((run_dir / "services.json").read_text())
         assert services["address"].startswith("127.0.0.1:")
         assert services["node"] == two_nodes.nodes["head"]  # served from the head node
-        oracle = subprocess.Popen(cli("oracle", "--run-dir", str(run_dir), "--gone-after", "3",
-                                      "--quiet"),
+        oracle = subprocess.Popen(prefdist_command("oracle", "--run-dir", str(run_dir),
+                                                   "--gone-after", "3", "--quiet"),
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         train_out, train_err = train.communicate(timeout=300)
         oracle_out, oracle_err = oracle.communicate(timeout=60)
@@ -210,7 +190,8 @@ def test_run_spreads_workers_over_nodes_and_serves_an_external_oracle_from_the_h
 def test_a_run_through_ray_client_places_its_roles_on_the_cluster(two_nodes: RayCluster,
                                                                   tmp_path: Path) -> None:
     result = subprocess.run(
-        cli("train", "pendulum", "--address", f"ray://127.0.0.1:{two_nodes.client_port}",
+        prefdist_command(
+            "train", "pendulum", "--address", f"ray://127.0.0.1:{two_nodes.client_port}",
             "--steps", "4096", "--labels", "10", "--run-dir", str(tmp_path / "run"),
             "--set", "workers=2", "--set", "worker_cpus=1", "--set", "pretrain_epochs=2",
             "--quiet"),
@@ -237,7 +218,7 @@ def test_a_cluster_without_the_resources_asked_for_is_refused_naming_them(
         two_nodes: RayCluster, tmp_path: Path, settings: list[str], message: str) -> None:
     run_dir = tmp_path / "run"
     result = subprocess.run(
-        cli("train", "pendulum", "--address", two_nodes.address, "--steps", "2048",
+        prefdist_command("train", "pendulum", "--address", two_nodes.address, "--steps", "2048",
             "--run-dir", str(run_dir), *settings),
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
@@ -253,8 +234,9 @@ def test_a_labelling_port_taken_on_the_head_is_refused(two_nodes: RayCluster,
         port = taken.getsockname()[1]
         run_dir = tmp_path / "run"
         result = subprocess.run(
-            cli("train", "pendulum", "--feedback", "human", "--address", two_nodes.address,
-                "--listen", f"127.0.0.1:{port}", "--run-dir", str(run_dir)),
+            prefdist_command("train", "pendulum", "--feedback", "human",
+                             "--address", two_nodes.address, "--listen", f"127.0.0.1:{port}",
+                             "--run-dir", str(run_dir)),
             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
     assert f"cannot serve on 127.0.0.1:{port}: Address already in use" in result.stderr
@@ -271,19 +253,23 @@ def test_losing_a_worker_node_mid_run_the_run_goes_on_and_takes_new_capacity(
         cluster.add_node("doomed", cpus=1)
         steps = 61440
         train = subprocess.Popen(
-            cli("train", "pendulum", "--address", cluster.address, "--steps", str(steps),
+            prefdist_command(
+                "train", "pendulum", "--address", cluster.address, "--steps", str(steps),
                 "--labels", "10", "--run-dir", str(run_dir), "--set", "workers=2",
                 "--set", "worker_cpus=1", "--set", "pretrain_epochs=2", "--quiet"),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        wait_until(lambda: len(rows(run_dir)) >= 2, train, "two updates")
+        wait_while_running(lambda: len(metrics_rows(run_dir, missing_ok=True)) >= 2, train,
+                           "two updates")
         cluster.kill_node("doomed")
         # The head's one CPU holds the other worker, so the lost one has nowhere to go: the
         # run goes on with one.
-        wait_until(lambda: sum(r["workers_live"] == 1 for r in rows(run_dir)) >= 3, train,
-                   "three one-worker updates")
+        wait_while_running(lambda: sum(r["workers_live"] == 1
+                                       for r in metrics_rows(run_dir, missing_ok=True)) >= 3,
+                           train, "three one-worker updates")
         cluster.add_node("fresh", cpus=1)  # capacity returns
-        wait_until(lambda: rows(run_dir)[-1]["workers_live"] == 2, train,
-                   "the lost worker rejoined on the new node")
+        wait_while_running(
+            lambda: metrics_rows(run_dir, missing_ok=True)[-1]["workers_live"] == 2, train,
+            "the lost worker rejoined on the new node")
         out, err = train.communicate(timeout=300)
     finally:
         if train is not None and train.poll() is None:
@@ -293,7 +279,7 @@ def test_losing_a_worker_node_mid_run_the_run_goes_on_and_takes_new_capacity(
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["env_steps"] >= steps and summary["worker_restarts"] >= 1
     assert sorted(summary["worker_nodes"]) == sorted(cluster.nodes.values())
-    metrics = rows(run_dir)
+    metrics = metrics_rows(run_dir, missing_ok=True)
     assert [r["update"] for r in metrics] == list(range(1, len(metrics) + 1))
     live = [r["workers_live"] for r in metrics]
     first_loss = live.index(1)
