@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import prefdist_command, wait_while_running
 
 from prefdist.envs.recorder import random_policy_segments
 from prefdist.envs.tasks import resolve_task
@@ -24,10 +24,6 @@ pytestmark = pytest.mark.slow
 # The in-process oracle test's settings (tests/test_runtime.py): 40k steps, 100 labels.
 SETTINGS = ["--steps", "40000", "--labels", "100", "--set", "pretrain_epochs=30",
             "--set", "fit_rounds_per_update=3", "--quiet"]
-
-
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "prefdist.cli", *args]
 
 
 def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:
@@ -62,28 +58,19 @@ def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:
     return {"accuracy": accuracy, "pearson": float(np.corrcoef(pred, true)[0, 1])}
 
 
-def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        if proc.poll() is not None:
-            out, err = proc.communicate()
-            raise AssertionError(f"training exited early ({proc.returncode}): {out}\n{err}")
-        assert time.monotonic() < deadline, f"{path} never appeared"
-        time.sleep(0.1)
-
-
 def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) -> None:
     human_dir, local_dir = tmp_path / "human", tmp_path / "local"
     train = subprocess.Popen(
-        cli("train", "pendulum", "--feedback", "human", "--listen", "127.0.0.1:0",
-            "--run-dir", str(human_dir), *SETTINGS),
+        prefdist_command("train", "pendulum", "--feedback", "human", "--listen", "127.0.0.1:0",
+                         "--run-dir", str(human_dir), *SETTINGS),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for(human_dir / "services.json", train)
+        wait_while_running((human_dir / "services.json").exists, train, "the services came up",
+                           timeout=60)
         services = json.loads((human_dir / "services.json").read_text())
         assert services["address"].startswith("127.0.0.1:")
-        oracle = subprocess.Popen(cli("oracle", "--run-dir", str(human_dir), "--gone-after",
-                                      "3", "--quiet"),
+        oracle = subprocess.Popen(prefdist_command("oracle", "--run-dir", str(human_dir),
+                                                   "--gone-after", "3", "--quiet"),
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         train_out, train_err = train.communicate(timeout=400)
         oracle_out, oracle_err = oracle.communicate(timeout=60)
@@ -101,8 +88,9 @@ def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) ->
         assert store.comparison_count() == 100
         assert {r.source for r in store.comparisons()} == {"oracle"}
 
-    local = subprocess.run(cli("train", "pendulum", "--run-dir", str(local_dir), *SETTINGS),
-                           capture_output=True, text=True, timeout=400)
+    local = subprocess.run(
+        prefdist_command("train", "pendulum", "--run-dir", str(local_dir), *SETTINGS),
+        capture_output=True, text=True, timeout=400)
     assert local.returncode == 0, local.stderr
     in_process = json.loads(local.stdout.strip().splitlines()[-1])
     random_return = random_policy_return(resolve_task("pendulum"), episodes=8, seed=123)
