@@ -11,7 +11,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import metrics_rows, prefdist_command
 
 from prefdist.cli import main
 from prefdist.core.types import Choice, Segment, SegmentTruth
@@ -49,10 +49,6 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def copy_run(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
-
-
-def rows(run_dir: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in (run_dir / "metrics.jsonl").open()]
 
 
 def assert_same(a: Any, b: Any, where: str = "state") -> None:
@@ -164,7 +160,7 @@ def test_resume_takes_in_labels_stored_after_the_checkpoint(finished_run: Path,
     summary = run.run()
     assert run.labels_after_checkpoint == 2
     assert summary["env_steps"] == 5120 and (run_dir / "summary.json").exists()
-    got = rows(run_dir)
+    got = metrics_rows(run_dir)
     assert [r["update"] for r in got] == [1, 2, 3, 4, 5]
     assert all(a["env_steps"] < b["env_steps"] for a, b in itertools.pairwise(got))
     assert got[3]["labels"] == 21  # 20 + the late comparable label; budget already spent
@@ -182,9 +178,9 @@ def test_a_sigkilled_run_resumes_with_its_labels_and_curve(tmp_path: Path) -> No
     update it had not checkpointed yet, then resume it to the end."""
     run_dir = tmp_path / "run"
     ckpt = run_dir / "checkpoint.pt"
-    cmd = [sys.executable, "-m", "prefdist.cli", "train", "pendulum", "--steps", "60000",
-           "--labels", "60", "--run-dir", str(run_dir), "--quiet",
-           "--set", "checkpoint_every=2", "--set", "pretrain_epochs=5"]
+    cmd = prefdist_command("train", "pendulum", "--steps", "60000",
+                           "--labels", "60", "--run-dir", str(run_dir), "--quiet",
+                           "--set", "checkpoint_every=2", "--set", "pretrain_epochs=5")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 45
@@ -211,7 +207,7 @@ def test_a_sigkilled_run_resumes_with_its_labels_and_curve(tmp_path: Path) -> No
     # The schedule asks for a label nearly every update, so the killed run had committed
     # some after its checkpoint: the resume must have taken them in.
     assert run.labels_after_checkpoint == labels_at_kill - len(saved["reward"]["label_seqs"]) > 0
-    got = rows(run_dir)
+    got = metrics_rows(run_dir)
     updates = [r["update"] for r in got]
     assert updates == list(range(1, len(got) + 1))  # rows after the checkpoint were dropped
     after = got[saved["update"]]
@@ -229,9 +225,10 @@ def test_a_run_killed_while_pretraining_resumes_with_the_initial_labels_it_had(
     """Kill -9 a CLI run during its reward-model pretraining, after its initial labels were
     stored: the resume pretrains again on those labels instead of asking for them anew."""
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "prefdist.cli", "train", "pendulum", "--steps", "4096",
-           "--labels", "40", "--run-dir", str(run_dir), "--quiet",
-           "--set", "pretrain_epochs=2000"]  # minutes of pretraining: killed long before
+    cmd = prefdist_command("train", "pendulum", "--steps", "4096",
+                           "--labels", "40", "--run-dir", str(run_dir), "--quiet",
+                           # minutes of pretraining: killed long before
+                           "--set", "pretrain_epochs=2000")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 60
@@ -247,7 +244,7 @@ def test_a_run_killed_while_pretraining_resumes_with_the_initial_labels_it_had(
     finally:
         proc.kill()
         proc.wait()
-    assert not rows(run_dir)  # RL had not started
+    assert not metrics_rows(run_dir)  # RL had not started
     saved = load_checkpoint(run_dir / "checkpoint.pt")
     assert saved["pretraining"] and saved["reward"]["label_seqs"] == []
     with LabelStore(run_dir / "labels.sqlite") as store:

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefdist.core.types import Segment, SegmentTruth
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
 from prefdist.reward.model import RewardNetSpec
@@ -17,11 +16,6 @@ from prefdist.rl.registry import default_preset
 from prefdist.runtime.evaluate import random_policy_return
 from prefdist.runtime.roles import EnvWorker
 from prefdist.runtime.run import Run, RunConfig, override
-
-
-def seg(sid: str) -> Segment:
-    return Segment(np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32),
-                   SegmentTruth(np.ones(3, np.float32)), id=sid)
 
 
 def test_env_worker_rewards_the_learner_with_r_hat_only() -> None:

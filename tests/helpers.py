@@ -1,0 +1,48 @@
+"""Plain helpers that several test modules share (fixtures live in conftest.py, stand-ins
+in fakes.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def metrics_rows(run_dir: Path, *, missing_ok: bool = False) -> list[dict[str, Any]]:
+    """The rows of a run's ``metrics.jsonl``, one per policy update, in order.
+
+    A finished run must have the file: without ``missing_ok`` its absence, or a line that
+    is not JSON, is an error. Tests that poll a run still going pass ``missing_ok``: a run
+    that has not written the file yet has no rows, and blank lines are skipped."""
+    path = run_dir / "metrics.jsonl"
+    if not missing_ok:
+        return [json.loads(line) for line in path.read_text().splitlines()]
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def prefdist_command(*args: str) -> list[str]:
+    """The argv of ``prefdist ARGS`` run by this interpreter, as a user runs the CLI, for
+    tests that start it as a subprocess (and so need no installed ``prefdist`` script)."""
+    return [sys.executable, "-m", "prefdist.cli", *args]
+
+
+def wait_while_running(check: Callable[[], Any], proc: subprocess.Popen, what: str,
+                       timeout: float = 120.0) -> None:
+    """Poll ``check`` until it is true while ``proc`` (a training started by the test) runs.
+
+    If the training exits first the test fails at once with its output, instead of waiting
+    out the timeout with nothing to show why."""
+    deadline = time.monotonic() + timeout
+    while not check():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            raise AssertionError(f"training exited ({proc.returncode}) before {what}:\n"
+                                 f"{out}\n{err}")
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.1)
