@@ -64,8 +64,8 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('/tmp/prefdist/
     && pip install -r /tmp/prefdist/requirements.txt "ray[default]==${RAY_VERSION}" boto3 \
     && rm -rf /tmp/prefdist
 
-# The project itself (the checkout: tools/labeller/ comes along, for serving the web
-# labeller from the head node).
+# The project itself (the checkout: tools/labeler/ comes along, for serving the web
+# labeler from the head node).
 COPY . /opt/prefdist
 RUN pip install --no-deps /opt/prefdist \
     && pip check \

@@ -5,7 +5,7 @@
 #
 # The head node runs the run's driver (`ray job submit` puts it there) and what is pinned to
 # it: the learner, the reward model with the label store, the run directory and the gRPC
-# labelling services. It has a GPU, where render workers draw clips (EGL) by default. CPU
+# labeling services. It has a GPU, where render workers draw clips (EGL) by default. CPU
 # workers step the envs; GPU workers come up only for render workers the head cannot hold.
 cluster_name: prefdist
 
@@ -34,9 +34,9 @@ provider:
   # so its runs, until you terminate it); false terminates them.
   cache_stopped_nodes: true
   # No extra inbound rules: Ray's security group lets in SSH (22) from anywhere and all
-  # traffic between the cluster's nodes, nothing else. The dashboard (8265), the labelling
-  # services (50051) and the web labeller (8080) are reached through SSH tunnels. To serve
-  # labellers over TLS instead, open 50051 to their addresses only (deploy/README.md).
+  # traffic between the cluster's nodes, nothing else. The dashboard (8265), the labeling
+  # services (50051) and the web labeler (8080) are reached through SSH tunnels. To serve
+  # labelers over TLS instead, open 50051 to their addresses only (deploy/README.md).
 
 auth:
   ssh_user: ubuntu

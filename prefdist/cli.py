@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "(GCS, usually port 6379), ray://HOST:10001 goes through Ray Client. "
                        "Without it, placement=ray starts a private Ray on this machine")
     train.add_argument("--listen", metavar="HOST:PORT",
-                       help="serve the labelling, reward-model and status gRPC services here "
+                       help="serve the labeling, reward-model and status gRPC services here "
                        "(default 127.0.0.1:50051 with --feedback human; port 0 picks one)")
     train.add_argument("--tokens", metavar="FILE",
                        help="bearer tokens (JSON); default $PREFDIST_TOKENS, else fresh ones in "

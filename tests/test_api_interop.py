@@ -41,9 +41,9 @@ from prefdist.v1 import labeling_pb2
 
 ROOT = Path(__file__).resolve().parent.parent
 PROTO_ROOT = ROOT / "proto"
-LABELLER = "interop-labeller-token-0001"
+LABELER = "interop-labeler-token-0001"
 ORACLE = "interop-oracle-token-000001"
-TOKENS = TokenTable({LABELLER: Identity("alice", Role.LABELLER),
+TOKENS = TokenTable({LABELER: Identity("alice", Role.LABELER),
                      ORACLE: Identity("oracle", Role.ORACLE)})
 LABELING = "prefdist.v1.LabelingService"
 TIMEOUT = 10.0
@@ -111,7 +111,7 @@ def test_a_generic_client_discovers_and_calls_the_service_through_reflection(
         lease_request, lease = unary("LeaseQuery")
         assert lease_request.DESCRIPTOR.file.pool is pool
         duration = GetMessageClass(pool.FindMessageTypeByName("google.protobuf.Duration"))
-        got = lease(lease_request(wait=duration(seconds=1)), metadata=metadata(LABELLER),
+        got = lease(lease_request(wait=duration(seconds=1)), metadata=metadata(LABELER),
                     timeout=TIMEOUT)
         assert got.HasField("query") and got.query.query_id == query.id
         assert got.query.left.sha256 == live.clips.by_segment[query.left_id].sha256
@@ -121,9 +121,9 @@ def test_a_generic_client_discovers_and_calls_the_service_through_reflection(
         submit_request, submit = unary("SubmitLabel")
         answer = submit(submit_request(query_id=got.query.query_id, choice=choice.number,
                                        request_id="reflected-1"),
-                        metadata=metadata(LABELLER), timeout=TIMEOUT)
+                        metadata=metadata(LABELER), timeout=TIMEOUT)
         assert not answer.duplicate
-        assert (answer.label.query_id, answer.label.labeller_id, answer.label.choice) == (
+        assert (answer.label.query_id, answer.label.labeler_id, answer.label.choice) == (
             query.id, "alice", choice.number)
 
         identity_request, identity = unary("GetIdentity")
@@ -131,7 +131,7 @@ def test_a_generic_client_discovers_and_calls_the_service_through_reflection(
         who = identity(identity_request(), metadata=metadata(ORACLE), timeout=TIMEOUT)
         assert role[who.role].name == "ROLE_ORACLE"
     [record] = live.store.comparisons()
-    assert (record.query_id, record.choice, record.labeller, record.request_id) == (
+    assert (record.query_id, record.choice, record.labeler, record.request_id) == (
         query.id, Choice.RIGHT, "alice", "reflected-1")
 
 
@@ -151,7 +151,7 @@ def test_reflection_lists_the_services_with_the_plain_reflection_protocol(live: 
 # -- (b) a client generated from proto/ alone ----------------------------------------------------
 
 CLIENT = textwrap.dedent('''
-    """A labelling client made from proto/ alone: no prefdist installation."""
+    """A labeling client made from proto/ alone: no prefdist installation."""
     import hashlib, importlib.util, json, sys, uuid
 
     gen, sites, address, token = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], sys.argv[4]
@@ -202,9 +202,9 @@ CLIENT = textwrap.dedent('''
         "checks": checks, "query_id": query.query_id, "task": query.task.env_id,
         "clips": clips, "request_id": request_id,
         "label": {"seq": label.label.seq, "choice": pb.Choice.Name(label.label.choice),
-                  "labeller": label.label.labeller_id, "duplicate": label.duplicate},
+                  "labeler": label.label.labeler_id, "duplicate": label.duplicate},
         "again_duplicate": again.duplicate, "again_seq": again.label.seq,
-        "identity": [who.labeller_id, pb.Role.Name(who.role)],
+        "identity": [who.labeler_id, pb.Role.Name(who.role)],
     }))
 ''')
 
@@ -235,7 +235,7 @@ def test_a_client_generated_from_the_protos_alone_labels_a_query(live: Live,
                     str(Path(google.protobuf.__file__).resolve().parents[2])})
     done = subprocess.run(
         [sys.executable, "-I", "-S", str(script), str(gen), json.dumps(sites),
-         live.host.address, LABELLER],
+         live.host.address, LABELER],
         capture_output=True, text=True, timeout=60, cwd=tmp_path,
         env={"PYTHONPATH": str(gen), "PATH": "/usr/bin:/bin"})
     assert done.returncode == 0, done.stderr
@@ -259,12 +259,12 @@ def test_a_client_generated_from_the_protos_alone_labels_a_query(live: Live,
         assert clip["sha256"] == clip["advertised"] == meta.sha256
         assert clip["true_return"] is False
     assert out["label"] == {"seq": out["label"]["seq"], "choice": "CHOICE_RIGHT",
-                            "labeller": "alice", "duplicate": False}
+                            "labeler": "alice", "duplicate": False}
     assert out["again_duplicate"] is True and out["again_seq"] == out["label"]["seq"]
-    assert out["identity"] == ["alice", "ROLE_LABELLER"]
+    assert out["identity"] == ["alice", "ROLE_LABELER"]
 
     [record] = live.store.comparisons()
-    assert (record.seq, record.query_id, record.request_id, record.choice, record.labeller,
+    assert (record.seq, record.query_id, record.request_id, record.choice, record.labeler,
             record.source) == (out["label"]["seq"], query.id, out["request_id"], Choice.RIGHT,
                                "alice", "human")
     assert live.queue.get(query.id) is None
@@ -293,7 +293,7 @@ def test_reflection_can_be_turned_off(tmp_path: Path) -> None:
                 response_deserializer=labeling_pb2.GetIdentityResponse.FromString)(
                     labeling_pb2.GetIdentityRequest(), metadata=metadata(ORACLE),
                     timeout=TIMEOUT)
-            assert who.labeller_id == "oracle"
+            assert who.labeler_id == "oracle"
     finally:
         server.host.stop(grace=0.5)
         server.queue.close()

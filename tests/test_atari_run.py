@@ -1,5 +1,5 @@
 """A short Atari run in local mode: the paper's Pong preset with the in-process oracle goes
-through pretraining, labelling and A2C on the learned reward, and writes its run directory.
+through pretraining, labeling and A2C on the learned reward, and writes its run directory.
 Too short to learn; tests/test_a2c.py shows A2C learning, tests/test_atari_wrappers.py the
 env. The steps are few, the stack (16 envs, CNN policy, reward CNN) is the paper's."""
 

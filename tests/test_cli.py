@@ -130,7 +130,7 @@ def test_train_with_three_local_workers(tmp_path: Path) -> None:
     ([], ["oracle needs --target HOST:PORT and --token TOKEN"]),
     (["--run-dir", "nope"], ["nope has no usable services.json", "--feedback human"]),
     (["--target", "127.0.0.1:1", "--token", "t" * 20, "--gone-after", "1"],
-     ["no labelling service answered within 1 s"]),
+     ["no labeling service answered within 1 s"]),
 ])
 def test_oracle_bad_input_is_one_line(tmp_path: Path, args: list[str],
                                       fragments: list[str]) -> None:

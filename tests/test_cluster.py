@@ -3,10 +3,10 @@ its own `ray start` (separate raylets with their own resources), and `prefdist t
 --address` joining it from outside as a user would.
 
 * A run spreads its env workers over both nodes, keeps the learner, the reward model and the
-  labelling services on the head, and an external oracle client labels through them.
+  labeling services on the head, and an external oracle client labels through them.
 * A worker node lost mid-run: the run goes on with the workers left, takes the lost one
   back when a new node brings capacity, and completes.
-* A cluster without what a run asks for (CPUs, a GPU), or a labelling port already taken on
+* A cluster without what a run asks for (CPUs, a GPU), or a labeling port already taken on
   the head, is refused with one line naming it, before anything is written.
 
 Nodes are found and removed through their raylets' command lines (``--node_id``); nothing
@@ -178,12 +178,12 @@ def test_run_spreads_workers_over_nodes_and_serves_an_external_oracle_from_the_h
     assert sorted(summary["worker_nodes"]) == sorted(two_nodes.nodes.values())
     head = two_nodes.nodes["head"]
     assert summary["role_nodes"] == {"driver": head, "learner": head, "reward_model": head}
-    labelled = json.loads(oracle_out.strip().splitlines()[-1])
+    labeled = json.loads(oracle_out.strip().splitlines()[-1])
     # Every label came over gRPC from the oracle client and was stored (the last may land
     # after the run's last metrics row).
-    assert labelled["labels"] >= summary["labels"] >= 5
+    assert labeled["labels"] >= summary["labels"] >= 5
     with LabelStore(run_dir / "labels.sqlite") as store:
-        assert store.comparison_count() == labelled["labels"]
+        assert store.comparison_count() == labeled["labels"]
         assert {r.source for r in store.comparisons()} == {"oracle"}
 
 
@@ -226,7 +226,7 @@ def test_a_cluster_without_the_resources_asked_for_is_refused_naming_them(
     assert not run_dir.exists()  # refused before anything was written
 
 
-def test_a_labelling_port_taken_on_the_head_is_refused(two_nodes: RayCluster,
+def test_a_labeling_port_taken_on_the_head_is_refused(two_nodes: RayCluster,
                                                        tmp_path: Path) -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))

@@ -169,7 +169,7 @@ def test_configs_run_the_image_and_start_ray_alike() -> None:
     assert build in DOCKERFILE.read_text()
 
 
-def test_labelling_and_dashboard_ports_stay_closed() -> None:
+def test_labeling_and_dashboard_ports_stay_closed() -> None:
     """Only SSH is open to the world on AWS (the README's tunnels and TLS option rely on
     it); the local provider has no firewall, so its dashboard stays on localhost."""
     from prefdist.runtime.config import DEFAULT_LISTEN
@@ -313,13 +313,13 @@ def test_readme_prefdist_commands_parse() -> None:
         override(RunConfig(), getattr(args, "set", []))
 
 
-def test_readme_labeller_options_exist() -> None:
-    source = (ROOT / "tools" / "labeller" / "serve.py").read_text()
+def test_readme_labeler_options_exist() -> None:
+    source = (ROOT / "tools" / "labeler" / "serve.py").read_text()
     seen = commands(README.read_text(), "serve.py")
     assert seen
     for argv in seen:
         for flag in (w.split("=", 1)[0] for w in argv if w.startswith("--")):
-            assert f'"{flag}"' in source, f"tools/labeller/serve.py has no {flag} ({argv})"
+            assert f'"{flag}"' in source, f"tools/labeler/serve.py has no {flag} ({argv})"
 
 
 def test_readme_ray_commands_parse() -> None:

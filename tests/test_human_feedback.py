@@ -1,7 +1,7 @@
-"""End to end over the public API: `prefdist train --feedback human` serves the labelling
+"""End to end over the public API: `prefdist train --feedback human` serves the labeling
 service, and `prefdist oracle` — the synthetic oracle as an external gRPC client — labels its
 queries. It must learn the quick preset as well as the in-process oracle on the same budget;
-and a labeller-role client labels the clips a human-feedback run renders."""
+and a labeler-role client labels the clips a human-feedback run renders."""
 
 from __future__ import annotations
 
@@ -133,8 +133,8 @@ def label_one(stub, md, n: int) -> int:
     return 1
 
 
-def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) -> None:
-    """The human path without the oracle: a labeller-role token leases queries whose clips
+def test_a_labeler_labels_rendered_clips_of_a_running_training(tmp_path: Path) -> None:
+    """The human path without the oracle: a labeler-role token leases queries whose clips
     the run rendered, fetches both WebM clips, and answers; RL starts once it has."""
     import threading
 
@@ -146,7 +146,7 @@ def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) 
 
     tokens = tmp_path / "tokens.json"
     tokens.write_text(json.dumps({"tokens": [
-        {"token": "h" * 32, "labeller": "hana", "role": "labeller"}]}))
+        {"token": "h" * 32, "labeler": "hana", "role": "labeler"}]}))
     config = RunConfig(task="pendulum", feedback="human", steps=6000, labels=12,
                        listen="127.0.0.1:0", tokens_file=str(tokens), pretrain_epochs=5,
                        clip_size="160x120", clip_fps=10.0)
@@ -179,4 +179,4 @@ def test_a_labeller_labels_rendered_clips_of_a_running_training(tmp_path: Path) 
         records = store.comparisons()
     # At least the initial queries; a submit cut short by the run's end may still be stored.
     assert answered >= 3 and answered <= len(records) <= answered + 1
-    assert {(r.labeller, r.source) for r in records} == {("hana", "human")}
+    assert {(r.labeler, r.source) for r in records} == {("hana", "human")}

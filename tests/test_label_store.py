@@ -66,7 +66,7 @@ def label(**overrides: Any) -> dict[str, Any]:
         "left_id": "seg-0",
         "right_id": "seg-1",
         "choice": Choice.LEFT,
-        "labeller": "alice",
+        "labeler": "alice",
         "source": "human",
         "request_id": "req-1",
     }
@@ -79,7 +79,7 @@ def snapshot(s: LabelStore) -> tuple[Any, ...]:
         s.segment_count(),
         s.comparison_count(),
         s.comparisons(),
-        s.counts_by_labeller(),
+        s.counts_by_labeler(),
     )
 
 
@@ -177,7 +177,7 @@ def test_add_comparison_returns_the_stored_record(store: LabelStore) -> None:
     assert isinstance(record, ComparisonRecord)
     assert (record.left_id, record.right_id, record.choice) == ("seg-0", "seg-1", Choice.LEFT)
     assert record.mu == (1.0, 0.0)
-    assert (record.labeller, record.source, record.query_id) == ("alice", "human", "q-1")
+    assert (record.labeler, record.source, record.query_id) == ("alice", "human", "q-1")
     assert store.get_comparison_by_request("req-1") == record
     assert store.get_comparison_by_request("other") is None
     assert store.comparisons() == [record]
@@ -188,12 +188,12 @@ def test_repeated_request_id_returns_the_original_and_adds_nothing(store: LabelS
     assert created
     # A retry, even one whose other fields differ, gets the first answer back.
     again, created_again = store.add_comparison(
-        **label(choice=Choice.RIGHT, labeller="bob", left_id="seg-2", right_id="seg-3")
+        **label(choice=Choice.RIGHT, labeler="bob", left_id="seg-2", right_id="seg-3")
     )
     assert not created_again
     assert again == first
     assert store.comparison_count() == 1
-    assert store.counts_by_labeller() == {"alice": 1}
+    assert store.counts_by_labeler() == {"alice": 1}
 
 
 def test_tie_is_half_half_and_soft_labels_are_kept(store: LabelStore) -> None:
@@ -214,7 +214,7 @@ def test_incomparable_is_stored_without_mu_and_can_be_left_out(store: LabelStore
     assert [r.request_id for r in store.comparisons(include_incomparable=False)] == ["a", "c"]
     assert store.comparison_count() == 3
     assert store.comparison_count(include_incomparable=False) == 2
-    assert store.counts_by_labeller() == {"alice": 3}
+    assert store.counts_by_labeler() == {"alice": 3}
 
 
 BAD_INPUTS = [
@@ -224,7 +224,7 @@ BAD_INPUTS = [
     ),
     pytest.param({"right_id": "seg-0"}, ValueError, "same segment 'seg-0'", id="left-is-right"),
     pytest.param({"request_id": ""}, ValueError, "request_id", id="empty-request-id"),
-    pytest.param({"labeller": ""}, ValueError, "labeller", id="empty-labeller"),
+    pytest.param({"labeler": ""}, ValueError, "labeler", id="empty-labeler"),
     pytest.param({"source": ""}, ValueError, "source", id="empty-source"),
     pytest.param({"choice": 1}, ValueError, "choice must be a Choice", id="choice-int"),
     pytest.param({"choice": "LEFT"}, ValueError, "choice must be a Choice", id="choice-str"),
@@ -295,8 +295,8 @@ def test_add_comparisons_names_unknown_and_missing_fields(store: LabelStore) -> 
     with pytest.raises(ValueError, match=r"#0.*unknown field.*'colour'"):
         store.add_comparisons([{**label(), "colour": "red"}])
     incomplete = label()
-    del incomplete["labeller"]
-    with pytest.raises(ValueError, match=r"#0.*missing field.*'labeller'"):
+    del incomplete["labeler"]
+    with pytest.raises(ValueError, match=r"#0.*missing field.*'labeler'"):
         store.add_comparisons([incomplete])
     assert store.comparison_count() == 0
 
@@ -318,15 +318,15 @@ def test_comparisons_since_seq_and_limit_recent(store: LabelStore) -> None:
         store.comparisons(limit_recent=-1)
 
 
-def test_counts_by_labeller(store: LabelStore) -> None:
+def test_counts_by_labeler(store: LabelStore) -> None:
     store.add_comparisons(
         [
-            label(request_id="1", labeller="alice"),
-            label(request_id="2", labeller="bob"),
-            label(request_id="3", labeller="bob", choice=Choice.INCOMPARABLE),
+            label(request_id="1", labeler="alice"),
+            label(request_id="2", labeler="bob"),
+            label(request_id="3", labeler="bob", choice=Choice.INCOMPARABLE),
         ]
     )
-    assert store.counts_by_labeller() == {"alice": 1, "bob": 2}
+    assert store.counts_by_labeler() == {"alice": 1, "bob": 2}
 
 
 def test_concurrent_writers_from_threads(store: LabelStore) -> None:
@@ -335,7 +335,7 @@ def test_concurrent_writers_from_threads(store: LabelStore) -> None:
     def work(t: int) -> None:
         try:
             for i in range(25):
-                store.add_comparison(**label(request_id=f"t{t}-{i % 20}", labeller=f"l{t}"))
+                store.add_comparison(**label(request_id=f"t{t}-{i % 20}", labeler=f"l{t}"))
                 store.comparisons(limit_recent=5)
         except BaseException as e:
             errors.append(e)
@@ -347,7 +347,7 @@ def test_concurrent_writers_from_threads(store: LabelStore) -> None:
         th.join(timeout=30)
     assert not errors
     assert store.comparison_count() == 80
-    assert store.counts_by_labeller() == {f"l{t}": 20 for t in range(4)}
+    assert store.counts_by_labeler() == {f"l{t}": 20 for t in range(4)}
 
 
 # ---------------------------------------------------------------------- meta and reopening
@@ -449,7 +449,7 @@ _WRITER = textwrap.dedent(
         store.put_segments(segs)
         store.add_comparison(
             left_id=segs[0].id, right_id=segs[1].id, choice=choices[i % 4],
-            labeller="crash", source="oracle", request_id=f"req-{i}",
+            labeler="crash", source="oracle", request_id=f"req-{i}",
         )
         # Acknowledge only after add_comparison returned, as a gRPC handler would.
         print(f"req-{i}", flush=True)

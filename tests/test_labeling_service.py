@@ -53,9 +53,9 @@ CAROL = "carol-token-0123456789a"
 ADMIN = "admin-token-0123456789a"
 TOKENS = TokenTable({
     ORACLE: Identity("oracle", Role.ORACLE),
-    ALICE: Identity("alice", Role.LABELLER),
-    BOB: Identity("bob", Role.LABELLER),
-    CAROL: Identity("carol", Role.LABELLER),
+    ALICE: Identity("alice", Role.LABELER),
+    BOB: Identity("bob", Role.LABELER),
+    CAROL: Identity("carol", Role.LABELER),
     ADMIN: Identity("root", Role.ADMIN),
 })
 TASK = TaskDescription("pendulum", "Pendulum-v1", "Prefer the clip where the pole stays up.")
@@ -181,7 +181,7 @@ def refused(server: Server, code: grpc.StatusCode, call: Callable[[], Any],
     if match is not None:
         assert re.search(match, error.details() or ""), error.details()
     who = server.stub.GetIdentity(pb.GetIdentityRequest(), metadata=md(ORACLE), timeout=TIMEOUT)
-    assert who.labeller_id == "oracle"
+    assert who.labeler_id == "oracle"
     assert snapshot(server.store) == before
     return error
 
@@ -232,7 +232,7 @@ def test_every_rpc_refuses_bad_credentials(srv: Server) -> None:
 def test_bearer_scheme_is_case_insensitive(srv: Server) -> None:
     who = srv.stub.GetIdentity(pb.GetIdentityRequest(),
                                metadata=(("authorization", f"bearer {BOB}"),), timeout=TIMEOUT)
-    assert (who.labeller_id, who.role) == ("bob", pb.ROLE_LABELLER)
+    assert (who.labeler_id, who.role) == ("bob", pb.ROLE_LABELER)
 
 
 @pytest.mark.parametrize("token", [ALICE, ORACLE])
@@ -243,12 +243,12 @@ def test_list_labels_needs_the_admin_role(srv: Server, token: str) -> None:
 
 
 def test_get_identity_maps_each_token_to_its_identity(srv: Server) -> None:
-    expected = {ORACLE: ("oracle", pb.ROLE_ORACLE), ALICE: ("alice", pb.ROLE_LABELLER),
-                BOB: ("bob", pb.ROLE_LABELLER), ADMIN: ("root", pb.ROLE_ADMIN)}
+    expected = {ORACLE: ("oracle", pb.ROLE_ORACLE), ALICE: ("alice", pb.ROLE_LABELER),
+                BOB: ("bob", pb.ROLE_LABELER), ADMIN: ("root", pb.ROLE_ADMIN)}
     for token, (name, role) in expected.items():
         who = srv.stub.GetIdentity(pb.GetIdentityRequest(), metadata=md(token),
                                    timeout=TIMEOUT)
-        assert (who.labeller_id, who.role) == (name, role)
+        assert (who.labeler_id, who.role) == (name, role)
 
 
 # -- LeaseQuery ------------------------------------------------------------------------------
@@ -299,7 +299,7 @@ def test_true_returns_go_to_oracle_callers_only(srv: Server) -> None:
         assert not wire.HasField("true_return")
 
 
-def test_labellers_are_offered_only_queries_with_rendered_clips(srv: Server) -> None:
+def test_labelers_are_offered_only_queries_with_rendered_clips(srv: Server) -> None:
     unready = srv.offer(ready=False)
     ready = srv.offer()
     assert srv.lease(ALICE).query.query_id == ready.id
@@ -382,7 +382,7 @@ def test_negative_wait_is_invalid(srv: Server) -> None:
     assert srv.lease(ALICE).HasField("query")
 
 
-def test_a_run_without_clips_refuses_labellers_and_serves_the_oracle(
+def test_a_run_without_clips_refuses_labelers_and_serves_the_oracle(
         make_server: Callable[..., Server]) -> None:
     server = make_server(clips=False)
     query = server.offer()
@@ -399,7 +399,7 @@ def test_a_run_without_clips_refuses_labellers_and_serves_the_oracle(
     refused(server, grpc.StatusCode.NOT_FOUND, lambda: server.get_clip(ORACLE, "clip-L1"))
     label = server.submit(ORACLE, query.id, pb.CHOICE_RIGHT).label
     assert server.store.comparisons()[0].source == "oracle"
-    assert label.labeller_id == "oracle"
+    assert label.labeler_id == "oracle"
 
 
 # -- GetClip ---------------------------------------------------------------------------------
@@ -466,12 +466,12 @@ def test_submit_stores_the_label_durably_with_the_callers_identity(srv: Server) 
     got = srv.submit(ALICE, q.query_id, pb.CHOICE_TIE, request_id)
     assert not got.duplicate
     label = got.label
-    assert (label.query_id, label.request_id, label.choice, label.labeller_id,
+    assert (label.query_id, label.request_id, label.choice, label.labeler_id,
             label.left_segment_id, label.right_segment_id) == (
         query.id, request_id, pb.CHOICE_TIE, "alice", query.left_id, query.right_id)
     assert label.seq >= 1 and t0 - 1 < label.created_at.ToNanoseconds() / 1e9 < time.time() + 1
     [record] = srv.store.comparisons()
-    assert (record.seq, record.query_id, record.request_id, record.choice, record.labeller,
+    assert (record.seq, record.query_id, record.request_id, record.choice, record.labeler,
             record.source) == (label.seq, query.id, request_id, Choice.TIE, "alice", "human")
     assert srv.queue.get(query.id) is None  # no longer pending
     assert srv.stats(ALICE).pending == 0
@@ -543,15 +543,15 @@ def test_a_conflicting_second_label_already_exists(srv: Server) -> None:
     q = srv.lease(ALICE).query
     srv.submit(ALICE, q.query_id, pb.CHOICE_LEFT, "a-1")
     refused(srv, grpc.StatusCode.ALREADY_EXISTS,
-            lambda: srv.submit(BOB, q.query_id, pb.CHOICE_RIGHT, "b-1"), "already labelled")
+            lambda: srv.submit(BOB, q.query_id, pb.CHOICE_RIGHT, "b-1"), "already labeled")
     refused(srv, grpc.StatusCode.ALREADY_EXISTS,
-            lambda: srv.submit(ALICE, q.query_id, pb.CHOICE_RIGHT, "a-2"), "already labelled")
+            lambda: srv.submit(ALICE, q.query_id, pb.CHOICE_RIGHT, "a-2"), "already labeled")
     # Neither refusal consumed its request id.
     srv.offer()
     assert not srv.submit(BOB, srv.lease(BOB).query.query_id, request_id="b-1").duplicate
 
 
-def test_reusing_another_labellers_request_id_is_refused(srv: Server) -> None:
+def test_reusing_another_labelers_request_id_is_refused(srv: Server) -> None:
     srv.offer()
     srv.offer()
     q1 = srv.lease(ALICE).query
@@ -561,13 +561,13 @@ def test_reusing_another_labellers_request_id_is_refused(srv: Server) -> None:
     # project's brief) answer ALREADY_EXISTS: see the report.
     error = refused(srv, grpc.StatusCode.ALREADY_EXISTS,
                     lambda: srv.submit(BOB, q2.query_id, pb.CHOICE_RIGHT, "shared-id"),
-                    "another labeller")
-    assert "alice" not in (error.details() or "")  # no other labeller's identity leaks
+                    "another labeler")
+    assert "alice" not in (error.details() or "")  # no other labeler's identity leaks
     # bob's lease and query are untouched: a fresh id goes through.
     assert not srv.submit(BOB, q2.query_id, pb.CHOICE_RIGHT, "bob-own").duplicate
 
 
-def test_submit_to_a_query_another_labeller_holds_is_refused(srv: Server) -> None:
+def test_submit_to_a_query_another_labeler_holds_is_refused(srv: Server) -> None:
     srv.offer()
     q = srv.lease(ALICE).query
     refused(srv, grpc.StatusCode.FAILED_PRECONDITION,
@@ -580,7 +580,7 @@ def test_submit_to_a_query_another_labeller_holds_is_refused(srv: Server) -> Non
 def test_submit_without_a_lease_is_accepted_when_nobody_holds_it(srv: Server) -> None:
     query = srv.offer()
     assert not srv.submit(BOB, query.id, pb.CHOICE_LEFT).duplicate
-    assert srv.store.comparisons()[0].labeller == "bob"
+    assert srv.store.comparisons()[0].labeler == "bob"
 
 
 def test_oversize_message_is_resource_exhausted(make_server: Callable[..., Server]) -> None:
@@ -666,7 +666,7 @@ def test_an_expired_lease_returns_the_query_and_its_old_label_is_accepted(
     time.sleep(0.4)
     # Expired and not reassigned: alice's late label is still taken.
     assert not server.submit(ALICE, query.id, pb.CHOICE_LEFT).duplicate
-    assert server.store.comparisons()[0].labeller == "alice"
+    assert server.store.comparisons()[0].labeler == "alice"
 
 
 def test_an_expired_lease_that_was_reassigned_refuses_the_old_holder(
@@ -686,9 +686,9 @@ def test_release_lease(srv: Server) -> None:
     query = srv.offer()
     other = srv.offer()
     srv.lease(ALICE)
-    assert srv.stats(ALICE).labellers[0].leased == 1
+    assert srv.stats(ALICE).labelers[0].leased == 1
     refused(srv, grpc.StatusCode.FAILED_PRECONDITION, lambda: srv.release(BOB, query.id),
-            "another labeller")
+            "another labeler")
     refused(srv, grpc.StatusCode.NOT_FOUND, lambda: srv.release(ALICE, "no-such-query"))
     refused(srv, grpc.StatusCode.INVALID_ARGUMENT, lambda: srv.release(ALICE, ""), "query_id")
     assert not srv.release(ALICE, other.id).released  # not held by anyone: a no-op
@@ -700,7 +700,7 @@ def test_release_lease(srv: Server) -> None:
             "not pending")
 
 
-def test_overlapping_labels_take_two_labellers_and_refuse_a_third(
+def test_overlapping_labels_take_two_labelers_and_refuse_a_third(
         make_server: Callable[..., Server]) -> None:
     server = make_server(labels_per_query=2)
     query = server.offer()
@@ -715,10 +715,10 @@ def test_overlapping_labels_take_two_labellers_and_refuse_a_third(
     assert not server.lease(CAROL).HasField("query")
     refused(server, grpc.StatusCode.ALREADY_EXISTS,
             lambda: server.submit(CAROL, query.id, pb.CHOICE_RIGHT))
-    assert [(r.labeller, r.query_id) for r in server.store.comparisons()] == [
+    assert [(r.labeler, r.query_id) for r in server.store.comparisons()] == [
         ("alice", query.id), ("bob", query.id)]
     stats = server.stats(ADMIN)
-    assert (stats.labels_per_query, stats.labelled, stats.pending) == (2, 2, 0)
+    assert (stats.labels_per_query, stats.labeled, stats.pending) == (2, 2, 0)
     assert stats.agreement == 1.0
 
 
@@ -781,17 +781,17 @@ def test_statistics_show_the_callers_own_counts_and_everyones_to_admins(srv: Ser
         srv.submit(token, srv.lease(token).query.query_id)
     srv.lease(BOB)  # bob holds one live lease
     alice = srv.stats(ALICE)
-    assert (alice.pending, alice.leased, alice.labelled, alice.offered) == (1, 1, 3, 4)
+    assert (alice.pending, alice.leased, alice.labeled, alice.offered) == (1, 1, 3, 4)
     assert alice.labels_per_query == 1 and alice.labels_per_second > 0
-    assert [(s.labeller_id, s.labels, s.leased) for s in alice.labellers] == [("alice", 2, 0)]
+    assert [(s.labeler_id, s.labels, s.leased) for s in alice.labelers] == [("alice", 2, 0)]
     bob = srv.stats(BOB)
-    assert [(s.labeller_id, s.labels, s.leased) for s in bob.labellers] == [("bob", 1, 1)]
+    assert [(s.labeler_id, s.labels, s.leased) for s in bob.labelers] == [("bob", 1, 1)]
     oracle = srv.stats(ORACLE)
-    assert [(s.labeller_id, s.labels, s.leased) for s in oracle.labellers] == [("oracle", 0, 0)]
+    assert [(s.labeler_id, s.labels, s.leased) for s in oracle.labelers] == [("oracle", 0, 0)]
     admin = srv.stats(ADMIN)
-    assert [(s.labeller_id, s.labels, s.leased) for s in admin.labellers] == [
+    assert [(s.labeler_id, s.labels, s.leased) for s in admin.labelers] == [
         ("alice", 2, 0), ("bob", 1, 1)]
-    assert (admin.pending, admin.leased, admin.labelled, admin.offered) == (1, 1, 3, 4)
+    assert (admin.pending, admin.leased, admin.labeled, admin.offered) == (1, 1, 3, 4)
 
 
 def test_list_labels_pages_in_commit_order(srv: Server) -> None:
@@ -820,7 +820,7 @@ def test_list_labels_pages_in_commit_order(srv: Server) -> None:
     assert [label.request_id for label in seen] == ids
     seqs = [label.seq for label in seen]
     assert seqs == sorted(seqs) and len(set(seqs)) == 5
-    assert all(label.labeller_id == "oracle" for label in seen)
+    assert all(label.labeler_id == "oracle" for label in seen)
     everything = page(0, 0)  # 0: the default page size (100)
     assert list(everything.labels) == seen and everything.next_after_seq == seqs[-1]
     assert len(page(0, 1000).labels) == 5
@@ -920,13 +920,13 @@ def test_tls_serves_verified_clients_and_refuses_plaintext(
         with grpc.secure_channel(target, credentials) as channel:
             stub = pb_grpc.LabelingServiceStub(channel)
             who = stub.GetIdentity(pb.GetIdentityRequest(), metadata=md(ALICE), timeout=TIMEOUT)
-            assert who.labeller_id == "alice"
+            assert who.labeler_id == "alice"
     with grpc.secure_channel(server.host.address, credentials) as channel:
         stub = pb_grpc.LabelingServiceStub(channel)
         q = stub.LeaseQuery(pb.LeaseQueryRequest(), metadata=md(ALICE), timeout=TIMEOUT).query
         assert stub.SubmitLabel(pb.SubmitLabelRequest(query_id=q.query_id, choice=pb.CHOICE_LEFT,
                                                       request_id="tls"),
-                                metadata=md(ALICE), timeout=TIMEOUT).label.labeller_id == "alice"
+                                metadata=md(ALICE), timeout=TIMEOUT).label.labeler_id == "alice"
     # The plaintext fixture channel cannot talk to a TLS server.
     with pytest.raises(grpc.RpcError) as info:
         server.stub.GetIdentity(pb.GetIdentityRequest(), metadata=md(ALICE), timeout=3)
@@ -1016,12 +1016,12 @@ def write_tokens(path: Path, entries: Any) -> Path:
 
 def test_token_table_from_file(tmp_path: Path) -> None:
     path = write_tokens(tmp_path / "tokens.json", [
-        {"token": T1, "labeller": "alice", "role": "labeller"},
-        {"token": T2, "labeller": "boss", "role": "ADMIN"},
+        {"token": T1, "labeler": "alice", "role": "labeler"},
+        {"token": T2, "labeler": "boss", "role": "ADMIN"},
     ])
     table = TokenTable.from_file(path)
     assert len(table) == 2
-    assert table.identify(T1) == Identity("alice", Role.LABELLER)
+    assert table.identify(T1) == Identity("alice", Role.LABELER)
     assert table.identify(T2) == Identity("boss", Role.ADMIN)
     assert table.identify("c" * 32) is None
     assert table.identify(T1[:-1]) is None
@@ -1031,20 +1031,20 @@ def test_token_table_from_file(tmp_path: Path) -> None:
     ("{not json", "not readable JSON"),
     ("[]", "must hold"),
     ('{"tokens": {}}', "must hold"),
-    (json.dumps({"tokens": [{"token": T1, "labeller": "alice"}]}), "entry 0: needs exactly"),
-    (json.dumps({"tokens": [{"token": T1, "labeller": "a", "role": "labeller", "x": 1}]}),
+    (json.dumps({"tokens": [{"token": T1, "labeler": "alice"}]}), "entry 0: needs exactly"),
+    (json.dumps({"tokens": [{"token": T1, "labeler": "a", "role": "labeler", "x": 1}]}),
      "entry 0: needs exactly"),
     (json.dumps({"tokens": ["just-a-token"]}), "entry 0: needs exactly"),
-    (json.dumps({"tokens": [{"token": T1, "labeller": "alice", "role": "boss"}]}),
+    (json.dumps({"tokens": [{"token": T1, "labeler": "alice", "role": "boss"}]}),
      "entry 0: role must be"),
-    (json.dumps({"tokens": [{"token": T1, "labeller": "", "role": "labeller"}]}),
-     "entry 0: labeller must be"),
-    (json.dumps({"tokens": [{"token": "short", "labeller": "alice", "role": "labeller"}]}),
+    (json.dumps({"tokens": [{"token": T1, "labeler": "", "role": "labeler"}]}),
+     "entry 0: labeler must be"),
+    (json.dumps({"tokens": [{"token": "short", "labeler": "alice", "role": "labeler"}]}),
      f"at least {MIN_TOKEN_LENGTH} characters"),
-    (json.dumps({"tokens": [{"token": 12345678901234567890, "labeller": "alice",
-                             "role": "labeller"}]}), "must be a string"),
-    (json.dumps({"tokens": [{"token": T1, "labeller": "alice", "role": "labeller"},
-                            {"token": T1, "labeller": "bob", "role": "oracle"}]}),
+    (json.dumps({"tokens": [{"token": 12345678901234567890, "labeler": "alice",
+                             "role": "labeler"}]}), "must be a string"),
+    (json.dumps({"tokens": [{"token": T1, "labeler": "alice", "role": "labeler"},
+                            {"token": T1, "labeler": "bob", "role": "oracle"}]}),
      "entry 1: the same token is given twice"),
     (json.dumps({"tokens": []}), "empty"),
 ])
@@ -1063,26 +1063,26 @@ def test_a_missing_token_file_is_a_value_error(tmp_path: Path) -> None:
 
 
 def test_token_table_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
-    table = TokenTable.from_env(f"alice:labeller:{T1}, oracle:oracle:{T2},")
-    assert table.identify(T1) == Identity("alice", Role.LABELLER)
+    table = TokenTable.from_env(f"alice:labeler:{T1}, oracle:oracle:{T2},")
+    assert table.identify(T1) == Identity("alice", Role.LABELER)
     assert table.identify(T2) == Identity("oracle", Role.ORACLE)
     monkeypatch.setenv(TOKENS_ENV, f"me:admin:{T1}")
     assert TokenTable.from_env().identify(T1) == Identity("me", Role.ADMIN)
     # A token may itself hold colons: only the first two separate fields.
     colon = "x:y:" + "z" * 20
-    assert TokenTable.from_env(f"bob:labeller:{colon}").identify(colon) == Identity(
-        "bob", Role.LABELLER)
+    assert TokenTable.from_env(f"bob:labeler:{colon}").identify(colon) == Identity(
+        "bob", Role.LABELER)
 
 
 @pytest.mark.parametrize(("value", "match"), [
     ("", "holds no tokens"),
     (" , ", "holds no tokens"),
-    (f"alice:{T1}", "entry 0: expected labeller:role:token"),
-    (f"alice:labeller:{T1},bob", "entry 1: expected labeller:role:token"),
+    (f"alice:{T1}", "entry 0: expected labeler:role:token"),
+    (f"alice:labeler:{T1},bob", "entry 1: expected labeler:role:token"),
     (f"alice:boss:{T1}", "entry 0: role must be"),
-    (f":labeller:{T1}", "entry 0: labeller must be"),
-    ("alice:labeller:short", f"at least {MIN_TOKEN_LENGTH} characters"),
-    (f"alice:labeller:{T1},bob:oracle:{T1}", "entry 1: the same token is given twice"),
+    (f":labeler:{T1}", "entry 0: labeler must be"),
+    ("alice:labeler:short", f"at least {MIN_TOKEN_LENGTH} characters"),
+    (f"alice:labeler:{T1},bob:oracle:{T1}", "entry 1: the same token is given twice"),
 ])
 def test_token_env_errors(value: str, match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -1097,7 +1097,7 @@ def test_token_env_default_is_the_environment_variable(monkeypatch: pytest.Monke
 
 def test_tokens_with_spaces_are_refused() -> None:
     with pytest.raises(ValueError, match="spaces or commas"):
-        TokenTable({"a" * 10 + " " + "b" * 10: Identity("alice", Role.LABELLER)})
+        TokenTable({"a" * 10 + " " + "b" * 10: Identity("alice", Role.LABELER)})
 
 
 def test_generate_tokens_writes_an_owner_only_file_and_is_stable(tmp_path: Path) -> None:
@@ -1112,8 +1112,8 @@ def test_generate_tokens_writes_an_owner_only_file_and_is_stable(tmp_path: Path)
     assert table.identify(tokens["oracle"]) == Identity("oracle", Role.ORACLE)
     content = path.read_bytes()
     assert generate_tokens(path) == tokens  # a resumed run keeps its tokens
-    assert generate_tokens(path, [Identity("someone", Role.LABELLER)]) == tokens
+    assert generate_tokens(path, [Identity("someone", Role.LABELER)]) == tokens
     assert path.read_bytes() == content
-    custom = generate_tokens(tmp_path / "custom.json", [Identity("alice", Role.LABELLER)])
+    custom = generate_tokens(tmp_path / "custom.json", [Identity("alice", Role.LABELER)])
     assert TokenTable.from_file(tmp_path / "custom.json").identify(custom["alice"]) == Identity(
-        "alice", Role.LABELLER)
+        "alice", Role.LABELER)

@@ -1,4 +1,4 @@
-"""The synthetic oracle: which segment it prefers, and how its labeller noise behaves."""
+"""The synthetic oracle: which segment it prefers, and how its labeler noise behaves."""
 
 from __future__ import annotations
 

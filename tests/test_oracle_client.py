@@ -21,7 +21,7 @@ from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.oracle_client import OracleClientError, run_oracle
 from prefdist.services.server import ServiceHost
 
-ORACLE, LABELLER = "o" * 32, "l" * 32
+ORACLE, LABELER = "o" * 32, "l" * 32
 
 
 @pytest.fixture
@@ -29,7 +29,7 @@ def served(tmp_path: Path):
     store = LabelStore(tmp_path / "labels.sqlite")
     queue = QueryQueue(store)
     tokens = TokenTable({ORACLE: Identity("bot", Role.ORACLE),
-                         LABELLER: Identity("alice", Role.LABELLER)})
+                         LABELER: Identity("alice", Role.LABELER)})
     host = ServiceHost([LabelingServicer(queue, tokens, TaskDescription("t", "T-v0", "x"))])
     channel = grpc.insecure_channel(host.address)
     yield queue, store, channel, host
@@ -51,14 +51,14 @@ def test_oracle_client_labels_by_true_return(served) -> None:
     got = {r.left_id: r for r in store.comparisons()}
     for i, (a, b) in enumerate(returns):
         record = got[f"l{i}"]
-        assert record.labeller == "bot" and record.source == "oracle"
+        assert record.labeler == "bot" and record.source == "oracle"
         assert record.choice == (Choice.LEFT if a > b else Choice.RIGHT)
 
 
-def test_oracle_client_refuses_a_labeller_token_and_an_unknown_one(served) -> None:
+def test_oracle_client_refuses_a_labeler_token_and_an_unknown_one(served) -> None:
     _, store, channel, _ = served
     with pytest.raises(OracleClientError, match="needs an oracle-role token"):
-        run_oracle(channel, LABELLER, SyntheticOracle(), max_labels=1)
+        run_oracle(channel, LABELER, SyntheticOracle(), max_labels=1)
     with pytest.raises(OracleClientError, match="refused this token"):
         run_oracle(channel, "x" * 32, SyntheticOracle(), max_labels=1)
     assert store.comparison_count() == 0

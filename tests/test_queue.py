@@ -12,7 +12,7 @@ from fakes import fake_segment
 from prefdist.core.types import Choice
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import (
-    AlreadyLabelled,
+    AlreadyLabeled,
     LeasedToOther,
     QueryNotFound,
     QueryQueue,
@@ -38,12 +38,12 @@ def make_queue(store: LabelStore, **kwargs) -> QueryQueue:
     return QueryQueue(store, **kwargs)
 
 
-def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(store: LabelStore) -> None:
+def test_queue_leases_to_one_labeler_and_reoffers_after_expiry(store: LabelStore) -> None:
     clock = Clock()
     got = []
     queue = make_queue(store, lease_seconds=10, on_label=got.append, clock=clock)
     q = queue.offer(fake_segment("a"), fake_segment("b"))
-    assert store.has_segment("a") and store.has_segment("b")  # durable before labelling
+    assert store.has_segment("a") and store.has_segment("b")  # durable before labeling
     lease = queue.lease("alice")
     assert lease is not None and lease.query == q and lease.expires_at == 10
     assert queue.lease("bob") is None  # leased to alice
@@ -58,7 +58,7 @@ def test_queue_leases_to_one_labeller_and_reoffers_after_expiry(store: LabelStor
     again = queue.submit_async(q.id, Choice.LEFT, "bob", "r2", "human").result()
     assert again.record == rec and again.duplicate
     assert store.comparison_count() == 1 and len(got) == 1
-    with pytest.raises(AlreadyLabelled):  # answered, under another request id
+    with pytest.raises(AlreadyLabeled):  # answered, under another request id
         queue.submit(q.id, Choice.LEFT, "carol", "r3", "human")
     with pytest.raises(QueryNotFound, match="never offered"):
         queue.submit("nope", Choice.LEFT, "bob", "r4", "human")
@@ -76,7 +76,7 @@ def test_expired_but_not_reassigned_lease_still_accepts_the_label(store: LabelSt
     queue.close()
 
 
-def test_a_labeller_holds_several_leases_and_release_returns_one(store: LabelStore) -> None:
+def test_a_labeler_holds_several_leases_and_release_returns_one(store: LabelStore) -> None:
     queue = make_queue(store)
     q1 = queue.offer(fake_segment("a"), fake_segment("b"))
     q2 = queue.offer(fake_segment("c"), fake_segment("d"))
@@ -104,7 +104,7 @@ def test_ready_only_leases_skip_queries_without_clips(store: LabelStore) -> None
     queue.close()
 
 
-def test_a_query_made_unready_is_withheld_from_clip_labellers_until_ready_again(
+def test_a_query_made_unready_is_withheld_from_clip_labelers_until_ready_again(
         store: LabelStore) -> None:
     queue = make_queue(store)
     q = queue.offer(fake_segment("a"), fake_segment("b"))
@@ -116,23 +116,23 @@ def test_a_query_made_unready_is_withheld_from_clip_labellers_until_ready_again(
     queue.close()
 
 
-def test_overlapping_labels_come_from_different_labellers(store: LabelStore) -> None:
+def test_overlapping_labels_come_from_different_labelers(store: LabelStore) -> None:
     queue = make_queue(store, labels_per_query=2)
     q = queue.offer(fake_segment("a"), fake_segment("b"))
     assert queue.lease("alice").query == q
-    assert queue.lease("bob") is None  # one labeller at a time
+    assert queue.lease("bob") is None  # one labeler at a time
     queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
     assert queue.lease("alice") is None  # alice answered it already
-    with pytest.raises(AlreadyLabelled):
+    with pytest.raises(AlreadyLabeled):
         queue.submit(q.id, Choice.RIGHT, "alice", "r2", "human")
     assert queue.lease("bob").query == q
     queue.submit(q.id, Choice.LEFT, "bob", "r3", "human")
     assert queue.pending() == 0
-    with pytest.raises(AlreadyLabelled):
+    with pytest.raises(AlreadyLabeled):
         queue.submit(q.id, Choice.LEFT, "carol", "r4", "human")
     stats = queue.statistics()
-    assert stats.labelled == 2 and stats.agreement == 1.0
-    assert stats.by_labeller == {"alice": 1, "bob": 1}
+    assert stats.labeled == 2 and stats.agreement == 1.0
+    assert stats.by_labeler == {"alice": 1, "bob": 1}
     queue.close()
 
 
@@ -161,7 +161,7 @@ def test_concurrent_submissions_are_group_committed_exactly_once(store: LabelSto
     assert sum(not r.duplicate for r in flat) == 200
     for first, second in zip(flat[::2], flat[1::2], strict=True):
         assert first.record == second.record
-    assert queue.statistics().labelled == 200
+    assert queue.statistics().labeled == 200
     queue.close()
 
 
@@ -177,7 +177,7 @@ def test_a_retry_after_restart_returns_the_original(tmp_path: Path) -> None:
         again = queue.submit_async(q.id, Choice.LEFT, "alice", "req", "human").result()
         assert again.duplicate and again.record == original
         assert store.comparison_count() == 1
-        assert queue.statistics().by_labeller == {"alice": 1}
+        assert queue.statistics().by_labeler == {"alice": 1}
         queue.close()
 
 
@@ -200,6 +200,6 @@ def test_statistics_rate_and_empty_agreement(store: LabelStore) -> None:
         q = queue.offer(fake_segment(f"a{i}"), fake_segment(f"b{i}"))
         queue.submit(q.id, Choice.TIE, "alice", f"r{i}", "human")
     stats = queue.statistics()
-    assert stats.labelled == 5 and stats.offered == 5 and stats.labels_per_second > 0
+    assert stats.labeled == 5 and stats.offered == 5 and stats.labels_per_second > 0
     assert math.isnan(stats.agreement)
     queue.close()

@@ -299,7 +299,7 @@ def test_workers_roll_out_different_episodes() -> None:
 def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
                                                            tmp_path: Path) -> None:
     """With human feedback on Ray the clips (here with side-by-side composites) are drawn by
-    render-worker actors (processes of their own, a CPU share each) and reach a labeller
+    render-worker actors (processes of their own, a CPU share each) and reach a labeler
     through the LabelingService."""
     import grpc
 
@@ -310,7 +310,7 @@ def test_human_run_draws_its_clips_on_render_worker_actors(ray_session: Any,
 
     tokens = tmp_path / "tokens.json"
     tokens.write_text(json.dumps({"tokens": [
-        {"token": "r" * 32, "labeller": "rita", "role": "labeller"}]}))
+        {"token": "r" * 32, "labeler": "rita", "role": "labeler"}]}))
     run_dir = tmp_path / "run"
     # 1 env worker + 2 render workers at 0.5 CPU each fit the session's 2 CPUs.
     run = Run(tiny(3000, feedback="human", workers=1, labels=6, listen="127.0.0.1:0",

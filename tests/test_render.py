@@ -320,15 +320,15 @@ def test_clip_store_prunes_oldest_unneeded_within_max_bytes(tmp_path: Path) -> N
         # s0 is needed; s1 and s2 were the oldest of the rest.
         assert store.segment_ids() == ["s0", "s3", "s4"]
         assert store.total_bytes == 3000
-    with ClipStore(tmp_path / "kept", max_bytes=2500, keep_labelled=True) as store:
+    with ClipStore(tmp_path / "kept", max_bytes=2500, keep_labeled=True) as store:
         for i in range(2):
             _put(store, f"s{i}", bytes([i]) * 1000)
-        store.mark_labelled(["s0"])
+        store.mark_labeled(["s0"])
         _put(store, "s2", b"\x02" * 1000)
-        assert store.segment_ids() == ["s0", "s2"]  # s1 went; labelled s0 is kept
-    with ClipStore(tmp_path / "kept", max_bytes=2500, keep_labelled=False) as store:
+        assert store.segment_ids() == ["s0", "s2"]  # s1 went; labeled s0 is kept
+    with ClipStore(tmp_path / "kept", max_bytes=2500, keep_labeled=False) as store:
         _put(store, "s3", b"\x03" * 1000)
-        assert store.segment_ids() == ["s2", "s3"]  # labelled clips go first when not kept
+        assert store.segment_ids() == ["s2", "s3"]  # labeled clips go first when not kept
 
 
 # -- the renderer ----------------------------------------------------------------------------
@@ -510,7 +510,7 @@ def test_renderer_draws_on_render_workers_as_on_its_own_thread(run: Run) -> None
 
 
 def test_a_corrupt_clip_on_disk_is_refused_withheld_and_drawn_again(run: Run) -> None:
-    """Over gRPC: the labeller holding the query gets DATA_LOSS, nobody else is handed the
+    """Over gRPC: the labeler holding the query gets DATA_LOSS, nobody else is handed the
     query while its clip is gone, and once the renderer has drawn it again it is served
     with bytes matching its checksum."""
     import grpc
@@ -522,8 +522,8 @@ def test_a_corrupt_clip_on_disk_is_refused_withheld_and_drawn_again(run: Run) ->
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
     labels, queue, clips = run
-    tokens = TokenTable({"a" * 24: Identity("ann", Role.LABELLER),
-                         "b" * 24: Identity("ben", Role.LABELLER)})
+    tokens = TokenTable({"a" * 24: Identity("ann", Role.LABELER),
+                         "b" * 24: Identity("ben", Role.LABELER)})
     ann, ben = metadata("a" * 24), metadata("b" * 24)
     renderer = ClipRenderer(labels, clips, None, queue, depth=1, step_rate=10.0,
                             settings=TINY)
@@ -588,7 +588,7 @@ def test_side_by_side_composites_are_drawn_with_the_pair_and_served(run: Run) ->
     shifted = np.abs(decoded.frames.astype(int) - np.roll(want, 1, axis=0)).mean()
     assert error < 60 and error < 0.7 * shifted
 
-    tokens = TokenTable({"c" * 24: Identity("cat", Role.LABELLER)})
+    tokens = TokenTable({"c" * 24: Identity("cat", Role.LABELER)})
     host = ServiceHost([LabelingServicer(queue, tokens, TaskDescription("t", "T-v0", ""),
                                          clips)], ServerConfig(listen="127.0.0.1:0"))
     channel = grpc.insecure_channel(host.address)

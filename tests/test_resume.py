@@ -107,8 +107,8 @@ def test_checkpoint_restores_every_role_exactly(finished_run: Path, tmp_path: Pa
 
 
 def test_unanswered_queries_survive_a_restart_under_their_ids(tmp_path: Path) -> None:
-    """Human labelling: queries offered before the checkpoint and not answered by the crash
-    are offered again under the same ids (a labeller's late answer still counts); one
+    """Human labeling: queries offered before the checkpoint and not answered by the crash
+    are offered again under the same ids (a labeler's late answer still counts); one
     answered after the checkpoint is trained on and not offered again."""
     spec = RewardNetSpec(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-2, 2, (1,)), members=3)
     schedule = LabelSchedule(budget=4, total_steps=1000, initial_fraction=1.0)
@@ -146,14 +146,14 @@ def test_unanswered_queries_survive_a_restart_under_their_ids(tmp_path: Path) ->
 def test_resume_takes_in_labels_stored_after_the_checkpoint(finished_run: Path,
                                                             tmp_path: Path) -> None:
     """A finished run trains on with a larger step target; labels committed after its
-    checkpoint (as a gRPC labeller's would be) are trained on; the curve continues."""
+    checkpoint (as a gRPC labeler's would be) are trained on; the curve continues."""
     run_dir = copy_run(finished_run, tmp_path / "run")
     saved = load_checkpoint(run_dir / "checkpoint.pt")
     with LabelStore(run_dir / "labels.sqlite") as store:
         first, second = store.comparisons()[:2]
         for i, choice in enumerate((Choice.LEFT, Choice.INCOMPARABLE)):
             store.add_comparison(left_id=first.left_id, right_id=second.right_id, choice=choice,
-                                 labeller="alice", source="human", request_id=f"late-{i}")
+                                 labeler="alice", source="human", request_id=f"late-{i}")
     with pytest.raises(ValueError, match=r"already finished .*--set steps="):
         Run.resume(run_dir)
     run = Run.resume(run_dir, ["steps=5120"])

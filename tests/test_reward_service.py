@@ -72,7 +72,7 @@ def batch(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def tokens() -> TokenTable:
-    return TokenTable({TOKEN: Identity("alice", Role.LABELLER)})
+    return TokenTable({TOKEN: Identity("alice", Role.LABELER)})
 
 
 def start_host(published: PublishedModel, board: RunStatusBoard, port: int = 0) -> ServiceHost:

@@ -59,7 +59,7 @@ def test_envs_per_worker_sets_each_workers_envs(tmp_path: Path) -> None:
 
 
 def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
-    """End to end in one process: pretraining, labelling, fitting and RL, with fit rounds
+    """End to end in one process: pretraining, labeling, fitting and RL, with fit rounds
     interleaved deterministically so the figure does not depend on machine load."""
     config = RunConfig(task="pendulum", feedback="oracle", seed=0, steps=40_000, labels=100,
                        pretrain_epochs=30, fit_rounds_per_update=3)

@@ -4,7 +4,7 @@
   reward model may read (``obs``, ``acts``) is kept apart from what only the synthetic oracle,
   evaluation and the clip renderer may read (``truth``: the oracle's per-step rewards and the
   state needed to render the clip later), so that the true reward cannot leak by accident.
-- A labeller's answer to a query (:class:`Choice`), and the preference distribution μ it
+- A labeler's answer to a query (:class:`Choice`), and the preference distribution μ it
   stands for.
 - Rendered clips (:class:`ClipMeta`) and the key a pair's side-by-side clip is kept under.
 """

@@ -60,7 +60,7 @@ gym.register_envs(ale_py)
 # (210, 160, 3) uint8 after max-pooling and *before* masking, else the masked 84x84 frame
 # the agent sees; either way the screen the returned observation was made from (after a game
 # over: the new game's first frame). HideReward makes it the step's render state, for
-# clips for human labellers; with record_frames=True it also stays in info.
+# clips for human labelers; with record_frames=True it also stays in info.
 FRAME_KEY = "prefdist.frame"
 # Set by ContinuousEpisode on every step: True where the game ended (game over, or the ALE's
 # 108k-frame cap) and was reset underneath. A fact for metrics and tests; the oracle's

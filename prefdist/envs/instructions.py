@@ -1,6 +1,6 @@
-"""What labellers are told: the paper's instructions to its contractors (Appendix B).
+"""What labelers are told: the paper's instructions to its contractors (Appendix B).
 
-A labeller is shown the general text for the task's family (MuJoCo or Atari) followed by the
+A labeler is shown the general text for the task's family (MuJoCo or Atari) followed by the
 guide for the task itself. Tasks the paper did not use get the general text and a line saying
 that the run's operator should describe what counts as better.
 """
@@ -95,7 +95,7 @@ _NO_GUIDE = ("The paper gives no guide for this task: ask the run's operator wha
 
 
 def instructions_for(env_id: str) -> str:
-    """The text a labeller of ``env_id`` is shown: the family's general instructions, then
+    """The text a labeler of ``env_id`` is shown: the family's general instructions, then
     the task's guide."""
     key = env_id.lower().replace("-", "").replace("_", "")
     key = key.removeprefix("ale/")

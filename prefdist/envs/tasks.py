@@ -83,7 +83,7 @@ class TaskSpec:
     learner_overrides: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
     # Atari only (``ALE/...`` ids, built by prefdist.envs.atari.make_atari_env): blank the
-    # score area the agent sees (the paper's default), and draw labellers' clips from the
+    # score area the agent sees (the paper's default), and draw labelers' clips from the
     # unmasked RGB frames instead of the masked 84x84 frames the agent sees.
     score_mask: bool = True
     clip_unmasked: bool = False

@@ -1,7 +1,7 @@
-"""A synthetic labeller: answers preference queries from a score of each segment.
+"""A synthetic labeler: answers preference queries from a score of each segment.
 
 The paper's synthetic experiments label each pair by which segment has the higher true
-return (Section 3.1); this oracle does that by default and adds the ways a real labeller
+return (Section 3.1); this oracle does that by default and adds the ways a real labeler
 deviates, so that robustness can be studied without people:
 
 * ``temperature`` > 0: Boltzmann-rational, ``P(left) = sigmoid((s_l - s_r) / temperature)``,
@@ -13,7 +13,7 @@ deviates, so that robustness can be studied without people:
 * ``tie_tolerance``: scores this close count as equally good and get TIE (μ = (0.5, 0.5)).
 
 The core works on arrays of scores (:meth:`SyntheticOracle.preference_from_returns`), because
-an oracle behind the gRPC labelling API receives only the segments' true returns; labelling
+an oracle behind the gRPC labeling API receives only the segments' true returns; labeling
 :class:`~prefdist.core.types.Segment` objects just scores them first.
 
 Novel behaviours (Section 3.2) need a score other than the task reward. For example, to
@@ -52,14 +52,14 @@ def _stable_sigmoid(x: np.ndarray) -> np.ndarray:
 
 
 class SyntheticOracle:
-    """Labels pairs of segments by comparing a score of each, with optional labeller noise.
+    """Labels pairs of segments by comparing a score of each, with optional labeler noise.
 
     Per pair, in order: with probability ``cant_tell_rate`` the answer is INCOMPARABLE;
     otherwise with probability ``error_rate`` it is LEFT or RIGHT uniformly at random;
     otherwise scores within ``tie_tolerance`` of each other give TIE, and the rest are decided
     by the higher score (``temperature == 0``) or by a Boltzmann draw (``temperature > 0``).
     Every pair consumes the same number of random draws whatever the parameters, so a seeded
-    oracle gives the same answers labelling pairs one at a time or in batches.
+    oracle gives the same answers labeling pairs one at a time or in batches.
     """
 
     def __init__(
@@ -110,7 +110,7 @@ class SyntheticOracle:
         """Answers (``Choice`` values, int64) for pairs known only by their returns or scores.
 
         This is the oracle's core: it is what a gRPC oracle client calls with the true returns
-        the labelling service hands to oracle-role callers.
+        the labeling service hands to oracle-role callers.
         """
         left = np.asarray(left_returns, dtype=np.float64)
         right = np.asarray(right_returns, dtype=np.float64)

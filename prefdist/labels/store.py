@@ -44,6 +44,8 @@ _ZLIB_LEVEL = 6
 # Another process holding the write lock (a second tool on the same file) makes us wait, not fail.
 _BUSY_TIMEOUT_S = 30.0
 
+# The column of the labeler's id keeps the British spelling the first stores were written
+# with (renaming it would make every existing store need a migration).
 _SCHEMA = """
 CREATE TABLE segments (
     id TEXT PRIMARY KEY,
@@ -82,7 +84,7 @@ _COMPARISON_COLUMNS = (
     " created_at"
 )
 _INCOMPARABLE = int(Choice.INCOMPARABLE)
-_REQUIRED_FIELDS = frozenset({"left_id", "right_id", "choice", "labeller", "source", "request_id"})
+_REQUIRED_FIELDS = frozenset({"left_id", "right_id", "choice", "labeler", "source", "request_id"})
 _OPTIONAL_FIELDS = frozenset({"query_id", "mu"})
 # Rows per multi-row INSERT: 10 parameters each, under the 999 of older SQLite builds.
 _INSERT_CHUNK = 99
@@ -104,7 +106,7 @@ class ComparisonRecord:
     right_id: str
     choice: Choice
     mu: tuple[float, float] | None
-    labeller: str
+    labeler: str
     source: str
     created_at: float
 
@@ -117,7 +119,7 @@ class _NewComparison:
     right_id: str
     choice: Choice
     mu: tuple[float, float] | None
-    labeller: str
+    labeler: str
     source: str
     request_id: str
     query_id: str | None
@@ -347,7 +349,7 @@ class LabelStore:
         left_id: str,
         right_id: str,
         choice: Choice,
-        labeller: str,
+        labeler: str,
         source: str,
         request_id: str,
         query_id: str | None = None,
@@ -372,7 +374,7 @@ class LabelStore:
             left_id=left_id,
             right_id=right_id,
             choice=choice,
-            labeller=labeller,
+            labeler=labeler,
             source=source,
             request_id=request_id,
             query_id=query_id,
@@ -488,7 +490,7 @@ class LabelStore:
             for _, item in chunk:
                 mu_left, mu_right = item.mu if item.mu is not None else (None, None)
                 values += (item.request_id, item.query_id, item.left_id, item.right_id,
-                           int(item.choice), mu_left, mu_right, item.labeller, item.source, now)
+                           int(item.choice), mu_left, mu_right, item.labeler, item.source, now)
             try:
                 cursor = conn.execute(
                     "INSERT INTO comparisons (request_id, query_id, left_id, right_id, choice,"
@@ -517,7 +519,7 @@ class LabelStore:
                 right_id=item.right_id,
                 choice=item.choice,
                 mu=item.mu,
-                labeller=item.labeller,
+                labeler=item.labeler,
                 source=item.source,
                 created_at=now,
             ) for k, (_, item) in enumerate(chunk)]
@@ -580,8 +582,8 @@ class LabelStore:
         with self._connection() as conn:
             return conn.execute(sql).fetchone()[0]
 
-    def counts_by_labeller(self) -> dict[str, int]:
-        """Labels per labeller, incomparable ones included (they cost the labeller as much)."""
+    def counts_by_labeler(self) -> dict[str, int]:
+        """Labels per labeler, incomparable ones included (they cost the labeler as much)."""
         with self._connection() as conn:
             rows = conn.execute(
                 "SELECT labeller, count(*) FROM comparisons GROUP BY labeller ORDER BY labeller"
@@ -617,7 +619,7 @@ def _check_comparison(
     left_id: str,
     right_id: str,
     choice: Choice,
-    labeller: str,
+    labeler: str,
     source: str,
     request_id: str,
     query_id: str | None = None,
@@ -627,7 +629,7 @@ def _check_comparison(
         ("request_id", request_id),
         ("left_id", left_id),
         ("right_id", right_id),
-        ("labeller", labeller),
+        ("labeler", labeler),
         ("source", source),
     ):
         if not isinstance(value, str) or not value:
@@ -652,7 +654,7 @@ def _check_comparison(
         right_id=right_id,
         choice=choice,
         mu=mu,
-        labeller=labeller,
+        labeler=labeler,
         source=source,
         request_id=request_id,
         query_id=query_id,
@@ -665,7 +667,7 @@ def _check_segments(item: _NewComparison, missing: set[str]) -> None:
         if segment_id in missing:
             raise KeyError(
                 f"{field_name}: segment {segment_id!r} is not in the label store;"
-                " store the segment before labelling it"
+                " store the segment before labeling it"
             )
 
 
@@ -685,7 +687,7 @@ def _item_context(index: int, item: object) -> Iterator[None]:
 
 def _record(row: tuple[Any, ...]) -> ComparisonRecord:
     seq, request_id, query_id, left_id, right_id, choice, mu_left, mu_right, *rest = row
-    labeller, source, created_at = rest
+    labeler, source, created_at = rest
     return ComparisonRecord(
         seq=seq,
         request_id=request_id,
@@ -694,7 +696,7 @@ def _record(row: tuple[Any, ...]) -> ComparisonRecord:
         right_id=right_id,
         choice=Choice(choice),
         mu=None if mu_left is None else (float(mu_left), float(mu_right)),
-        labeller=labeller,
+        labeler=labeler,
         source=source,
         created_at=created_at,
     )

@@ -1,17 +1,17 @@
-"""The query queue: selected pairs wait here until labellers lease and answer them.
+"""The query queue: selected pairs wait here until labelers lease and answer them.
 
 This is the whole label-source contract, kept apart from any transport: the in-process oracle
 calls it directly, and the gRPC LabelingService wraps the same object, so both follow the
 same rules:
 
-- A query is leased to one labeller at a time; a lease that runs out puts the query back in
+- A query is leased to one labeler at a time; a lease that runs out puts the query back in
   the pool, and a label from the old holder is still taken as long as nobody has leased the
   query since.
-- A query collects ``labels_per_query`` labels from different labellers (1 unless a run asks
+- A query collects ``labels_per_query`` labels from different labelers (1 unless a run asks
   for overlapping labels, for agreement statistics); a further label is refused.
 - A label is committed durably before its submission completes. Submissions are group
   committed: one writer thread takes every submission waiting and stores them in one SQLite
-  transaction (one fsync), so many concurrent labellers cost one disk flush, not one each.
+  transaction (one fsync), so many concurrent labelers cost one disk flush, not one each.
 - A submission is idempotent by request id: a request id already stored gets the stored
   label back, marked duplicate, and nothing changes — whatever the rest of the request says,
   and also after a restart, since the check is the store's.
@@ -53,12 +53,12 @@ class QueryNotFound(QueueError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-class AlreadyLabelled(QueueError):
-    """The query has all its labels, or this labeller already answered it."""
+class AlreadyLabeled(QueueError):
+    """The query has all its labels, or this labeler already answered it."""
 
 
 class LeasedToOther(QueueError):
-    """Another labeller holds a live lease on the query."""
+    """Another labeler holds a live lease on the query."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class Query:
     right_id: str
     created_at: float
     disagreement: float
-    # Kept for oracle-role labellers only (never shown to people): the segments' true
+    # Kept for oracle-role labelers only (never shown to people): the segments' true
     # returns and length, known when the query is offered.
     left_return: float | None = None
     right_return: float | None = None
@@ -78,7 +78,7 @@ class Query:
 @dataclass(frozen=True)
 class Lease:
     query: Query
-    labeller: str
+    labeler: str
     expires_at: float  # on the queue's clock
     expires_wall: float  # the same moment as a Unix time, for clients
 
@@ -98,16 +98,16 @@ class QueueCounts:
 
 @dataclass(frozen=True)
 class LabelStatistics:
-    labelled: int
+    labeled: int
     offered: int
     labels_per_second: float  # over the last minute
-    by_labeller: dict[str, int]
+    by_labeler: dict[str, int]
     agreement: float  # among label pairs on the same query; nan with no such pairs
 
 
 @dataclass
 class _LeaseEntry:
-    labeller: str
+    labeler: str
     expires_at: float
     expires_wall: float
     token: int
@@ -117,7 +117,7 @@ class _LeaseEntry:
 class _Submission:
     query_id: str
     choice: Choice
-    labeller: str
+    labeler: str
     request_id: str
     source: str
     future: Future[Submitted]
@@ -148,15 +148,15 @@ class QueryQueue:
         self._leases: dict[str, _LeaseEntry] = {}
         self._expiry: list[tuple[float, int, str]] = []  # heap of (expires_at, token, id)
         self._tokens = itertools.count()
-        self._labelled_by: dict[str, set[str]] = {}  # pending queries' committed labellers
+        self._labeled_by: dict[str, set[str]] = {}  # pending queries' committed labelers
         self._choices: dict[str, list[Choice]] = {}  # the same, their answers (overlap)
-        self._inflight: dict[str, set[str]] = {}  # labellers whose label is being committed
+        self._inflight: dict[str, set[str]] = {}  # labelers whose label is being committed
         self._inflight_requests: dict[str, _Submission] = {}
         self._ready: set[str] = set()  # queries whose clips are rendered
         self._subscribers: list[Callable[[], None]] = []
         self.offered = 0
-        self._by_labeller: dict[str, int] = store.counts_by_labeller()
-        self._labelled = sum(self._by_labeller.values())
+        self._by_labeler: dict[str, int] = store.counts_by_labeler()
+        self._labeled = sum(self._by_labeler.values())
         self._rate_buckets = [0] * _RATE_WINDOW_S
         self._rate_second = int(time.monotonic())
         self._rate_started = time.monotonic()
@@ -170,7 +170,7 @@ class QueryQueue:
 
     # -- offering ----------------------------------------------------------------------------
     def offer(self, left: Segment, right: Segment, disagreement: float = float("nan")) -> Query:
-        """Store both segments durably and queue the pair for labelling."""
+        """Store both segments durably and queue the pair for labeling."""
         self.store.put_segments([left, right])
         query = Query(uuid.uuid4().hex, left.id, right.id, time.time(), disagreement,
                       left.truth.ret, right.truth.ret, len(left))
@@ -203,7 +203,7 @@ class QueryQueue:
 
     def restore(self, queries: list[Query]) -> None:
         """Queue again, under their old ids, queries a previous process offered and nobody
-        answered, so a labeller's late answer still matches. Their segments are already in
+        answered, so a labeler's late answer still matches. Their segments are already in
         the store, and they are not counted in ``offered`` again (the caller restores it)."""
         with self._lock:
             for query in queries:
@@ -216,14 +216,14 @@ class QueryQueue:
         self._free[query.id] = None
 
     def mark_ready(self, query_id: str) -> None:
-        """Both of the query's clips are rendered: labellers who need clips may lease it."""
+        """Both of the query's clips are rendered: labelers who need clips may lease it."""
         with self._lock:
             if query_id in self._pending:
                 self._ready.add(query_id)
         self._notify()
 
     def mark_unready(self, query_id: str) -> bool:
-        """One of the query's clips is gone (found corrupt): clip-needing labellers may not
+        """One of the query's clips is gone (found corrupt): clip-needing labelers may not
         lease it until :meth:`mark_ready` again. A lease already held stays (its holder's
         clip fetch fails and it gives the lease back). True if it was ready."""
         with self._lock:
@@ -258,23 +258,23 @@ class QueryQueue:
         return changed
 
     def _full(self, qid: str) -> bool:
-        return (len(self._labelled_by.get(qid, ())) + len(self._inflight.get(qid, ()))
+        return (len(self._labeled_by.get(qid, ())) + len(self._inflight.get(qid, ()))
                 >= self.labels_per_query)
 
-    def _answered_by(self, qid: str, labeller: str) -> bool:
-        return labeller in self._labelled_by.get(qid, ()) or labeller in self._inflight.get(
+    def _answered_by(self, qid: str, labeler: str) -> bool:
+        return labeler in self._labeled_by.get(qid, ()) or labeler in self._inflight.get(
             qid, ())
 
-    def lease(self, labeller: str, ready_only: bool = False) -> Lease | None:
-        """Lease the oldest query nobody holds a live lease on and ``labeller`` has not
+    def lease(self, labeler: str, ready_only: bool = False) -> Lease | None:
+        """Lease the oldest query nobody holds a live lease on and ``labeler`` has not
         answered (with ``ready_only``, only queries whose clips are rendered); None when
-        there is none. A labeller may hold several leases at once."""
+        there is none. A labeler may hold several leases at once."""
         now = self.clock()
         with self._lock:
             reclaimed = self._reclaim(now)
             chosen = None
             for qid in self._free:
-                if (ready_only and qid not in self._ready) or self._answered_by(qid, labeller):
+                if (ready_only and qid not in self._ready) or self._answered_by(qid, labeler):
                     continue
                 chosen = qid
                 break
@@ -283,36 +283,36 @@ class QueryQueue:
             else:
                 del self._free[chosen]
                 token = next(self._tokens)
-                entry = _LeaseEntry(labeller, now + self.lease_seconds,
+                entry = _LeaseEntry(labeler, now + self.lease_seconds,
                                     time.time() + self.lease_seconds, token)
                 self._leases[chosen] = entry
                 heapq.heappush(self._expiry, (entry.expires_at, token, chosen))
                 if len(self._expiry) > 2 * len(self._leases) + 1024:
-                    # Most entries are of leases that ended early (labelled or released):
+                    # Most entries are of leases that ended early (labeled or released):
                     # keep the live ones, so memory follows the leases held, not the lease
                     # rate times lease_seconds. Amortised O(1) per lease.
                     self._expiry = [(e.expires_at, e.token, qid)
                                     for qid, e in self._leases.items()]
                     heapq.heapify(self._expiry)
-                lease = Lease(self._pending[chosen], labeller, entry.expires_at,
+                lease = Lease(self._pending[chosen], labeler, entry.expires_at,
                               entry.expires_wall)
         if lease is not None or reclaimed:
             self._notify()
         return lease
 
-    def release(self, query_id: str, labeller: str) -> bool:
-        """Give a lease back; True if ``labeller`` held it. Raises QueryNotFound for a query
+    def release(self, query_id: str, labeler: str) -> bool:
+        """Give a lease back; True if ``labeler`` held it. Raises QueryNotFound for a query
         that is not pending and LeasedToOther when someone else holds it."""
         with self._lock:
             self._reclaim(self.clock())
             if query_id not in self._pending:
                 raise QueryNotFound(f"query {query_id!r} is not pending (never offered, or "
-                                    "already labelled)")
+                                    "already labeled)")
             entry = self._leases.get(query_id)
             if entry is None:
                 return False
-            if entry.labeller != labeller:
-                raise LeasedToOther(f"query {query_id!r} is leased to another labeller")
+            if entry.labeler != labeler:
+                raise LeasedToOther(f"query {query_id!r} is leased to another labeler")
             del self._leases[query_id]
             if not self._full(query_id):
                 self._free[query_id] = None
@@ -320,22 +320,22 @@ class QueryQueue:
         self._notify()
         return True
 
-    def counts(self, labeller: str | None = None, ready_only: bool = False) -> QueueCounts:
-        """Pool sizes; ``available`` is what ``labeller`` could lease now."""
+    def counts(self, labeler: str | None = None, ready_only: bool = False) -> QueueCounts:
+        """Pool sizes; ``available`` is what ``labeler`` could lease now."""
         with self._lock:
             self._reclaim(self.clock())
             available = sum(
                 1 for qid in self._free
                 if not (ready_only and qid not in self._ready)
-                and not (labeller is not None and self._answered_by(qid, labeller)))
+                and not (labeler is not None and self._answered_by(qid, labeler)))
             return QueueCounts(len(self._pending), len(self._leases), available)
 
-    def leases_by_labeller(self) -> dict[str, int]:
+    def leases_by_labeler(self) -> dict[str, int]:
         with self._lock:
             self._reclaim(self.clock())
             out: dict[str, int] = {}
             for entry in self._leases.values():
-                out[entry.labeller] = out.get(entry.labeller, 0) + 1
+                out[entry.labeler] = out.get(entry.labeler, 0) + 1
             return out
 
     def pending(self) -> int:
@@ -345,7 +345,7 @@ class QueryQueue:
     # -- change notification ---------------------------------------------------------------
     def subscribe(self, callback: Callable[[], None]) -> None:
         """Call ``callback()`` (from whichever thread made the change) whenever queries are
-        offered, leased, released or labelled. It must be quick and must not block."""
+        offered, leased, released or labeled. It must be quick and must not block."""
         with self._lock:
             self._subscribers.append(callback)
 
@@ -361,19 +361,19 @@ class QueryQueue:
             callback()
 
     # -- labels ------------------------------------------------------------------------------
-    def submit_async(self, query_id: str, choice: Choice, labeller: str, request_id: str,
+    def submit_async(self, query_id: str, choice: Choice, labeler: str, request_id: str,
                      source: str) -> Future[Submitted]:
         """Queue a label for the next group commit; the future resolves once it is durable
         (or with the QueueError that refuses it). Arguments are checked here, so a
         malformed call raises ValueError at once."""
         if not isinstance(choice, Choice):
             raise ValueError(f"choice must be a Choice, got {choice!r}")
-        for name, value in (("query_id", query_id), ("labeller", labeller),
+        for name, value in (("query_id", query_id), ("labeler", labeler),
                             ("request_id", request_id), ("source", source)):
             if not isinstance(value, str) or not value:
                 raise ValueError(f"{name} must be a non-empty string, got {value!r}")
         future: Future[Submitted] = Future()
-        sub = _Submission(query_id, choice, labeller, request_id, source, future)
+        sub = _Submission(query_id, choice, labeler, request_id, source, future)
         with self._lock:
             if self._closed:
                 raise RuntimeError("the query queue is closed")
@@ -384,31 +384,31 @@ class QueryQueue:
             sub.refusal = self._check(sub)
             if sub.refusal is None:
                 sub.accepted = True
-                self._inflight.setdefault(query_id, set()).add(labeller)
+                self._inflight.setdefault(query_id, set()).add(labeler)
                 if self._full(query_id):
                     self._free.pop(query_id, None)
             self._inflight_requests[request_id] = sub
         self._inbox.put(sub)
         return future
 
-    def submit(self, query_id: str, choice: Choice, labeller: str, request_id: str,
+    def submit(self, query_id: str, choice: Choice, labeler: str, request_id: str,
                source: str) -> ComparisonRecord:
         """:meth:`submit_async`, waiting for the commit; returns the stored record (the
         original one for a repeated request id) or raises the refusal."""
-        return self.submit_async(query_id, choice, labeller, request_id, source).result().record
+        return self.submit_async(query_id, choice, labeler, request_id, source).result().record
 
     def _check(self, sub: _Submission) -> QueueError | None:
         qid = sub.query_id
         if qid not in self._pending:
             return QueryNotFound(f"query {qid!r} is not pending")  # refined by the committer
-        if self._answered_by(qid, sub.labeller):
-            return AlreadyLabelled(f"query {qid!r} is already labelled by {sub.labeller!r}")
+        if self._answered_by(qid, sub.labeler):
+            return AlreadyLabeled(f"query {qid!r} is already labeled by {sub.labeler!r}")
         entry = self._leases.get(qid)
-        if entry is not None and entry.labeller != sub.labeller and \
+        if entry is not None and entry.labeler != sub.labeler and \
                 entry.expires_at > self.clock():
-            return LeasedToOther(f"query {qid!r} is leased to another labeller")
+            return LeasedToOther(f"query {qid!r} is leased to another labeler")
         if self._full(qid):
-            return AlreadyLabelled(f"query {qid!r} already has its "
+            return AlreadyLabeled(f"query {qid!r} already has its "
                                    f"{self.labels_per_query} label(s)")
         return None
 
@@ -468,7 +468,7 @@ class QueryQueue:
         query = self._pending_or_none(sub.query_id)
         assert query is not None  # accepted queries stay pending until their commit ends
         return {"left_id": query.left_id, "right_id": query.right_id, "choice": sub.choice,
-                "labeller": sub.labeller, "source": sub.source, "request_id": sub.request_id,
+                "labeler": sub.labeler, "source": sub.source, "request_id": sub.request_id,
                 "query_id": sub.query_id}
 
     def _pending_or_none(self, qid: str) -> Query | None:
@@ -479,7 +479,7 @@ class QueryQueue:
         """A query that is not pending: answered already, or never offered?"""
         refusal = sub.refusal
         if isinstance(refusal, QueryNotFound) and self.store.has_labels_for_query(sub.query_id):
-            return AlreadyLabelled(f"query {sub.query_id!r} is already labelled")
+            return AlreadyLabeled(f"query {sub.query_id!r} is already labeled")
         if isinstance(refusal, QueryNotFound):
             return QueryNotFound(f"query {sub.query_id!r} was never offered by this run")
         assert refusal is not None
@@ -494,7 +494,7 @@ class QueryQueue:
             if sub.accepted:
                 inflight = self._inflight.get(sub.query_id)
                 if inflight is not None:
-                    inflight.discard(sub.labeller)
+                    inflight.discard(sub.labeler)
                     if not inflight:
                         del self._inflight[sub.query_id]
             if created and record is not None and record.query_id in self._pending:
@@ -523,26 +523,26 @@ class QueryQueue:
     def _count_label(self, record: ComparisonRecord) -> None:
         qid = record.query_id
         assert qid is not None
-        labellers = self._labelled_by.setdefault(qid, set())
-        labellers.add(record.labeller)
+        labelers = self._labeled_by.setdefault(qid, set())
+        labelers.add(record.labeler)
         choices = self._choices.setdefault(qid, [])
         self._agree_pairs += sum(1 for c in choices if c == record.choice)
         self._pairs += len(choices)
         choices.append(record.choice)
         lease = self._leases.get(qid)
-        if lease is not None and lease.labeller == record.labeller:
+        if lease is not None and lease.labeler == record.labeler:
             del self._leases[qid]
-        if len(labellers) >= self.labels_per_query:
+        if len(labelers) >= self.labels_per_query:
             self._pending.pop(qid, None)
             self._free.pop(qid, None)
             self._leases.pop(qid, None)
-            self._labelled_by.pop(qid, None)
+            self._labeled_by.pop(qid, None)
             self._choices.pop(qid, None)
             self._ready.discard(qid)
         elif qid not in self._leases:
             self._free[qid] = None
-        self._labelled += 1
-        self._by_labeller[record.labeller] = self._by_labeller.get(record.labeller, 0) + 1
+        self._labeled += 1
+        self._by_labeler[record.labeler] = self._by_labeler.get(record.labeler, 0) + 1
         self._tick_rate()
 
     def _tick_rate(self, add: int = 1) -> None:
@@ -571,10 +571,10 @@ class QueryQueue:
         with self._lock:
             self._tick_rate(0)
             return LabelStatistics(
-                labelled=self._labelled, offered=self.offered,
+                labeled=self._labeled, offered=self.offered,
                 labels_per_second=sum(self._rate_buckets) / max(
                     1.0, min(_RATE_WINDOW_S, time.monotonic() - self._rate_started)),
-                by_labeller=dict(self._by_labeller),
+                by_labeler=dict(self._by_labeler),
                 agreement=self._agree_pairs / self._pairs if self._pairs else float("nan"))
 
     def close(self) -> None:

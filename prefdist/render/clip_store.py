@@ -9,8 +9,8 @@ opening, entries whose file is gone are dropped and files no entry names are del
 
 Disk use is bounded by ``max_bytes``: each :meth:`ClipStore.put` that takes the store over
 it prunes the oldest clips first, but never a clip that is *needed* (a segment of a query
-still waiting for labels, as told by :meth:`ClipStore.set_needed`), and labelled clips only
-when ``keep_labelled`` is False. Needed (and kept labelled) clips may hold the store above
+still waiting for labels, as told by :meth:`ClipStore.set_needed`), and labeled clips only
+when ``keep_labeled`` is False. Needed (and kept labeled) clips may hold the store above
 the bound: they are never deleted to meet it.
 
 Implements :class:`prefdist.services.labeling.ClipSource`. Thread-safe: one lock guards the
@@ -53,7 +53,7 @@ CREATE TABLE IF NOT EXISTS clips (
     size_bytes INTEGER NOT NULL,
     created_at REAL NOT NULL,
     seq INTEGER NOT NULL,
-    labelled INTEGER NOT NULL DEFAULT 0
+    labeled INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS clips_clip_id ON clips(clip_id);
 """
@@ -63,19 +63,19 @@ CREATE INDEX IF NOT EXISTS clips_clip_id ON clips(clip_id);
 class _Entry:
     meta: ClipMeta
     seq: int  # put order: "oldest" for pruning
-    labelled: bool
+    labeled: bool
 
 
 class ClipStore:
     """Clips by segment id, on disk under ``root`` (see the module docstring)."""
 
     def __init__(self, root: str | os.PathLike[str], max_bytes: int | None = DEFAULT_MAX_BYTES,
-                 keep_labelled: bool = False) -> None:
+                 keep_labeled: bool = False) -> None:
         if max_bytes is not None and max_bytes < 0:
             raise ValueError(f"max_bytes must be >= 0 or None, got {max_bytes}")
         self.root = Path(root)
         self.max_bytes = max_bytes
-        self.keep_labelled = keep_labelled
+        self.keep_labeled = keep_labeled
         self._lock = threading.RLock()
         self._entries: dict[str, _Entry] = {}  # segment id -> entry
         self._by_clip: dict[str, set[str]] = {}  # clip id -> segment ids showing it
@@ -105,9 +105,9 @@ class ClipStore:
     def _load(self) -> None:
         rows = self._conn.execute(
             "SELECT segment_id, clip_id, media_type, width, height, fps, frames, size_bytes,"
-            " seq, labelled FROM clips ORDER BY seq").fetchall()
+            " seq, labeled FROM clips ORDER BY seq").fetchall()
         missing: list[str] = []
-        for sid, cid, media, width, height, fps, frames, size, seq, labelled in rows:
+        for sid, cid, media, width, height, fps, frames, size, seq, labeled in rows:
             path = self._path(cid, media)
             try:
                 on_disk = path.stat().st_size
@@ -119,7 +119,7 @@ class ClipStore:
                 missing.append(sid)
                 continue
             meta = ClipMeta(cid, sid, media, width, height, fps, frames, size, cid)
-            self._add_entry(_Entry(meta, seq, bool(labelled)))
+            self._add_entry(_Entry(meta, seq, bool(labeled)))
             self._seq = max(self._seq, seq)
         if missing:
             log.warning("clip store %s: %d indexed clip(s) missing or truncated on disk; "
@@ -230,14 +230,14 @@ class ClipStore:
             self._seq += 1
             self._conn.execute(
                 "INSERT OR REPLACE INTO clips (segment_id, clip_id, media_type, width, height,"
-                " fps, frames, size_bytes, created_at, seq, labelled)"
+                " fps, frames, size_bytes, created_at, seq, labeled)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (segment_id, clip_id, media_type, meta.width, meta.height, meta.fps,
                  meta.frames, meta.size_bytes, time.time(), self._seq,
-                 int(old.labelled) if old else 0))
+                 int(old.labeled) if old else 0))
             if old is not None:
                 self._forget(segment_id, unlink=old.meta.clip_id != clip_id)
-            self._add_entry(_Entry(meta, self._seq, old.labelled if old else False))
+            self._add_entry(_Entry(meta, self._seq, old.labeled if old else False))
             self._prune(protect=segment_id)
         return meta
 
@@ -247,19 +247,19 @@ class ClipStore:
         with self._lock:
             self._needed = frozenset(segment_ids)
 
-    def mark_labelled(self, segment_ids: Iterable[str]) -> None:
-        """These segments' queries were answered: with ``keep_labelled`` their clips stay."""
+    def mark_labeled(self, segment_ids: Iterable[str]) -> None:
+        """These segments' queries were answered: with ``keep_labeled`` their clips stay."""
         ids = [s for s in segment_ids]
         with self._lock:
             self._check_open()
             changed = []
             for sid in ids:
                 entry = self._entries.get(sid)
-                if entry is not None and not entry.labelled:
-                    entry.labelled = True
+                if entry is not None and not entry.labeled:
+                    entry.labeled = True
                     changed.append((sid,))
             if changed:
-                self._conn.executemany("UPDATE clips SET labelled = 1 WHERE segment_id = ?",
+                self._conn.executemany("UPDATE clips SET labeled = 1 WHERE segment_id = ?",
                                        changed)
 
     def drop(self, segment_id: str) -> bool:
@@ -284,7 +284,7 @@ class ClipStore:
         candidates = sorted(
             (e for sid, e in self._entries.items()
              if sid != protect and sid not in self._needed
-             and not (e.labelled and self.keep_labelled)),
+             and not (e.labeled and self.keep_labeled)),
             key=lambda e: e.seq)
         removed: list[str] = []
         for entry in candidates:

@@ -12,7 +12,7 @@ not pixels, so clips are drawn only for the few segments that are actually offer
   ``render`` draws it. Pendulum's torque arrow is not drawn: it shows the previous action,
   which the render state does not hold.
 * Recorded frames (``frames``, uint8 ``(T, H, W, 3)``; Atari): used as they are, with an
-  optional mask over the top rows (the score, which tells a labeller the reward).
+  optional mask over the top rows (the score, which tells a labeler the reward).
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
-"""The clip renderer role: clips for the queries labellers are about to see, and no others.
+"""The clip renderer role: clips for the queries labelers are about to see, and no others.
 
 Selection considers many candidate pairs and offers a few (:mod:`prefdist.queries.queue`);
 rendering a clip costs a second or more of CPU, so the renderer draws clips only for offered
-queries, oldest first (the order labellers lease them in), and only as many as keep
-``depth`` queries ready and unleased ahead of the labellers. When both clips of a query are
-in the clip store it calls :meth:`QueryQueue.mark_ready`, which lets labeller-role callers
+queries, oldest first (the order labelers lease them in), and only as many as keep
+``depth`` queries ready and unleased ahead of the labelers. When both clips of a query are
+in the clip store it calls :meth:`QueryQueue.mark_ready`, which lets labeler-role callers
 lease it. A clip the store later finds corrupt is dropped there; the store's listener tells
 the renderer, which marks the query unready at once (nobody else is handed the broken
 clip) and draws the clip again on its next pass, first of all.
@@ -17,8 +17,8 @@ a Ray run), on the workers: the missing clips of a query go to different workers
 
 If rendering cannot work here (no headless GL for a MuJoCo task) the renderer does not raise
 into the run: it records the reason in :attr:`ClipRenderer.error` and
-:attr:`ClipRenderer.state` becomes ``"failed"``, for the labelling service to show;
-oracle-role labellers need no clips and carry on.
+:attr:`ClipRenderer.state` becomes ``"failed"``, for the labeling service to show;
+oracle-role labelers need no clips and carry on.
 """
 
 from __future__ import annotations
@@ -75,9 +75,9 @@ class ClipRenderer:
     """Renders clips for offered queries and marks them ready (see the module docstring).
 
     ``labels`` is the run's label store (offered queries' segments are stored there, render
-    state included), ``clips`` the clip store the labelling service reads, ``spec`` the task
+    state included), ``clips`` the clip store the labeling service reads, ``spec`` the task
     (None for tasks whose segments carry recorded frames), ``queue`` the run's query queue.
-    ``depth`` is how many ready, unleased queries to keep ahead of the labellers.
+    ``depth`` is how many ready, unleased queries to keep ahead of the labelers.
     ``step_rate`` overrides the task's steps per second (``1 / spec.dt``). ``workers``:
     render-worker handles to draw on (see the module docstring), else this thread draws.
     ``side_by_side``: also a composite of each query's two clips in one video (stored under
@@ -193,7 +193,7 @@ class ClipRenderer:
             pending = self.queue.pending_queries()
             self._settle(pending)
             self._repair()
-            # Ready queries nobody holds: what labellers can lease without waiting.
+            # Ready queries nobody holds: what labelers can lease without waiting.
             ahead = self.queue.counts(ready_only=True).available
             budget = self.depth - ahead
             if max_queries is not None:
@@ -217,14 +217,14 @@ class ClipRenderer:
         with self._lock:
             # A query leaves the queue's pending set only when it has all its labels.
             done = [qid for qid in self._ready if qid not in live]
-            labelled = {sid for qid in done for sid in self._ready.pop(qid)} - needed
+            labeled = {sid for qid in done for sid in self._ready.pop(qid)} - needed
             for qid in [q for q in self._attempts if q not in live]:
                 del self._attempts[qid]
             self._skipped &= live
         # Before any put of this pass, so its pruning keeps every pending query's clips.
         self.clips.set_needed(needed)
-        if labelled:
-            self.clips.mark_labelled(labelled)
+        if labeled:
+            self.clips.mark_labeled(labeled)
 
     def _keys(self, left_id: str, right_id: str) -> tuple[str, ...]:
         """The clip-store keys of a query's clips: its segments', and its composite's."""
@@ -235,7 +235,7 @@ class ClipRenderer:
     def _repair(self) -> None:
         """Ready queries whose clip the store dropped (corrupt, or deleted by hand): unready
         them if the listener has not already, draw the clip again and mark them ready. This
-        comes before rendering ahead: a labeller may be waiting for exactly this query."""
+        comes before rendering ahead: a labeler may be waiting for exactly this query."""
         with self._lock:
             ready = [(q, s) for q, s in self._ready.items() if q not in self._skipped]
         for qid, keys in ready:

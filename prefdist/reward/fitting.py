@@ -1,7 +1,7 @@
 """Fitting the reward ensemble to comparisons, with every trick of Section 2.2.3.
 
 * Bradley-Terry cross-entropy over summed segment rewards (Eq. 1), with a
-  ``random_response`` chance (paper: 10%) that the labeller answered uniformly at random, so
+  ``random_response`` chance (paper: 10%) that the labeler answered uniformly at random, so
   predicted probabilities stay within [ε/2, 1 - ε/2].
 * Ties are μ = (0.5, 0.5); incomparable pairs never enter the data.
 * Each member trains on |D| comparisons drawn with replacement. Labels arrive online, so the
@@ -94,7 +94,7 @@ class FitStats:
 
 def preference_probability(returns: torch.Tensor, random_response: float) -> torch.Tensor:
     """P̂[σ¹ ≻ σ²] and P̂[σ² ≻ σ¹] from summed rewards ``(..., 2)`` (Eq. 1), assuming the
-    labeller answers uniformly at random with probability ``random_response``."""
+    labeler answers uniformly at random with probability ``random_response``."""
     return (1.0 - random_response) * torch.softmax(returns, dim=-1) + random_response / 2.0
 
 
@@ -158,7 +158,7 @@ def _unstack(obs: np.ndarray) -> np.ndarray:
 
 
 class ComparisonDataset:
-    """Labelled comparisons with their segments, and each member's bootstrap counts.
+    """Labeled comparisons with their segments, and each member's bootstrap counts.
 
     Segments are stored once however many comparisons use them; segments of frame stacks
     (Atari) as their distinct frames, a quarter of the memory, rebuilt on reading.
@@ -345,7 +345,7 @@ class RewardFitter:
         self.data.add_segment(segment_id, obs, acts, true_return)
 
     def add_comparison(self, left_id: str, right_id: str, mu: Sequence[float] | None) -> bool:
-        """Add a labelled pair; ``mu=None`` (incomparable) is dropped, as in the paper.
+        """Add a labeled pair; ``mu=None`` (incomparable) is dropped, as in the paper.
         Returns whether the comparison entered the data."""
         if mu is None:
             self.skipped_incomparable += 1
@@ -510,7 +510,7 @@ def preference_accuracy(model: RewardModel, left_obs: np.ndarray, left_acts: np.
                         right_obs: np.ndarray, right_acts: np.ndarray,
                         mu: np.ndarray) -> float:
     """Fraction of decided comparisons (μ not a tie) on which r̂ summed over each segment
-    prefers the segment the labeller preferred."""
+    prefers the segment the labeler preferred."""
     mu = np.asarray(mu, dtype=np.float64)
     left = model.predict(left_obs, left_acts).sum(axis=-1)
     right = model.predict(right_obs, right_acts).sum(axis=-1)

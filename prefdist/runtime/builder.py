@@ -149,7 +149,7 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
             root=str(run_dir.clips), task=task, render=settings, depth=config.render_depth,
             fps=config.clip_fps,
             max_bytes=int(config.clip_store_mb * 1e6) if config.clip_store_mb else None,
-            keep_labelled=config.keep_labelled_clips, side_by_side=config.side_by_side_clips)
+            keep_labeled=config.keep_labeled_clips, side_by_side=config.side_by_side_clips)
     serve = ServeSettings(config.server_config(), tokens,
                           TaskDescription(task.name, task.env_id, instructions_for(task.env_id)),
                           clips)
@@ -164,9 +164,9 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
     if "local" in generated:
         lines.append(f"  your admin token: {generated['local']}")
     if config.feedback == "human":
-        lines.append(f"  label it yourself: python tools/labeller/serve.py --target "
+        lines.append(f"  label it yourself: python tools/labeler/serve.py --target "
                      f"{address}, then open http://127.0.0.1:8080/ and sign in with a "
-                     "labeller or admin token")
+                     "labeler or admin token")
     notice("\n".join(lines))
     return services
 

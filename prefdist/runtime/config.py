@@ -55,12 +55,12 @@ class RunConfig:
     tls_cert: str = ""  # PEM certificate and key: serve over TLS
     tls_key: str = ""
     reflection: bool = True  # gRPC server reflection
-    lease_seconds: float = 60.0  # how long a labeller holds a query
-    labels_per_query: int = 1  # >1: overlapping labels from different labellers (human only)
+    lease_seconds: float = 60.0  # how long a labeler holds a query
+    labels_per_query: int = 1  # >1: overlapping labels from different labelers (human only)
     # With human feedback, RL starts only once the initial queries are answered (the paper's
     # pretraining); False starts at once and fits on labels as they come.
     wait_for_initial_labels: bool = True
-    render_depth: int = 4  # queries kept rendered ahead of human labellers
+    render_depth: int = 4  # queries kept rendered ahead of human labelers
     # Ray placement, human feedback: render-worker actors that draw the clips (each with
     # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the
     # local placement: the reward model's process draws them on a thread of its own.
@@ -69,11 +69,11 @@ class RunConfig:
     clip_size: str = "320x240"  # WIDTHxHEIGHT of rendered MuJoCo clips (Atari: as recorded)
     clip_fps: float = 30.0  # display rate; a simulator stepping faster is subsampled
     # RUN_DIR/clips is pruned (oldest first) to this many MB; clips of pending queries stay.
-    # 0: no bound. keep_labelled_clips keeps labelled queries' clips out of pruning.
+    # 0: no bound. keep_labeled_clips keeps labeled queries' clips out of pruning.
     clip_store_mb: float = 1024.0
-    keep_labelled_clips: bool = False
+    keep_labeled_clips: bool = False
     # Also render both clips of each query side by side in one video (Query.side_by_side),
-    # which the web labeller then plays: two clips in one player cannot drift apart.
+    # which the web labeler then plays: two clips in one player cannot drift apart.
     side_by_side_clips: bool = False
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -174,6 +174,16 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
     return replace(config, **changes)
 
 
+# Settings renamed since run directories were first written (old name: new name), so that
+# their config.json and checkpoint still resume.
+RENAMED_SETTINGS = {"keep_labelled_clips": "keep_labeled_clips"}
+
+
+def upgrade_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """``settings`` (a stored ``asdict(RunConfig)``) under the current names."""
+    return {RENAMED_SETTINGS.get(k, k): v for k, v in settings.items()}
+
+
 # Settings a resume may change: how long, how many labels, and where and how the work runs.
 # The others fix what the checkpointed state means (task, seed, nets, selection, ...).
 RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
@@ -182,7 +192,7 @@ RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
                    "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
-                   "keep_labelled_clips", "side_by_side_clips")
+                   "keep_labeled_clips", "side_by_side_clips")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:

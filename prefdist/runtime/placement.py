@@ -261,7 +261,7 @@ class RayPlacement:
     def check_capacity(self, workers: int, render_workers: int = 0,
                        render_gpus: float = 0.0) -> None:
         """Rollouts are gathered synchronously, so a worker Ray cannot place would stall
-        the run, as would a render worker the labellers wait on: refuse up front, naming
+        the run, as would a render worker the labelers wait on: refuse up front, naming
         the missing resource."""
         resources = self._ray.cluster_resources()
         total = resources.get("CPU", 0.0)

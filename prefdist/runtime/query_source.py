@@ -2,7 +2,7 @@
 
 Segments from the env workers go into a bounded buffer; as the label schedule owes labels,
 the pairs the ensemble disagrees on most (of ``oversample`` times as many candidates) are
-offered on the query queue, which human labellers, the gRPC oracle and the in-process oracle
+offered on the query queue, which human labelers, the gRPC oracle and the in-process oracle
 all lease from. A pair is never asked twice.
 """
 
@@ -37,7 +37,7 @@ class RewardRoleConfig:
     selection: str = "disagreement"
     # r̂ normalisation is refreshed on this many of the buffer's most recent steps.
     norm_steps: int = 20_000
-    # How long a labeller holds a leased query, and how many labellers answer each query
+    # How long a labeler holds a leased query, and how many labelers answer each query
     # (more than 1 for agreement statistics).
     lease_seconds: float = 60.0
     labels_per_query: int = 1
@@ -92,7 +92,7 @@ class QuerySource:
         answered = self.queue.statistics()
         return {"queries_pending": self.queue.pending(),
                 "queries_offered": self.queue.offered,
-                "labels_answered": answered.labelled,  # incomparable answers too
+                "labels_answered": answered.labeled,  # incomparable answers too
                 "labels_per_second": round(answered.labels_per_second, 3)}
 
     def state_dict(self) -> dict[str, Any]:

@@ -140,7 +140,7 @@ class RewardModelRole(RoleIdentity):
     def state_dict(self) -> dict[str, Any]:
         """For a checkpoint: the fitter's state (model, fitter, label seqs, last fit), the
         query source's (offered, pending, asked, selection RNG) and the oracle's RNG.
-        Segments are not copied: every labelled or offered segment is durable in the store."""
+        Segments are not copied: every labeled or offered segment is durable in the store."""
         fitting = self.fitting.state_dict()
         queries = self.queries.state_dict()
         return {"model": fitting["model"], "fitter": fitting["fitter"],

@@ -7,7 +7,7 @@ written once against their handles, so one process and a Ray cluster run the sam
    under Ray); the learner updates on the joined batch, whose rewards are r̂ only.
 2. Queries: new segments go to the reward model, which offers the pairs its members disagree
    on most as the label schedule owes them; the in-process oracle answers them through the
-   same queue a gRPC labeller would use.
+   same queue a gRPC labeler would use.
 3. Reward fitting: the reward model fits continuously on its own thread and publishes new
    normalised weights (receivers ignore stale versions).
 
@@ -40,7 +40,7 @@ from prefdist.runtime.builder import (
     start_services,
 )
 from prefdist.runtime.checkpoint import FORMAT, global_rng_state, set_global_rng_state
-from prefdist.runtime.config import RESUME_SETTINGS, RunConfig, override
+from prefdist.runtime.config import RESUME_SETTINGS, RunConfig, override, upgrade_settings
 from prefdist.runtime.metrics import RATE_WINDOW_STEPS, MetricsLog, mean, update_row
 from prefdist.runtime.placement import Placement, current_node
 from prefdist.runtime.reward_role import RewardModelRole
@@ -97,11 +97,11 @@ class Run:
         ValueError saying what to do, raised before anything on disk is touched."""
         settings, state = RunDir(run_dir).read_resumable()
         try:
-            config = RunConfig(**settings)
+            config = RunConfig(**upgrade_settings(settings))
         except (TypeError, ValueError) as e:
             raise ValueError(f"{Path(run_dir) / CONFIG_FILE} holds settings this prefdist "
                              f"cannot use ({e}); use the prefdist version that wrote it") from None
-        current, saved = asdict(config), state["config"]
+        current, saved = asdict(config), upgrade_settings(state["config"])
         differs = [k for k in current if k not in RESUME_SETTINGS and saved.get(k) != current[k]]
         if differs:
             raise ValueError(f"{Path(run_dir) / CONFIG_FILE} and {CHECKPOINT_FILE} disagree on "

@@ -30,6 +30,7 @@ from prefdist.runtime.checkpoint import (
     save_checkpoint,
     truncate_metrics,
 )
+from prefdist.runtime.config import upgrade_settings
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -154,7 +155,7 @@ class RunDir:
         remove_stale_temp(self.checkpoint)
         self.summary.unlink(missing_ok=True)  # the run is not finished
         resolved = json.loads(self.config.read_text())
-        before = resolved["run"]
+        before = upgrade_settings(resolved["run"])
         resolved["run"] = settings
         resolved.setdefault("resumes", []).append({
             "update": int(state["update"]), "env_steps": int(state["env_steps"]),

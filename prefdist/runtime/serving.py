@@ -3,8 +3,8 @@
 LabelingService, RewardModelService and TrainerService run in the reward model's process,
 which owns the query queue and the model, so no call crosses a process boundary. With clip
 settings, a clip renderer draws the offered queries' clips (on render-worker handles) into a
-clip store, so that labeller-role callers can label; without, or where clips cannot be drawn
-here, only oracle-role callers can, and labellers are told why.
+clip store, so that labeler-role callers can label; without, or where clips cannot be drawn
+here, only oracle-role callers can, and labelers are told why.
 """
 
 from __future__ import annotations
@@ -36,10 +36,10 @@ class ClipSettings:
     root: str  # the clip store's directory (RUN_DIR/clips)
     task: TaskSpec
     render: RenderSettings
-    depth: int = 4  # queries kept rendered ahead of the labellers
+    depth: int = 4  # queries kept rendered ahead of the labelers
     fps: float = 30.0  # display rate; a simulator stepping faster is subsampled
     max_bytes: int | None = None  # the clip store's bound (oldest answered pruned first)
-    keep_labelled: bool = False
+    keep_labeled: bool = False
     side_by_side: bool = False  # also both clips of a query in one video
     # VP8 first, else VP9 (the encoder's default order is VP9 first).
     codecs: tuple[str, ...] = ("VP80", "VP90")
@@ -86,7 +86,7 @@ class Serving:
                         workers: Sequence[Handle[RenderWorker]]) -> str:
         """The clip store and its renderer thread; why not, if clips cannot be drawn here."""
         clip_store = ClipStore(clips.root, max_bytes=clips.max_bytes,
-                               keep_labelled=clips.keep_labelled)
+                               keep_labeled=clips.keep_labeled)
         renderer = ClipRenderer(store, clip_store, clips.task, queue, depth=clips.depth,
                                 settings=clips.render, display_fps=clips.fps,
                                 codecs=clips.codecs, workers=workers,

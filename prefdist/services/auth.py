@@ -1,4 +1,4 @@
-"""Who is calling: bearer tokens in call metadata, each mapped to a labeller id and a role.
+"""Who is calling: bearer tokens in call metadata, each mapped to a labeler id and a role.
 
 Identity never comes from a request field. A server is given a :class:`TokenTable`, read from
 a JSON file or the ``PREFDIST_TOKENS`` environment variable; a local run writes one with fresh
@@ -7,12 +7,12 @@ random tokens (:func:`generate_tokens`) and prints how to use them.
 The file::
 
     {"tokens": [
-      {"token": "0f3c...", "labeller": "alice", "role": "labeller"},
-      {"token": "9a1b...", "labeller": "oracle", "role": "oracle"},
-      {"token": "77de...", "labeller": "me", "role": "admin"}
+      {"token": "0f3c...", "labeler": "alice", "role": "labeler"},
+      {"token": "9a1b...", "labeler": "oracle", "role": "oracle"},
+      {"token": "77de...", "labeler": "me", "role": "admin"}
     ]}
 
-The environment variable holds the same as ``labeller:role:token`` entries separated by
+The environment variable holds the same as ``labeler:role:token`` entries separated by
 commas. Tokens are at least 16 characters; generated ones are 32 random bytes in hex.
 """
 
@@ -41,14 +41,14 @@ _HEADER = "authorization"
 class Role(enum.IntEnum):
     """Values match ``prefdist.v1.Role``."""
 
-    LABELLER = 1
+    LABELER = 1
     ORACLE = 2
     ADMIN = 3
 
 
 @dataclass(frozen=True)
 class Identity:
-    labeller: str
+    labeler: str
     role: Role
 
 
@@ -60,10 +60,10 @@ class TokenTable:
             raise ValueError("the token table is empty: give at least one token")
         self._by_digest: dict[bytes, Identity] = {}
         for token, identity in entries.items():
-            _check_token(token, identity.labeller)
+            _check_token(token, identity.labeler)
             digest = _digest(token)
             if digest in self._by_digest:
-                raise ValueError(f"token of {identity.labeller!r} is given twice")
+                raise ValueError(f"token of {identity.labeler!r} is given twice")
             self._by_digest[digest] = identity
 
     def identify(self, token: str) -> Identity | None:
@@ -87,50 +87,57 @@ class TokenTable:
         entries: dict[str, Identity] = {}
         for i, item in enumerate(data["tokens"]):
             where = f"token file {path}, entry {i}"
-            if not isinstance(item, dict) or set(item) != {"token", "labeller", "role"}:
-                raise ValueError(f"{where}: needs exactly the keys token, labeller, role")
+            if isinstance(item, dict) and "labeller" in item and "labeler" not in item:
+                item = dict(item)  # as token files were written before the names were spelt
+                item["labeler"] = item.pop("labeller")  # one way
+            if not isinstance(item, dict) or set(item) != {"token", "labeler", "role"}:
+                raise ValueError(f"{where}: needs exactly the keys token, labeler, role")
             if item["token"] in entries:
                 raise ValueError(f"{where}: the same token is given twice")
-            entries[item["token"]] = _identity(item["labeller"], item["role"], where)
+            entries[item["token"]] = _identity(item["labeler"], item["role"], where)
         return cls(entries)
 
     @classmethod
     def from_env(cls, value: str | None = None) -> TokenTable:
-        """Parse ``labeller:role:token,...`` (by default from ``$PREFDIST_TOKENS``)."""
+        """Parse ``labeler:role:token,...`` (by default from ``$PREFDIST_TOKENS``)."""
         text = os.environ.get(TOKENS_ENV, "") if value is None else value
         entries: dict[str, Identity] = {}
         for i, part in enumerate(p for p in text.split(",") if p.strip()):
             fields = part.strip().split(":", 2)
             where = f"${TOKENS_ENV} entry {i}"
             if len(fields) != 3:
-                raise ValueError(f"{where}: expected labeller:role:token")
-            labeller, role, token = fields
+                raise ValueError(f"{where}: expected labeler:role:token")
+            labeler, role, token = fields
             if token in entries:
                 raise ValueError(f"{where}: the same token is given twice")
-            entries[token] = _identity(labeller, role, where)
+            entries[token] = _identity(labeler, role, where)
         if not entries:
             raise ValueError(f"${TOKENS_ENV} holds no tokens")
         return cls(entries)
 
 
-def _identity(labeller: Any, role: Any, where: str) -> Identity:
-    if not isinstance(labeller, str) or not labeller.strip() or len(labeller) > 128:
-        raise ValueError(f"{where}: labeller must be a non-empty string of at most 128 "
-                         f"characters, got {labeller!r}")
+# Token files and $PREFDIST_TOKENS written before the names were spelt one way.
+_LEGACY_ROLES = {"labeller": "labeler"}
+
+
+def _identity(labeler: Any, role: Any, where: str) -> Identity:
+    if not isinstance(labeler, str) or not labeler.strip() or len(labeler) > 128:
+        raise ValueError(f"{where}: labeler must be a non-empty string of at most 128 "
+                         f"characters, got {labeler!r}")
     try:
-        parsed = Role[str(role).upper()]
+        parsed = Role[_LEGACY_ROLES.get(str(role), str(role)).upper()]
     except KeyError:
-        raise ValueError(f"{where}: role must be labeller, oracle or admin, got {role!r}"
+        raise ValueError(f"{where}: role must be labeler, oracle or admin, got {role!r}"
                          ) from None
-    return Identity(labeller, parsed)
+    return Identity(labeler, parsed)
 
 
-def _check_token(token: Any, labeller: str) -> None:
+def _check_token(token: Any, labeler: str) -> None:
     if not isinstance(token, str) or len(token) < MIN_TOKEN_LENGTH:
-        raise ValueError(f"token of {labeller!r} must be a string of at least "
+        raise ValueError(f"token of {labeler!r} must be a string of at least "
                          f"{MIN_TOKEN_LENGTH} characters")
     if any(c.isspace() or c == "," for c in token):
-        raise ValueError(f"token of {labeller!r} must not contain spaces or commas")
+        raise ValueError(f"token of {labeler!r} must not contain spaces or commas")
 
 
 def _digest(token: str) -> bytes:
@@ -140,15 +147,15 @@ def _digest(token: str) -> bytes:
 def generate_tokens(path: str | os.PathLike[str],
                     identities: list[Identity] | None = None) -> dict[str, str]:
     """Write a token file with a fresh token per identity (by default a ``local`` admin and
-    an ``oracle``), readable by its owner only; returns labeller -> token. An existing file
-    is kept and its tokens returned, so a resumed run's labellers keep theirs."""
+    an ``oracle``), readable by its owner only; returns labeler -> token. An existing file
+    is kept and its tokens returned, so a resumed run's labelers keep theirs."""
     path = Path(path)
     if path.exists():
         table = json.loads(path.read_text())
-        return {t["labeller"]: t["token"] for t in table["tokens"]}
+        return {t.get("labeler", t.get("labeller")): t["token"] for t in table["tokens"]}
     identities = identities or [Identity("local", Role.ADMIN), Identity("oracle", Role.ORACLE)]
-    tokens = {i.labeller: secrets.token_hex(32) for i in identities}
-    data = {"tokens": [{"token": tokens[i.labeller], "labeller": i.labeller,
+    tokens = {i.labeler: secrets.token_hex(32) for i in identities}
+    data = {"tokens": [{"token": tokens[i.labeler], "labeler": i.labeler,
                         "role": i.role.name.lower()} for i in identities]}
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -196,7 +203,7 @@ def requires(*roles: Role) -> Callable[[F], F]:
         if identity.role not in allowed:
             need = " or ".join(sorted(r.name.lower() for r in allowed))
             return None, grpc.StatusCode.PERMISSION_DENIED, (
-                f"{name} needs the {need} role; {identity.labeller!r} has the "
+                f"{name} needs the {need} role; {identity.labeler!r} has the "
                 f"{identity.role.name.lower()} role")
         return identity, None, ""
 

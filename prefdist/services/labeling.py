@@ -2,7 +2,7 @@
 
 It adds nothing to the queue's rules (:mod:`prefdist.queries.queue`): it authenticates the
 caller, turns requests into queue calls and queue refusals into precise status codes, and
-streams clips. Oracle-role callers get true returns and need no clips; labeller and admin
+streams clips. Oracle-role callers get true returns and need no clips; labeler and admin
 callers are offered only queries whose clips are rendered, from a :class:`ClipSource`.
 """
 
@@ -22,7 +22,7 @@ import grpc
 from prefdist.core.types import Choice, ClipMeta, pair_key
 from prefdist.labels.store import ComparisonRecord
 from prefdist.queries.queue import (
-    AlreadyLabelled,
+    AlreadyLabeled,
     Lease,
     LeasedToOther,
     QueryNotFound,
@@ -64,7 +64,7 @@ class TaskDescription:
 def label_message(record: ComparisonRecord) -> pb.Label:
     return pb.Label(seq=record.seq, query_id=record.query_id or "",
                     request_id=record.request_id, choice=int(record.choice),
-                    labeller_id=record.labeller, left_segment_id=record.left_id,
+                    labeler_id=record.labeler, left_segment_id=record.left_id,
                     right_segment_id=record.right_id,
                     created_at=timestamp(record.created_at))
 
@@ -174,7 +174,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
                                     context: grpc.aio.ServicerContext) -> None:
         if self._needs_clips(identity) and self.clips is None:
             await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                                f"clips are unavailable: {self.no_clips_reason}. Labellers "
+                                f"clips are unavailable: {self.no_clips_reason}. Labelers "
                                 "need rendered clips; oracle-role tokens need none")
 
     def _clip(self, segment_id: str, true_return: float | None, steps: int,
@@ -225,7 +225,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             self._waiters += 1  # before the first try: see _on_change
         try:
             while True:
-                lease = self.queue.lease(identity.labeller, ready_only=ready_only)
+                lease = self.queue.lease(identity.labeler, ready_only=ready_only)
                 if lease is not None:
                     return self._query_message(lease, identity)
                 left = deadline - loop.time()
@@ -286,12 +286,12 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             await context.abort(code, f"choice {request.choice} is not a known Choice value")
         source = "oracle" if identity.role == Role.ORACLE else "human"
         try:
-            future = self.queue.submit_async(request.query_id, choice, identity.labeller,
+            future = self.queue.submit_async(request.query_id, choice, identity.labeler,
                                              request.request_id, source)
             submitted = await self._outcome_of(future)
         except QueryNotFound as e:
             await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
-        except AlreadyLabelled as e:
+        except AlreadyLabeled as e:
             await context.abort(grpc.StatusCode.ALREADY_EXISTS, str(e))
         except LeasedToOther as e:
             await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
@@ -300,10 +300,10 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         except RuntimeError as e:  # the queue closed: the server is going down
             await context.abort(grpc.StatusCode.UNAVAILABLE, f"label not stored: {e}")
         record = submitted.record
-        if submitted.duplicate and record.labeller != identity.labeller:
+        if submitted.duplicate and record.labeler != identity.labeler:
             await context.abort(grpc.StatusCode.ALREADY_EXISTS,
                                 f"request id {request.request_id!r} was used by another "
-                                "labeller; use a fresh id for each label")
+                                "labeler; use a fresh id for each label")
         return pb.SubmitLabelResponse(label=label_message(record),
                                       duplicate=submitted.duplicate)
 
@@ -313,7 +313,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         if not request.query_id:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "query_id is empty")
         try:
-            released = self.queue.release(request.query_id, caller().labeller)
+            released = self.queue.release(request.query_id, caller().labeler)
         except QueryNotFound as e:
             await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
         except LeasedToOther as e:
@@ -330,7 +330,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         self._waiters += 1  # for the stream's life: see _on_change
         try:
             while not self._closing:
-                counts = self.queue.counts(identity.labeller, ready_only=ready_only)
+                counts = self.queue.counts(identity.labeler, ready_only=ready_only)
                 if counts != last:
                     yield pb.WatchQueriesResponse(available=counts.available,
                                                   pending=counts.pending, leased=counts.leased)
@@ -347,22 +347,22 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         identity = caller()
         stats = self.queue.statistics()
         counts = self.queue.counts()
-        leases = self.queue.leases_by_labeller()
-        names = set(stats.by_labeller) | set(leases)
+        leases = self.queue.leases_by_labeler()
+        names = set(stats.by_labeler) | set(leases)
         if identity.role != Role.ADMIN:
-            names = {identity.labeller}
+            names = {identity.labeler}
         return pb.GetStatisticsResponse(
-            pending=counts.pending, leased=counts.leased, labelled=stats.labelled,
+            pending=counts.pending, leased=counts.leased, labeled=stats.labeled,
             offered=stats.offered, labels_per_second=stats.labels_per_second,
             labels_per_query=self.queue.labels_per_query, agreement=stats.agreement,
-            labellers=[pb.LabellerStatistics(labeller_id=n, labels=stats.by_labeller.get(n, 0),
+            labelers=[pb.LabelerStatistics(labeler_id=n, labels=stats.by_labeler.get(n, 0),
                                              leased=leases.get(n, 0)) for n in sorted(names)])
 
     @requires()
     async def GetIdentity(self, request: pb.GetIdentityRequest,
                           context: grpc.aio.ServicerContext) -> pb.GetIdentityResponse:
         identity = caller()
-        return pb.GetIdentityResponse(labeller_id=identity.labeller, role=int(identity.role))
+        return pb.GetIdentityResponse(labeler_id=identity.labeler, role=int(identity.role))
 
     @requires(Role.ADMIN)
     async def ListLabels(self, request: pb.ListLabelsRequest,

@@ -1,6 +1,6 @@
 """The synthetic oracle as an external gRPC client (``prefdist oracle --target HOST:PORT``).
 
-It is just another labeller of the public API: it leases queries with an oracle-role token
+It is just another labeler of the public API: it leases queries with an oracle-role token
 (which makes the service include each clip's true return), answers with
 :meth:`prefdist.labels.oracle.SyntheticOracle.preference_from_returns` — the same rule, noise
 options included, as the in-process oracle — and submits with a fresh request id, retrying a
@@ -59,14 +59,14 @@ def run_oracle(channel: grpc.Channel, token: str, oracle: SyntheticOracle, *,
                                wait_for_ready=True)
     except grpc.RpcError as e:
         if e.code() in _RETRYABLE:
-            raise OracleClientError(f"no labelling service answered within {gone_after_s:.0f}"
+            raise OracleClientError(f"no labeling service answered within {gone_after_s:.0f}"
                                     f" s ({_details(e)})") from None
         raise OracleClientError(f"the service refused this token ({_details(e)})") from None
     if who.role != pb.ROLE_ORACLE:
         raise OracleClientError(
-            f"token of {who.labeller_id!r} has role {pb.Role.Name(who.role)}; the oracle needs "
+            f"token of {who.labeler_id!r} has role {pb.Role.Name(who.role)}; the oracle needs "
             "an oracle-role token (only those receive the true returns it answers by)")
-    log(f"labelling as {who.labeller_id!r}")
+    log(f"labeling as {who.labeler_id!r}")
     unreachable_since: float | None = None
     while not stop() and (max_labels is None or report.labels < max_labels):
         try:

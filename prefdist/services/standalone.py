@@ -5,13 +5,13 @@ are the ones a run uses; only the queries are made up — a producer thread keep
 queries pending, each pairing two random segments (25 steps of 17 float32 observations and 6
 actions by default) drawn from a pool of ``--pool`` stored when it starts. Use it
 
-* to load-test the labelling path (``tools/bench/labeling_load.py`` starts it),
+* to load-test the labeling path (``tools/bench/labeling_load.py`` starts it),
 * to test durability: kill it (even with SIGKILL) and start it again over the same store —
   the labels it acknowledged are there, and resubmitting an acknowledged request id returns
   the stored label with ``duplicate = true`` (the check is the store's, so it survives the
   restart),
-* to develop a labelling client without a training run. Queries carry no rendered clips, so
-  labeller-role tokens get FAILED_PRECONDITION from LeaseQuery; use an oracle-role token
+* to develop a labeling client without a training run. Queries carry no rendered clips, so
+  labeler-role tokens get FAILED_PRECONDITION from LeaseQuery; use an oracle-role token
   (true returns, no clips) or an admin token for ListLabels and statistics.
 
 ::
@@ -66,7 +66,7 @@ class SyntheticQueries:
     segments, stored once when the producer starts (a real run, too, pairs a segment into
     several queries). Storing two fresh segments per query would cost the server about as
     much CPU as serving the label (compressing ~2 KB of incompressible floats in 8 arrays),
-    which is the reward model's work in a real run, not the labelling path's.
+    which is the reward model's work in a real run, not the labeling path's.
     """
 
     def __init__(self, queue: QueryQueue, depth: int, steps: int = 25,
@@ -164,7 +164,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m prefdist.services.standalone",
         description="Serve the LabelingService over synthetic queries (load tests, "
-                    "durability tests, labelling-client development).")
+                    "durability tests, labeling-client development).")
     p.add_argument("--store", required=True, help="SQLite label store (created if absent)")
     p.add_argument("--tokens", required=True, help="JSON token file")
     p.add_argument("--listen", default="127.0.0.1:0",

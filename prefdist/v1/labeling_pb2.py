@@ -26,17 +26,17 @@ from google.protobuf import duration_pb2 as google_dot_protobuf_dot_duration__pb
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1aprefdist/v1/labeling.proto\x12\x0bprefdist.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\"\xd8\x01\n\x04\x43lip\x12\x0f\n\x07\x63lip_id\x18\x01 \x01(\t\x12\x12\n\nsegment_id\x18\x02 \x01(\t\x12\x12\n\nmedia_type\x18\x03 \x01(\t\x12\r\n\x05width\x18\x04 \x01(\r\x12\x0e\n\x06height\x18\x05 \x01(\r\x12\x0b\n\x03\x66ps\x18\x06 \x01(\x01\x12\x0e\n\x06\x66rames\x18\x07 \x01(\r\x12\x12\n\nsize_bytes\x18\x08 \x01(\x04\x12\x0e\n\x06sha256\x18\t \x01(\t\x12\r\n\x05steps\x18\n \x01(\r\x12\x18\n\x0btrue_return\x18\x0b \x01(\x01H\x00\x88\x01\x01\x42\x0e\n\x0c_true_return\">\n\x08TaskInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0e\n\x06\x65nv_id\x18\x02 \x01(\t\x12\x14\n\x0cinstructions\x18\x03 \x01(\t\"\xda\x01\n\x05Query\x12\x10\n\x08query_id\x18\x01 \x01(\t\x12\x1f\n\x04left\x18\x02 \x01(\x0b\x32\x11.prefdist.v1.Clip\x12 \n\x05right\x18\x03 \x01(\x0b\x32\x11.prefdist.v1.Clip\x12#\n\x04task\x18\x04 \x01(\x0b\x32\x15.prefdist.v1.TaskInfo\x12.\n\ncreated_at\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\'\n\x0cside_by_side\x18\x06 \x01(\x0b\x32\x11.prefdist.v1.Clip\"<\n\x11LeaseQueryRequest\x12\'\n\x04wait\x18\x01 \x01(\x0b\x32\x19.google.protobuf.Duration\"\x9d\x01\n\x12LeaseQueryResponse\x12!\n\x05query\x18\x01 \x01(\x0b\x32\x12.prefdist.v1.Query\x12\x34\n\x10lease_expires_at\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12.\n\x0bretry_after\x18\x03 \x01(\x0b\x32\x19.google.protobuf.Duration\"!\n\x0eGetClipRequest\x12\x0f\n\x07\x63lip_id\x18\x01 \x01(\t\"P\n\x0fGetClipResponse\x12\x1f\n\x04\x63lip\x18\x01 \x01(\x0b\x32\x11.prefdist.v1.Clip\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\x0e\n\x06offset\x18\x03 \x01(\x04\"_\n\x12SubmitLabelRequest\x12\x10\n\x08query_id\x18\x01 \x01(\t\x12#\n\x06\x63hoice\x18\x02 \x01(\x0e\x32\x13.prefdist.v1.Choice\x12\x12\n\nrequest_id\x18\x03 \x01(\t\"\xd7\x01\n\x05Label\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x10\n\x08query_id\x18\x02 \x01(\t\x12\x12\n\nrequest_id\x18\x03 \x01(\t\x12#\n\x06\x63hoice\x18\x04 \x01(\x0e\x32\x13.prefdist.v1.Choice\x12\x13\n\x0blabeller_id\x18\x05 \x01(\t\x12\x17\n\x0fleft_segment_id\x18\x06 \x01(\t\x12\x18\n\x10right_segment_id\x18\x07 \x01(\t\x12.\n\ncreated_at\x18\x08 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"K\n\x13SubmitLabelResponse\x12!\n\x05label\x18\x01 \x01(\x0b\x32\x12.prefdist.v1.Label\x12\x11\n\tduplicate\x18\x02 \x01(\x08\"\'\n\x13ReleaseLeaseRequest\x12\x10\n\x08query_id\x18\x01 \x01(\t\"(\n\x14ReleaseLeaseResponse\x12\x10\n\x08released\x18\x01 \x01(\x08\"\x15\n\x13WatchQueriesRequest\"J\n\x14WatchQueriesResponse\x12\x11\n\tavailable\x18\x01 \x01(\x04\x12\x0f\n\x07pending\x18\x02 \x01(\x04\x12\x0e\n\x06leased\x18\x03 \x01(\x04\"\x16\n\x14GetStatisticsRequest\"I\n\x12LabellerStatistics\x12\x13\n\x0blabeller_id\x18\x01 \x01(\t\x12\x0e\n\x06labels\x18\x02 \x01(\x04\x12\x0e\n\x06leased\x18\x03 \x01(\x04\"\xd7\x01\n\x15GetStatisticsResponse\x12\x0f\n\x07pending\x18\x01 \x01(\x04\x12\x0e\n\x06leased\x18\x02 \x01(\x04\x12\x10\n\x08labelled\x18\x03 \x01(\x04\x12\x0f\n\x07offered\x18\x04 \x01(\x04\x12\x19\n\x11labels_per_second\x18\x05 \x01(\x01\x12\x18\n\x10labels_per_query\x18\x06 \x01(\r\x12\x32\n\tlabellers\x18\x07 \x03(\x0b\x32\x1f.prefdist.v1.LabellerStatistics\x12\x11\n\tagreement\x18\x08 \x01(\x01\"\x14\n\x12GetIdentityRequest\"K\n\x13GetIdentityResponse\x12\x13\n\x0blabeller_id\x18\x01 \x01(\t\x12\x1f\n\x04role\x18\x02 \x01(\x0e\x32\x11.prefdist.v1.Role\"9\n\x11ListLabelsRequest\x12\x11\n\tafter_seq\x18\x01 \x01(\x04\x12\x11\n\tpage_size\x18\x02 \x01(\r\"P\n\x12ListLabelsResponse\x12\"\n\x06labels\x18\x01 \x03(\x0b\x32\x12.prefdist.v1.Label\x12\x16\n\x0enext_after_seq\x18\x02 \x01(\x04*P\n\x04Role\x12\x14\n\x10ROLE_UNSPECIFIED\x10\x00\x12\x11\n\rROLE_LABELLER\x10\x01\x12\x0f\n\x0bROLE_ORACLE\x10\x02\x12\x0e\n\nROLE_ADMIN\x10\x03*l\n\x06\x43hoice\x12\x16\n\x12\x43HOICE_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x43HOICE_LEFT\x10\x01\x12\x10\n\x0c\x43HOICE_RIGHT\x10\x02\x12\x0e\n\nCHOICE_TIE\x10\x03\x12\x17\n\x13\x43HOICE_INCOMPARABLE\x10\x04\x32\x9f\x05\n\x0fLabelingService\x12M\n\nLeaseQuery\x12\x1e.prefdist.v1.LeaseQueryRequest\x1a\x1f.prefdist.v1.LeaseQueryResponse\x12\x46\n\x07GetClip\x12\x1b.prefdist.v1.GetClipRequest\x1a\x1c.prefdist.v1.GetClipResponse0\x01\x12P\n\x0bSubmitLabel\x12\x1f.prefdist.v1.SubmitLabelRequest\x1a .prefdist.v1.SubmitLabelResponse\x12S\n\x0cReleaseLease\x12 .prefdist.v1.ReleaseLeaseRequest\x1a!.prefdist.v1.ReleaseLeaseResponse\x12U\n\x0cWatchQueries\x12 .prefdist.v1.WatchQueriesRequest\x1a!.prefdist.v1.WatchQueriesResponse0\x01\x12V\n\rGetStatistics\x12!.prefdist.v1.GetStatisticsRequest\x1a\".prefdist.v1.GetStatisticsResponse\x12P\n\x0bGetIdentity\x12\x1f.prefdist.v1.GetIdentityRequest\x1a .prefdist.v1.GetIdentityResponse\x12M\n\nListLabels\x12\x1e.prefdist.v1.ListLabelsRequest\x1a\x1f.prefdist.v1.ListLabelsResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1aprefdist/v1/labeling.proto\x12\x0bprefdist.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\"\xd8\x01\n\x04\x43lip\x12\x0f\n\x07\x63lip_id\x18\x01 \x01(\t\x12\x12\n\nsegment_id\x18\x02 \x01(\t\x12\x12\n\nmedia_type\x18\x03 \x01(\t\x12\r\n\x05width\x18\x04 \x01(\r\x12\x0e\n\x06height\x18\x05 \x01(\r\x12\x0b\n\x03\x66ps\x18\x06 \x01(\x01\x12\x0e\n\x06\x66rames\x18\x07 \x01(\r\x12\x12\n\nsize_bytes\x18\x08 \x01(\x04\x12\x0e\n\x06sha256\x18\t \x01(\t\x12\r\n\x05steps\x18\n \x01(\r\x12\x18\n\x0btrue_return\x18\x0b \x01(\x01H\x00\x88\x01\x01\x42\x0e\n\x0c_true_return\">\n\x08TaskInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0e\n\x06\x65nv_id\x18\x02 \x01(\t\x12\x14\n\x0cinstructions\x18\x03 \x01(\t\"\xda\x01\n\x05Query\x12\x10\n\x08query_id\x18\x01 \x01(\t\x12\x1f\n\x04left\x18\x02 \x01(\x0b\x32\x11.prefdist.v1.Clip\x12 \n\x05right\x18\x03 \x01(\x0b\x32\x11.prefdist.v1.Clip\x12#\n\x04task\x18\x04 \x01(\x0b\x32\x15.prefdist.v1.TaskInfo\x12.\n\ncreated_at\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\'\n\x0cside_by_side\x18\x06 \x01(\x0b\x32\x11.prefdist.v1.Clip\"<\n\x11LeaseQueryRequest\x12\'\n\x04wait\x18\x01 \x01(\x0b\x32\x19.google.protobuf.Duration\"\x9d\x01\n\x12LeaseQueryResponse\x12!\n\x05query\x18\x01 \x01(\x0b\x32\x12.prefdist.v1.Query\x12\x34\n\x10lease_expires_at\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12.\n\x0bretry_after\x18\x03 \x01(\x0b\x32\x19.google.protobuf.Duration\"!\n\x0eGetClipRequest\x12\x0f\n\x07\x63lip_id\x18\x01 \x01(\t\"P\n\x0fGetClipResponse\x12\x1f\n\x04\x63lip\x18\x01 \x01(\x0b\x32\x11.prefdist.v1.Clip\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\x0e\n\x06offset\x18\x03 \x01(\x04\"_\n\x12SubmitLabelRequest\x12\x10\n\x08query_id\x18\x01 \x01(\t\x12#\n\x06\x63hoice\x18\x02 \x01(\x0e\x32\x13.prefdist.v1.Choice\x12\x12\n\nrequest_id\x18\x03 \x01(\t\"\xd6\x01\n\x05Label\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x10\n\x08query_id\x18\x02 \x01(\t\x12\x12\n\nrequest_id\x18\x03 \x01(\t\x12#\n\x06\x63hoice\x18\x04 \x01(\x0e\x32\x13.prefdist.v1.Choice\x12\x12\n\nlabeler_id\x18\x05 \x01(\t\x12\x17\n\x0fleft_segment_id\x18\x06 \x01(\t\x12\x18\n\x10right_segment_id\x18\x07 \x01(\t\x12.\n\ncreated_at\x18\x08 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"K\n\x13SubmitLabelResponse\x12!\n\x05label\x18\x01 \x01(\x0b\x32\x12.prefdist.v1.Label\x12\x11\n\tduplicate\x18\x02 \x01(\x08\"\'\n\x13ReleaseLeaseRequest\x12\x10\n\x08query_id\x18\x01 \x01(\t\"(\n\x14ReleaseLeaseResponse\x12\x10\n\x08released\x18\x01 \x01(\x08\"\x15\n\x13WatchQueriesRequest\"J\n\x14WatchQueriesResponse\x12\x11\n\tavailable\x18\x01 \x01(\x04\x12\x0f\n\x07pending\x18\x02 \x01(\x04\x12\x0e\n\x06leased\x18\x03 \x01(\x04\"\x16\n\x14GetStatisticsRequest\"G\n\x11LabelerStatistics\x12\x12\n\nlabeler_id\x18\x01 \x01(\t\x12\x0e\n\x06labels\x18\x02 \x01(\x04\x12\x0e\n\x06leased\x18\x03 \x01(\x04\"\xd4\x01\n\x15GetStatisticsResponse\x12\x0f\n\x07pending\x18\x01 \x01(\x04\x12\x0e\n\x06leased\x18\x02 \x01(\x04\x12\x0f\n\x07labeled\x18\x03 \x01(\x04\x12\x0f\n\x07offered\x18\x04 \x01(\x04\x12\x19\n\x11labels_per_second\x18\x05 \x01(\x01\x12\x18\n\x10labels_per_query\x18\x06 \x01(\r\x12\x30\n\x08labelers\x18\x07 \x03(\x0b\x32\x1e.prefdist.v1.LabelerStatistics\x12\x11\n\tagreement\x18\x08 \x01(\x01\"\x14\n\x12GetIdentityRequest\"J\n\x13GetIdentityResponse\x12\x12\n\nlabeler_id\x18\x01 \x01(\t\x12\x1f\n\x04role\x18\x02 \x01(\x0e\x32\x11.prefdist.v1.Role\"9\n\x11ListLabelsRequest\x12\x11\n\tafter_seq\x18\x01 \x01(\x04\x12\x11\n\tpage_size\x18\x02 \x01(\r\"P\n\x12ListLabelsResponse\x12\"\n\x06labels\x18\x01 \x03(\x0b\x32\x12.prefdist.v1.Label\x12\x16\n\x0enext_after_seq\x18\x02 \x01(\x04*O\n\x04Role\x12\x14\n\x10ROLE_UNSPECIFIED\x10\x00\x12\x10\n\x0cROLE_LABELER\x10\x01\x12\x0f\n\x0bROLE_ORACLE\x10\x02\x12\x0e\n\nROLE_ADMIN\x10\x03*l\n\x06\x43hoice\x12\x16\n\x12\x43HOICE_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x43HOICE_LEFT\x10\x01\x12\x10\n\x0c\x43HOICE_RIGHT\x10\x02\x12\x0e\n\nCHOICE_TIE\x10\x03\x12\x17\n\x13\x43HOICE_INCOMPARABLE\x10\x04\x32\x9f\x05\n\x0fLabelingService\x12M\n\nLeaseQuery\x12\x1e.prefdist.v1.LeaseQueryRequest\x1a\x1f.prefdist.v1.LeaseQueryResponse\x12\x46\n\x07GetClip\x12\x1b.prefdist.v1.GetClipRequest\x1a\x1c.prefdist.v1.GetClipResponse0\x01\x12P\n\x0bSubmitLabel\x12\x1f.prefdist.v1.SubmitLabelRequest\x1a .prefdist.v1.SubmitLabelResponse\x12S\n\x0cReleaseLease\x12 .prefdist.v1.ReleaseLeaseRequest\x1a!.prefdist.v1.ReleaseLeaseResponse\x12U\n\x0cWatchQueries\x12 .prefdist.v1.WatchQueriesRequest\x1a!.prefdist.v1.WatchQueriesResponse0\x01\x12V\n\rGetStatistics\x12!.prefdist.v1.GetStatisticsRequest\x1a\".prefdist.v1.GetStatisticsResponse\x12P\n\x0bGetIdentity\x12\x1f.prefdist.v1.GetIdentityRequest\x1a .prefdist.v1.GetIdentityResponse\x12M\n\nListLabels\x12\x1e.prefdist.v1.ListLabelsRequest\x1a\x1f.prefdist.v1.ListLabelsResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'prefdist.v1.labeling_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_ROLE']._serialized_start=2082
-  _globals['_ROLE']._serialized_end=2162
-  _globals['_CHOICE']._serialized_start=2164
-  _globals['_CHOICE']._serialized_end=2272
+  _globals['_ROLE']._serialized_start=2075
+  _globals['_ROLE']._serialized_end=2154
+  _globals['_CHOICE']._serialized_start=2156
+  _globals['_CHOICE']._serialized_end=2264
   _globals['_CLIP']._serialized_start=109
   _globals['_CLIP']._serialized_end=325
   _globals['_TASKINFO']._serialized_start=327
@@ -54,31 +54,31 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_SUBMITLABELREQUEST']._serialized_start=951
   _globals['_SUBMITLABELREQUEST']._serialized_end=1046
   _globals['_LABEL']._serialized_start=1049
-  _globals['_LABEL']._serialized_end=1264
-  _globals['_SUBMITLABELRESPONSE']._serialized_start=1266
-  _globals['_SUBMITLABELRESPONSE']._serialized_end=1341
-  _globals['_RELEASELEASEREQUEST']._serialized_start=1343
-  _globals['_RELEASELEASEREQUEST']._serialized_end=1382
-  _globals['_RELEASELEASERESPONSE']._serialized_start=1384
-  _globals['_RELEASELEASERESPONSE']._serialized_end=1424
-  _globals['_WATCHQUERIESREQUEST']._serialized_start=1426
-  _globals['_WATCHQUERIESREQUEST']._serialized_end=1447
-  _globals['_WATCHQUERIESRESPONSE']._serialized_start=1449
-  _globals['_WATCHQUERIESRESPONSE']._serialized_end=1523
-  _globals['_GETSTATISTICSREQUEST']._serialized_start=1525
-  _globals['_GETSTATISTICSREQUEST']._serialized_end=1547
-  _globals['_LABELLERSTATISTICS']._serialized_start=1549
-  _globals['_LABELLERSTATISTICS']._serialized_end=1622
-  _globals['_GETSTATISTICSRESPONSE']._serialized_start=1625
-  _globals['_GETSTATISTICSRESPONSE']._serialized_end=1840
-  _globals['_GETIDENTITYREQUEST']._serialized_start=1842
-  _globals['_GETIDENTITYREQUEST']._serialized_end=1862
-  _globals['_GETIDENTITYRESPONSE']._serialized_start=1864
-  _globals['_GETIDENTITYRESPONSE']._serialized_end=1939
-  _globals['_LISTLABELSREQUEST']._serialized_start=1941
-  _globals['_LISTLABELSREQUEST']._serialized_end=1998
-  _globals['_LISTLABELSRESPONSE']._serialized_start=2000
-  _globals['_LISTLABELSRESPONSE']._serialized_end=2080
-  _globals['_LABELINGSERVICE']._serialized_start=2275
-  _globals['_LABELINGSERVICE']._serialized_end=2946
+  _globals['_LABEL']._serialized_end=1263
+  _globals['_SUBMITLABELRESPONSE']._serialized_start=1265
+  _globals['_SUBMITLABELRESPONSE']._serialized_end=1340
+  _globals['_RELEASELEASEREQUEST']._serialized_start=1342
+  _globals['_RELEASELEASEREQUEST']._serialized_end=1381
+  _globals['_RELEASELEASERESPONSE']._serialized_start=1383
+  _globals['_RELEASELEASERESPONSE']._serialized_end=1423
+  _globals['_WATCHQUERIESREQUEST']._serialized_start=1425
+  _globals['_WATCHQUERIESREQUEST']._serialized_end=1446
+  _globals['_WATCHQUERIESRESPONSE']._serialized_start=1448
+  _globals['_WATCHQUERIESRESPONSE']._serialized_end=1522
+  _globals['_GETSTATISTICSREQUEST']._serialized_start=1524
+  _globals['_GETSTATISTICSREQUEST']._serialized_end=1546
+  _globals['_LABELERSTATISTICS']._serialized_start=1548
+  _globals['_LABELERSTATISTICS']._serialized_end=1619
+  _globals['_GETSTATISTICSRESPONSE']._serialized_start=1622
+  _globals['_GETSTATISTICSRESPONSE']._serialized_end=1834
+  _globals['_GETIDENTITYREQUEST']._serialized_start=1836
+  _globals['_GETIDENTITYREQUEST']._serialized_end=1856
+  _globals['_GETIDENTITYRESPONSE']._serialized_start=1858
+  _globals['_GETIDENTITYRESPONSE']._serialized_end=1932
+  _globals['_LISTLABELSREQUEST']._serialized_start=1934
+  _globals['_LISTLABELSREQUEST']._serialized_end=1991
+  _globals['_LISTLABELSRESPONSE']._serialized_start=1993
+  _globals['_LISTLABELSRESPONSE']._serialized_end=2073
+  _globals['_LABELINGSERVICE']._serialized_start=2267
+  _globals['_LABELINGSERVICE']._serialized_end=2938
 # @@protoc_insertion_point(module_scope)

@@ -14,7 +14,7 @@ DESCRIPTOR: _descriptor.FileDescriptor
 class Role(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     ROLE_UNSPECIFIED: _ClassVar[Role]
-    ROLE_LABELLER: _ClassVar[Role]
+    ROLE_LABELER: _ClassVar[Role]
     ROLE_ORACLE: _ClassVar[Role]
     ROLE_ADMIN: _ClassVar[Role]
 
@@ -26,7 +26,7 @@ class Choice(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     CHOICE_TIE: _ClassVar[Choice]
     CHOICE_INCOMPARABLE: _ClassVar[Choice]
 ROLE_UNSPECIFIED: Role
-ROLE_LABELLER: Role
+ROLE_LABELER: Role
 ROLE_ORACLE: Role
 ROLE_ADMIN: Role
 CHOICE_UNSPECIFIED: Choice
@@ -130,12 +130,12 @@ class SubmitLabelRequest(_message.Message):
     def __init__(self, query_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., request_id: _Optional[str] = ...) -> None: ...
 
 class Label(_message.Message):
-    __slots__ = ("seq", "query_id", "request_id", "choice", "labeller_id", "left_segment_id", "right_segment_id", "created_at")
+    __slots__ = ("seq", "query_id", "request_id", "choice", "labeler_id", "left_segment_id", "right_segment_id", "created_at")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     CHOICE_FIELD_NUMBER: _ClassVar[int]
-    LABELLER_ID_FIELD_NUMBER: _ClassVar[int]
+    LABELER_ID_FIELD_NUMBER: _ClassVar[int]
     LEFT_SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
     RIGHT_SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
     CREATED_AT_FIELD_NUMBER: _ClassVar[int]
@@ -143,11 +143,11 @@ class Label(_message.Message):
     query_id: str
     request_id: str
     choice: Choice
-    labeller_id: str
+    labeler_id: str
     left_segment_id: str
     right_segment_id: str
     created_at: _timestamp_pb2.Timestamp
-    def __init__(self, seq: _Optional[int] = ..., query_id: _Optional[str] = ..., request_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., labeller_id: _Optional[str] = ..., left_segment_id: _Optional[str] = ..., right_segment_id: _Optional[str] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+    def __init__(self, seq: _Optional[int] = ..., query_id: _Optional[str] = ..., request_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., labeler_id: _Optional[str] = ..., left_segment_id: _Optional[str] = ..., right_segment_id: _Optional[str] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
 
 class SubmitLabelResponse(_message.Message):
     __slots__ = ("label", "duplicate")
@@ -187,47 +187,47 @@ class GetStatisticsRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
-class LabellerStatistics(_message.Message):
-    __slots__ = ("labeller_id", "labels", "leased")
-    LABELLER_ID_FIELD_NUMBER: _ClassVar[int]
+class LabelerStatistics(_message.Message):
+    __slots__ = ("labeler_id", "labels", "leased")
+    LABELER_ID_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     LEASED_FIELD_NUMBER: _ClassVar[int]
-    labeller_id: str
+    labeler_id: str
     labels: int
     leased: int
-    def __init__(self, labeller_id: _Optional[str] = ..., labels: _Optional[int] = ..., leased: _Optional[int] = ...) -> None: ...
+    def __init__(self, labeler_id: _Optional[str] = ..., labels: _Optional[int] = ..., leased: _Optional[int] = ...) -> None: ...
 
 class GetStatisticsResponse(_message.Message):
-    __slots__ = ("pending", "leased", "labelled", "offered", "labels_per_second", "labels_per_query", "labellers", "agreement")
+    __slots__ = ("pending", "leased", "labeled", "offered", "labels_per_second", "labels_per_query", "labelers", "agreement")
     PENDING_FIELD_NUMBER: _ClassVar[int]
     LEASED_FIELD_NUMBER: _ClassVar[int]
-    LABELLED_FIELD_NUMBER: _ClassVar[int]
+    LABELED_FIELD_NUMBER: _ClassVar[int]
     OFFERED_FIELD_NUMBER: _ClassVar[int]
     LABELS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
     LABELS_PER_QUERY_FIELD_NUMBER: _ClassVar[int]
-    LABELLERS_FIELD_NUMBER: _ClassVar[int]
+    LABELERS_FIELD_NUMBER: _ClassVar[int]
     AGREEMENT_FIELD_NUMBER: _ClassVar[int]
     pending: int
     leased: int
-    labelled: int
+    labeled: int
     offered: int
     labels_per_second: float
     labels_per_query: int
-    labellers: _containers.RepeatedCompositeFieldContainer[LabellerStatistics]
+    labelers: _containers.RepeatedCompositeFieldContainer[LabelerStatistics]
     agreement: float
-    def __init__(self, pending: _Optional[int] = ..., leased: _Optional[int] = ..., labelled: _Optional[int] = ..., offered: _Optional[int] = ..., labels_per_second: _Optional[float] = ..., labels_per_query: _Optional[int] = ..., labellers: _Optional[_Iterable[_Union[LabellerStatistics, _Mapping]]] = ..., agreement: _Optional[float] = ...) -> None: ...
+    def __init__(self, pending: _Optional[int] = ..., leased: _Optional[int] = ..., labeled: _Optional[int] = ..., offered: _Optional[int] = ..., labels_per_second: _Optional[float] = ..., labels_per_query: _Optional[int] = ..., labelers: _Optional[_Iterable[_Union[LabelerStatistics, _Mapping]]] = ..., agreement: _Optional[float] = ...) -> None: ...
 
 class GetIdentityRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class GetIdentityResponse(_message.Message):
-    __slots__ = ("labeller_id", "role")
-    LABELLER_ID_FIELD_NUMBER: _ClassVar[int]
+    __slots__ = ("labeler_id", "role")
+    LABELER_ID_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
-    labeller_id: str
+    labeler_id: str
     role: Role
-    def __init__(self, labeller_id: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ...) -> None: ...
+    def __init__(self, labeler_id: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ...) -> None: ...
 
 class ListLabelsRequest(_message.Message):
     __slots__ = ("after_seq", "page_size")

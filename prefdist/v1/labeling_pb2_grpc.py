@@ -87,7 +87,7 @@ class LabelingServiceServicer:
         is still accepted from the old holder as long as nobody else has leased it since.
         With nothing to lease, the call waits up to `wait` (and its deadline) for a query, then
         answers OK with no `query` and a `retry_after` hint: that is the documented "nothing
-        pending" answer, not an error. Callers with the labeller role are offered only queries
+        pending" answer, not an error. Callers with the labeler role are offered only queries
         whose two clips are rendered; oracle-role callers get any query, with true returns.
         Errors: INVALID_ARGUMENT for a negative `wait`; FAILED_PRECONDITION when the caller
         needs clips and this run renders none (e.g. no renderer is configured).
@@ -116,8 +116,8 @@ class LabelingServiceServicer:
         Errors: INVALID_ARGUMENT for an empty `query_id` or `request_id`, a request id longer
         than 128 characters, or CHOICE_UNSPECIFIED / an unknown choice value; NOT_FOUND for a
         query id the server never offered; ALREADY_EXISTS when the query already has its labels
-        (from another labeller, or from the caller under another request id) or the request id
-        was already used by another labeller; FAILED_PRECONDITION when another labeller holds a
+        (from another labeler, or from the caller under another request id) or the request id
+        was already used by another labeler; FAILED_PRECONDITION when another labeler holds a
         live lease on the query. A lease is not required (it only reserves a query): a label for
         a query nobody holds is accepted. A call that ends with DEADLINE_EXCEEDED or UNAVAILABLE
         may still have stored the label: retry with the same request id to learn the outcome.
@@ -127,10 +127,10 @@ class LabelingServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def ReleaseLease(self, request, context):
-        """Give a leased query back to the pool before its lease expires (e.g. the labeller
+        """Give a leased query back to the pool before its lease expires (e.g. the labeler
         skipped it). Releasing a query the caller does not hold a lease on is a no-op.
         Errors: INVALID_ARGUMENT for an empty `query_id`; NOT_FOUND for a query id that is not
-        pending (never offered, or already labelled); FAILED_PRECONDITION when another labeller
+        pending (never offered, or already labeled); FAILED_PRECONDITION when another labeler
         holds the lease.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -148,8 +148,8 @@ class LabelingServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetStatistics(self, request, context):
-        """Counts of the pool and of labels, the recent label rate, and per-labeller counts: the
-        caller's own for labeller and oracle roles, everyone's for the admin role.
+        """Counts of the pool and of labels, the recent label rate, and per-labeler counts: the
+        caller's own for labeler and oracle roles, everyone's for the admin role.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

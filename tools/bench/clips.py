@@ -1,5 +1,5 @@
 """Render + encode time per clip, for a MuJoCo task and an Atari game, at the default size;
-then a pacing run: a scripted labeller against a training run that renders its own clips.
+then a pacing run: a scripted labeler against a training run that renders its own clips.
 
 * MuJoCo (``--mujoco-task``, default half-cheetah): segments of the random policy, of the
   task's own clip length (1.5 s), replayed from their render state by
@@ -16,7 +16,7 @@ renderer does (Mesa's llvmpipe may add its own threads). ``*_ms_per_clip`` is wa
 inflates the first but hardly the second, so the load average is printed too.
 
 * Pacing (``--pacing-preset``, default half-cheetah): ``prefdist train PRESET --feedback
-  human`` in a subprocess for ``--pacing-seconds`` (300), with a labeller that answers a pair
+  human`` in a subprocess for ``--pacing-seconds`` (300), with a labeler that answers a pair
   every ``--label-every`` (3) seconds over gRPC; how long it waited for a rendered clip
   (``wait_seconds``) and for the agent to offer anything (``agent_wait_seconds``). See
   :func:`bench_pacing`.
@@ -140,32 +140,32 @@ def bench_atari(args: argparse.Namespace) -> dict[str, Any]:
             "atari_kb_per_clip": round(statistics.mean(sizes) / 1000, 1)}
 
 
-def _labeller_token(path: str) -> str:
+def _labeler_token(path: str) -> str:
     import json
     import secrets
 
     token = secrets.token_hex(16)
     with open(path, "w") as f:
-        json.dump({"tokens": [{"token": token, "labeller": "pacer", "role": "labeller"}]}, f)
+        json.dump({"tokens": [{"token": token, "labeler": "pacer", "role": "labeler"}]}, f)
     return token
 
 
 @dataclass
 class Pace:
-    """What the scripted labeller saw, kept up to date as it goes (a run that ends first
+    """What the scripted labeler saw, kept up to date as it goes (a run that ends first
     leaves what it had)."""
 
     labels: int = 0
     first_wait: float = 0.0  # run start and renderer warm-up, until the first pair
     clip_wait: float = 0.0  # a query offered, its clips not rendered yet
-    agent_wait: float = 0.0  # no query offered that the labeller could have
+    agent_wait: float = 0.0  # no query offered that the labeler could have
     fetch: float = 0.0  # GetClip of both clips
     waits: list[float] = field(default_factory=list)  # per pair after the first, for clips
 
 
 def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, began: float,
                    pace: Pace) -> None:
-    """The scripted labeller's loop (see :func:`bench_pacing`)."""
+    """The scripted labeler's loop (see :func:`bench_pacing`)."""
     import random
 
     from google.protobuf import duration_pb2
@@ -216,12 +216,12 @@ def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, bega
 
 
 def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
-    """A scripted labeller against ``prefdist train PRESET --feedback human``, a subprocess
+    """A scripted labeler against ``prefdist train PRESET --feedback human``, a subprocess
     rendering its own clips while it trains: lease a query (long poll), fetch both clips,
     look at them for ``--label-every`` seconds, answer (left or right, at random), repeat.
 
     The time from one answer until the next pair is leased is waiting, split by what the
-    labeller waited for: *a clip* (``wait_seconds``: queries were pending but none was
+    labeler waited for: *a clip* (``wait_seconds``: queries were pending but none was
     ready, i.e. rendered) or *the agent* (``agent_wait_seconds``: every pending query leased
     or none offered; the label schedule owed nothing). Fetching the two clips is timed apart
     (``fetch_ms``, per pair); the first query's wait (run start, renderer warm-up) too.
@@ -239,7 +239,7 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
     workdir = tempfile.mkdtemp(prefix="pacing-")
     run_dir = os.path.join(workdir, "run")
     tokens = os.path.join(workdir, "tokens.json")
-    md = metadata(_labeller_token(tokens))
+    md = metadata(_labeler_token(tokens))
     cmd = [sys.executable, "-m", "prefdist", "train", args.pacing_preset, "--feedback",
            "human", "--listen", "127.0.0.1:0", "--tokens", tokens, "--run-dir", run_dir,
            "--steps", str(args.pacing_steps), "--labels", str(args.pacing_labels),
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
                    "online labels over them)")
     p.add_argument("--pacing-labels", type=int, default=150)
     p.add_argument("--label-every", type=float, default=3.0,
-                   help="seconds the scripted labeller looks at each pair")
+                   help="seconds the scripted labeler looks at each pair")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.clips < 1:

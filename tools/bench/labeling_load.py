@@ -1,4 +1,4 @@
-"""Load test of the labelling path: lease + submit cycles against a standalone LabelingService.
+"""Load test of the labeling path: lease + submit cycles against a standalone LabelingService.
 
 Starts ``python -m prefdist.services.standalone`` on 127.0.0.1 (synthetic queries, the real
 servicer, queue and SQLite store) as a subprocess, then drives LeaseQuery -> SubmitLabel

@@ -57,7 +57,7 @@ def oracle_mu(oracle: SyntheticOracle, left: list[Segment], right: list[Segment]
 def main(argv: list[str] | None = None) -> dict[str, float]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="Pendulum-v1", help="a preset name or Gymnasium env id")
-    p.add_argument("--labels", type=int, default=700, help="labelled comparisons to fit")
+    p.add_argument("--labels", type=int, default=700, help="labeled comparisons to fit")
     p.add_argument("--segment-steps", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, default=100, help="passes over the labels")

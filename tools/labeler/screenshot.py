@@ -1,12 +1,12 @@
-"""Remake ``docs/labeller.png``: the page, in Debian's headless chromium, labelling the clips a
+"""Remake ``docs/labeler.png``: the page, in Debian's headless chromium, labeling the clips a
 real training run renders.
 
 ::
 
-    MUJOCO_GL=egl python tools/labeller/screenshot.py [--preset P] [--out docs/labeller.png]
+    MUJOCO_GL=egl python tools/labeler/screenshot.py [--preset P] [--out docs/labeler.png]
 
-Starts ``prefdist train PRESET --feedback human`` (in a temporary directory, with a labeller
-token of its own) and the labeller's HTTP server on loopback, signs in, answers one pair (so
+Starts ``prefdist train PRESET --feedback human`` (in a temporary directory, with a labeler
+token of its own) and the labeler's HTTP server on loopback, signs in, answers one pair (so
 the confirmation and the counters show) and saves the page once the next pair plays. Needs
 ``/usr/bin/chromium``, ``/usr/bin/chromedriver`` and selenium, as the browser tests do.
 """
@@ -38,8 +38,8 @@ def wait_until(condition: Callable[[], object], timeout: float, what: str) -> No
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="half-cheetah")
-    p.add_argument("--out", default=str(ROOT / "docs" / "labeller.png"))
-    p.add_argument("--port", type=int, default=8093, help="the labeller page's port")
+    p.add_argument("--out", default=str(ROOT / "docs" / "labeler.png"))
+    p.add_argument("--port", type=int, default=8093, help="the labeler page's port")
     args = p.parse_args(argv)
 
     from selenium import webdriver
@@ -48,10 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.keys import Keys
 
-    work = Path(tempfile.mkdtemp(prefix="labeller-shot-"))
+    work = Path(tempfile.mkdtemp(prefix="labeler-shot-"))
     token = secrets.token_hex(16)
     (work / "tokens.json").write_text(json.dumps(
-        {"tokens": [{"token": token, "labeller": "ana", "role": "labeller"}]}))
+        {"tokens": [{"token": token, "labeler": "ana", "role": "labeler"}]}))
     run_dir = work / "run"
     with open(work / "train.log", "w") as log:
         train = subprocess.Popen(
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         if train.poll() is not None:
             raise SystemExit(f"screenshot: the run exited; see {work / 'train.log'}")
         address = json.loads((run_dir / "services.json").read_text())["address"]
-        web = subprocess.Popen([sys.executable, str(ROOT / "tools/labeller/serve.py"),
+        web = subprocess.Popen([sys.executable, str(ROOT / "tools/labeler/serve.py"),
                                 "--target", address, "--listen", f"127.0.0.1:{args.port}"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         options = Options()

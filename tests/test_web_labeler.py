@@ -1,11 +1,11 @@
-"""The web labeller (tools/labeller) end to end: a real LabelingService on loopback, with real
-WebM clips from an in-test ClipSource, the labeller's HTTP server, and Debian's chromium
-(headless, driven by Selenium) as the labeller.
+"""The web labeler (tools/labeler) end to end: a real LabelingService on loopback, with real
+WebM clips from an in-test ClipSource, the labeler's HTTP server, and Debian's chromium
+(headless, driven by Selenium) as the labeler.
 
 The browser tests skip when /usr/bin/chromium, /usr/bin/chromedriver or selenium is missing
 (``apt-get install chromium chromium-driver``, ``pip install selenium``); Selenium is pointed
 at both explicitly, so it never downloads a browser or a driver. The HTTP-level test needs no
-browser. (``tools/labeller/screenshot.py`` makes the README's screenshot, from a real run.)
+browser. (``tools/labeler/screenshot.py`` makes the README's screenshot, from a real run.)
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ CHROMEDRIVER = Path("/usr/bin/chromedriver")
 ALICE = "alice-web-token-0123456789"
 BOB = "bob-web-token-0123456789ab"
 ORACLE = "oracle-web-token-012345678"
-TOKENS = TokenTable({ALICE: Identity("alice", Role.LABELLER),
-                     BOB: Identity("bob", Role.LABELLER),
+TOKENS = TokenTable({ALICE: Identity("alice", Role.LABELER),
+                     BOB: Identity("bob", Role.LABELER),
                      ORACLE: Identity("oracle", Role.ORACLE)})
 TASK = TaskDescription("pendulum", "Pendulum-v1", instructions_for("Pendulum-v1"))
 FPS = 20.0
@@ -58,8 +58,8 @@ UNDO_S = 3  # the undo test's window: the module's server sends each label at on
 
 
 def _load_serve() -> Any:
-    spec = importlib.util.spec_from_file_location("labeller_serve",
-                                                  ROOT / "tools" / "labeller" / "serve.py")
+    spec = importlib.util.spec_from_file_location("labeler_serve",
+                                                  ROOT / "tools" / "labeler" / "serve.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
@@ -146,10 +146,10 @@ class WebmClips:
         return meta, data
 
 
-# -- the service and the labeller's HTTP server --------------------------------------------------
+# -- the service and the labeler's HTTP server --------------------------------------------------
 
 class QuietHandler(serve.Handler):
-    """The labeller's handler, silent, and able to lose the replies of SubmitLabel calls it
+    """The labeler's handler, silent, and able to lose the replies of SubmitLabel calls it
     has forwarded: the label is stored, and the browser sees the connection close before
     the reply ("empty") or in the middle of it ("cut")."""
 
@@ -194,7 +194,7 @@ class Env:
         return self.web.url
 
     def offer(self, k: int = 1, side_by_side: bool = False) -> list[str]:
-        """Offer ``k`` queries with both clips rendered (so labellers may lease them), and
+        """Offer ``k`` queries with both clips rendered (so labelers may lease them), and
         with a side-by-side composite of the two if ``side_by_side``."""
         return [self.offer_one(side_by_side)[0] for _ in range(k)]
 
@@ -220,7 +220,7 @@ class Env:
     def labels(self) -> dict[str, ComparisonRecord]:
         return {r.query_id: r for r in self.store.comparisons() if r.query_id}
 
-    def wait_labelled(self, query_ids: list[str], timeout: float = 10.0
+    def wait_labeled(self, query_ids: list[str], timeout: float = 10.0
                       ) -> dict[str, ComparisonRecord]:
         wait_for(lambda: set(query_ids) <= set(self.labels()), timeout,
                  f"labels for {query_ids}")
@@ -241,7 +241,7 @@ def wait_for(condition: Callable[[], Any], timeout: float = 10.0, what: str = "i
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
-    tmp = tmp_path_factory.mktemp("web_labeller")
+    tmp = tmp_path_factory.mktemp("web_labeler")
     store = LabelStore(tmp / "labels.sqlite")
     queue = QueryQueue(store, lease_seconds=60.0)
     clips = WebmClips(tmp)
@@ -285,7 +285,7 @@ def error_of(reply: tuple[int, dict[str, str], bytes]) -> tuple[int, str, str]:
 def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
     base = env.url.rstrip("/")
     status, headers, page = http(base + "/")
-    assert status == 200 and b"prefdist labeller" in page
+    assert status == 200 and b"prefdist labeler" in page
     assert "default-src 'self'" in headers["Content-Security-Policy"]
     assert http(base + "/static/app.js")[0] == 200
     assert http(base + "/static/../serve.py")[0] == 404
@@ -296,7 +296,7 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
         "GetIdentity: no bearer token: send metadata 'authorization: Bearer <token>'")
     assert error_of(http(base + "/api/identity", token="x" * 20))[:2] == (401, "UNAUTHENTICATED")
     status, _, body = http(base + "/api/identity", token=ALICE)
-    assert (status, json.loads(body)) == (200, {"labeller_id": "alice", "role": "labeller"})
+    assert (status, json.loads(body)) == (200, {"labeler_id": "alice", "role": "labeler"})
     status, _, body = http(base + "/api/identity", token=ORACLE)
     assert json.loads(body)["role"] == "oracle"
 
@@ -317,7 +317,7 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
     status, _, body = http(base + "/api/stats", token=ALICE)
     stats = json.loads(body)
     assert status == 200 and stats["available"] == 0
-    assert stats["labellers"] == [{"labeller_id": "alice", "labels": 0, "leased": 0}]
+    assert stats["labelers"] == [{"labeler_id": "alice", "labels": 0, "leased": 0}]
 
     # The whole cycle over HTTP, and a retried label with the same request id.
     (qid,) = env.offer(1)
@@ -336,7 +336,7 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
                                {"query_id": qid, "choice": "tie", "request_id": "alice-1"})
         reply = json.loads(body)
         assert status == 200 and reply["duplicate"] is duplicate
-        assert reply["label"]["choice"] == "tie" and reply["label"]["labeller_id"] == "alice"
+        assert reply["label"]["choice"] == "tie" and reply["label"]["labeler_id"] == "alice"
     assert env.labels()[qid].choice == Choice.TIE
 
     # A long poll whose browser went away is cancelled: nothing is leased to nobody.
@@ -405,7 +405,7 @@ def test_tls_to_the_service_and_https_to_the_browser(tmp_path: Path) -> None:
         assert web.url.startswith("https://127.0.0.1:")
         trusted = ssl.create_default_context(cafile=str(cert))
         status, _, body = http(web.url + "api/identity", token=BOB, context=trusted)
-        assert (status, json.loads(body)["labeller_id"]) == (200, "bob")
+        assert (status, json.loads(body)["labeler_id"]) == (200, "bob")
         with pytest.raises(OSError):  # plain HTTP is not served
             urllib.request.urlopen(web.url.replace("https", "http") + "api/identity", timeout=5)
         with pytest.raises(ValueError, match="both"):
@@ -445,7 +445,7 @@ def make_driver() -> Any:
 
 
 class Page:
-    """One browser signed in (or not) to the labeller."""
+    """One browser signed in (or not) to the labeler."""
 
     def __init__(self, driver: Any, url: str) -> None:
         self.driver = driver
@@ -520,7 +520,7 @@ class Page:
         ActionChains(self.driver).send_keys(key).perform()
 
     def park(self) -> None:
-        """Leave the labeller (giving back what the page holds), so that it leases nothing."""
+        """Leave the labeler (giving back what the page holds), so that it leases nothing."""
         self.driver.get("about:blank")
 
     def sign_in(self, token: str) -> None:
@@ -574,7 +574,7 @@ def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
 
     alice.sign_in(ALICE)
     wait_for(lambda: "alice" in alice.text("who"), 10, "alice to be signed in")
-    assert alice.js("return sessionStorage.getItem('prefdist.labeller.token')") == ALICE
+    assert alice.js("return sessionStorage.getItem('prefdist.labeler.token')") == ALICE
     offered = env.offer(4)
     expected: dict[str, Choice] = {}
     for i, (key, choice) in enumerate(keys().values()):
@@ -590,17 +590,17 @@ def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
             alice.assert_playing()
         alice.press(key)
         expected[qid] = choice
-        env.wait_labelled([qid])
+        env.wait_labeled([qid])
         wait_for(lambda: "Saved" in alice.text("message"), 5, "the confirmation")
-    labels = env.wait_labelled(offered)
+    labels = env.wait_labeled(offered)
     assert {q: r.choice for q, r in labels.items()} == expected
-    assert {r.labeller for r in labels.values()} == {"alice"}
+    assert {r.labeler for r in labels.values()} == {"alice"}
     assert {r.source for r in labels.values()} == {"human"}
     assert len({r.request_id for r in labels.values()}) == 4
     # Progress: this session's labels, and the service's count of hers.
     assert alice.text("session-count") == "4"
     wait_for(lambda: alice.text("my-count") == str(sum(
-        r.labeller == "alice" for r in env.store.comparisons())), 5, "her label count")
+        r.labeler == "alice" for r in env.store.comparisons())), 5, "her label count")
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
 
 
@@ -614,7 +614,7 @@ def test_a_lost_reply_is_retried_with_the_same_request_id(env: Env, alice: Page)
     assert alice.wait_query() == qid
     alice.press(keys()["right"][0])
     wait_for(lambda: "already stored" in alice.text("message"), 15, "the retried label")
-    label = env.wait_labelled([qid])[qid]
+    label = env.wait_labeled([qid])[qid]
     assert label.choice == Choice.RIGHT
     sent = [r for r in QuietHandler.label_requests if r["query_id"] == qid]
     assert len(sent) == 3 and not QuietHandler.lose_label_replies
@@ -637,7 +637,7 @@ def test_waiting_state_clears_by_itself_when_a_query_is_offered(env: Env, alice:
     assert alice.js("return window.__noReload") is True
     alice.assert_playing()
     alice.press(keys()["down"][0])
-    assert env.wait_labelled([qid])[qid].choice == Choice.INCOMPARABLE
+    assert env.wait_labeled([qid])[qid].choice == Choice.INCOMPARABLE
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
 
 
@@ -651,7 +651,7 @@ def test_a_reload_keeps_the_sign_in_and_gives_the_pair_back(env: Env, alice: Pag
     assert alice.wait_query(timeout=10) == qid
     assert "alice" in alice.text("who")
     alice.press(keys()["left"][0])
-    assert env.wait_labelled([qid])[qid].choice == Choice.LEFT
+    assert env.wait_labeled([qid])[qid].choice == Choice.LEFT
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
 
 
@@ -683,7 +683,7 @@ def test_a_side_by_side_composite_plays_in_one_video(env: Env, alice: Page) -> N
     alice.assert_playing()
     # The label names the query's sides, as without a composite.
     alice.press(keys()["right"][0])
-    assert env.wait_labelled([composite])[composite].choice == Choice.RIGHT
+    assert env.wait_labeled([composite])[composite].choice == Choice.RIGHT
     # A query without one is shown as two clips again.
     (separate,) = env.offer(1)
     assert alice.wait_query(timeout=5, other_than=composite) == separate
@@ -691,7 +691,7 @@ def test_a_side_by_side_composite_plays_in_one_video(env: Env, alice: Page) -> N
     assert alice.shown_videos() == ["left-video", "right-video"]
     alice.assert_playing()
     alice.press(keys()["left"][0])
-    assert env.wait_labelled([separate])[separate].choice == Choice.LEFT
+    assert env.wait_labeled([separate])[separate].choice == Choice.LEFT
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
 
 
@@ -714,17 +714,17 @@ def test_a_clip_that_cannot_be_fetched_is_shown_released_and_skipped(env: Env, a
     wait_for(lambda: env.queue.counts().leased == 1, 5, "the broken query to be released")
     env.clips.restore(clip_ids[which])
     alice.press(keys()["left"][0])
-    env.wait_labelled([good])
+    env.wait_labeled([good])
     # Once its clip is back, the skipped query comes round again.
     assert alice.wait_query(timeout=15, other_than=good) == broken
     assert alice.layout == ("side-by-side" if composite else "separate")
     alice.assert_playing()
     alice.press(keys()["up"][0])
-    assert env.wait_labelled([broken])[broken].labeller == "alice"
+    assert env.wait_labeled([broken])[broken].labeler == "alice"
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
 
 
-def test_two_labellers_never_get_the_same_query(env: Env, alice: Page,
+def test_two_labelers_never_get_the_same_query(env: Env, alice: Page,
                                                 browsers: Callable[[], Any]) -> None:
     signed_in(alice, ALICE, "alice")
     bob = signed_in(Page(browsers(), env.url), BOB, "bob")
@@ -755,8 +755,8 @@ def test_two_labellers_never_get_the_same_query(env: Env, alice: Page,
     for t in threads:
         t.join()
     assert not errors, errors
-    labels = env.wait_labelled(offered, timeout=1)
-    by = {name: {q for q, r in labels.items() if r.labeller == name} for name in ("alice", "bob")}
+    labels = env.wait_labeled(offered, timeout=1)
+    by = {name: {q for q, r in labels.items() if r.labeler == name} for name in ("alice", "bob")}
     assert by["alice"] and by["bob"], by
     assert by["alice"].isdisjoint(by["bob"]) and by["alice"] | by["bob"] == set(offered)
     assert set(alice.shown).isdisjoint(bob.shown)  # never even shown to both
@@ -818,9 +818,9 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
         assert page.wait_query(other_than=first) == second
         time.sleep(max(0.0, chosen + UNDO_S - 0.5 - time.monotonic()))
         assert held() == first and not sent(first)
-        label = env.wait_labelled([first], timeout=5)[first]
+        label = env.wait_labeled([first], timeout=5)[first]
         assert time.monotonic() - chosen >= UNDO_S - 0.2
-        assert (label.query_id, label.choice, label.labeller) == (first, Choice.TIE, "bob")
+        assert (label.query_id, label.choice, label.labeler) == (first, Choice.TIE, "bob")
         assert [r["request_id"] for r in sent(first)] == [label.request_id]
         wait_for(lambda: "Saved" in page.text("message"), 5, "the confirmation")
         assert page.text("session-count") == "1" and held() is None
@@ -833,7 +833,7 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
         assert held() == second and not sent(second)
         assert time.monotonic() - chosen < UNDO_S - 1  # its window is still open
         page.press(k["left"][0])
-        assert env.wait_labelled([second], timeout=UNDO_S)[second].choice == Choice.RIGHT
+        assert env.wait_labeled([second], timeout=UNDO_S)[second].choice == Choice.RIGHT
         assert time.monotonic() - chosen < UNDO_S
         assert held() == third and not sent(third)
 
@@ -842,10 +842,10 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
         assert page.wait_query(other_than=third) == fourth
         chosen = time.monotonic()
         page.press(k["down"][0])
-        assert env.wait_labelled([third], timeout=UNDO_S)[third].choice == Choice.LEFT
+        assert env.wait_labeled([third], timeout=UNDO_S)[third].choice == Choice.LEFT
         wait_for(lambda: held() == fourth, 5, "the fourth label to be held")
         page.driver.refresh()
-        assert env.wait_labelled([fourth], timeout=UNDO_S)[fourth].choice == Choice.INCOMPARABLE
+        assert env.wait_labeled([fourth], timeout=UNDO_S)[fourth].choice == Choice.INCOMPARABLE
         assert time.monotonic() - chosen < UNDO_S
         wait_for(lambda: "bob" in page.text("who") and page.state == "waiting", 10,
                  "the reloaded page to wait")
@@ -858,12 +858,12 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
         page.press(k["up"][0])
         wait_for(lambda: held() == fifth, 5, "the fifth label to be held")
         page.el("signout").click()
-        assert env.wait_labelled([fifth], timeout=UNDO_S)[fifth].choice == Choice.TIE
+        assert env.wait_labeled([fifth], timeout=UNDO_S)[fifth].choice == Choice.TIE
         assert time.monotonic() - chosen < UNDO_S
         wait_for(lambda: env.queue.counts().leased == 0, 5, "every lease to be given back")
         queries = (first, second, third, fourth, fifth)
         labels = env.labels()
-        assert {labels[q].labeller for q in queries} == {"bob"}
+        assert {labels[q].labeler for q in queries} == {"bob"}
         assert all(sum(r.query_id == q for r in env.store.comparisons()) == 1 for q in queries)
     finally:
         if page is not None:
@@ -874,8 +874,8 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
 
 def test_a_run_that_cannot_render_says_why_and_keeps_asking(tmp_path: Path,
                                                             browsers: Callable[[], Any]) -> None:
-    """A service whose renderer could not start (no headless GL) refuses labeller leases
-    with the reason; the page shows it, keeps the labeller signed in and asks again."""
+    """A service whose renderer could not start (no headless GL) refuses labeler leases
+    with the reason; the page shows it, keeps the labeler signed in and asks again."""
     store = LabelStore(tmp_path / "labels.sqlite")
     queue = QueryQueue(store)
     reason = "clips cannot be rendered: no headless GL (install libegl1 or libosmesa6)"

@@ -1,6 +1,6 @@
-// The web labeller's page: sign in with a token, then compare pairs of clips.
+// The web labeler's page: sign in with a token, then compare pairs of clips.
 //
-// Every request carries the token in an Authorization header; tools/labeller/serve.py
+// Every request carries the token in an Authorization header; tools/labeler/serve.py
 // forwards it to the run's LabelingService as the call's bearer token. The cycle is the
 // API's: LeaseQuery (a long poll while there is nothing to label) -> GetClip twice (once, for
 // a query's side-by-side composite where the run renders them) -> SubmitLabel with a fresh
@@ -10,9 +10,9 @@
 'use strict';
 
 (() => {
-  const TOKEN_KEY = 'prefdist.labeller.token';
-  const COUNT_KEY = 'prefdist.labeller.session-labels';
-  const HELD_KEY = 'prefdist.labeller.held';
+  const TOKEN_KEY = 'prefdist.labeler.token';
+  const COUNT_KEY = 'prefdist.labeler.session-labels';
+  const HELD_KEY = 'prefdist.labeler.held';
   const LEASE_WAIT_S = 20;
   const STATS_EVERY_MS = 2000;
   const ERROR_SHOWN_MS = 15000;
@@ -30,7 +30,7 @@
   const buttons = [...document.querySelectorAll('#controls button')];
 
   let token = sessionStorage.getItem(TOKEN_KEY);
-  let me = null; // {labeller_id, role}
+  let me = null; // {labeler_id, role}
   let generation = 0; // bumped at sign-in and sign-out: loops of an older one stop
   let turn = 0; // bumped by an undo, which takes the screen back: label loops of an older one stop
   let current = null; // {query, urls, expiresAt}
@@ -74,7 +74,7 @@
       resp = await fetch(path, init);
     } catch (e) {
       if (e.name === 'AbortError') throw e;
-      throw new ApiError(0, 'NETWORK', `no answer from the labeller server (${e.message})`);
+      throw new ApiError(0, 'NETWORK', `no answer from the labeler server (${e.message})`);
     }
     if (!resp.ok) {
       let code = `HTTP_${resp.status}`;
@@ -221,7 +221,7 @@
     });
   }
 
-  // -- the labelling cycle ----------------------------------------------------------------
+  // -- the labeling cycle ----------------------------------------------------------------
   async function fetchClip(clip, side) {
     if (!clip.clip_id) throw new ApiError(0, 'NO_CLIP', `the ${side} clip is not rendered`);
     try {
@@ -524,13 +524,13 @@
     if (!token || !me) return;
     try {
       const s = await api('GET', '/api/stats');
-      const mine = (s.labellers || []).find((l) => l.labeller_id === me.labeller_id);
+      const mine = (s.labelers || []).find((l) => l.labeler_id === me.labeler_id);
       $('my-count').textContent = String(mine ? mine.labels : 0);
       $('waiting-count').textContent = String(s.pending);
       $('available-count').textContent = s.available === null ? '–' : String(s.available);
     } catch (e) {
       if (e.code === 'UNAUTHENTICATED') signOut(`Signed out: ${e}`);
-      // Anything else shows up in the labelling cycle too; counts just go stale meanwhile.
+      // Anything else shows up in the labeling cycle too; counts just go stale meanwhile.
     }
   }
 
@@ -545,14 +545,14 @@
   async function signIn(t) {
     const who = await api('GET', '/api/identity', undefined, {token: t});
     if (who.role === 'oracle') {
-      throw new ApiError(403, 'PERMISSION_DENIED', `${who.labeller_id} has an oracle-role token, `
-        + 'which is for programs; sign in with a labeller token');
+      throw new ApiError(403, 'PERMISSION_DENIED', `${who.labeler_id} has an oracle-role token, `
+        + 'which is for programs; sign in with a labeler token');
     }
     token = t;
     me = who;
     sessionStorage.setItem(TOKEN_KEY, t);
     generation += 1;
-    $('who').textContent = `Signed in as ${who.labeller_id} (${who.role})`;
+    $('who').textContent = `Signed in as ${who.labeler_id} (${who.role})`;
     $('session-count').textContent = String(sessionLabels);
     $('signin').hidden = true;
     $('account').hidden = false;
@@ -618,7 +618,7 @@
   });
 
   // A closed or reloaded tab gives its leases back (a lease would otherwise keep the query
-  // from everyone, this labeller included, until it runs out).
+  // from everyone, this labeler included, until it runs out).
   window.addEventListener('pagehide', () => {
     if (!token) return;
     sendPendingNow();

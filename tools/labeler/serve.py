@@ -1,12 +1,12 @@
-"""The web labeller: a page for people to compare two clips, served over a LabelingService.
+"""The web labeler: a page for people to compare two clips, served over a LabelingService.
 
 ::
 
-    python tools/labeller/serve.py --target HOST:PORT [--listen 127.0.0.1:8080] \\
+    python tools/labeler/serve.py --target HOST:PORT [--listen 127.0.0.1:8080] \\
         [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem] [--undo-seconds 5]
 
 It is a plain gRPC client of the public API (``proto/prefdist/v1/labeling.proto``) and holds
-nothing of its own: every browser request carries the labeller's token in an
+nothing of its own: every browser request carries the labeler's token in an
 ``Authorization: Bearer <token>`` header, and is forwarded as one LabelingService call with
 that token as the call's bearer token. The server never stores a token and has none of its
 own, so it can do exactly what the token's owner may do, and runs anywhere that can reach
@@ -18,7 +18,7 @@ Endpoints (all but the static files need the header):
 
 =======================  ==================  =================================================
 ``GET /``                                    the page (``static/``)
-``GET /api/identity``    GetIdentity         ``{"labeller_id", "role"}``
+``GET /api/identity``    GetIdentity         ``{"labeler_id", "role"}``
 ``POST /api/lease``      LeaseQuery          body ``{"wait_s": 20}`` (a long poll, capped at
                                              25 s); ``{"query": {...} | null, ...}``
 ``GET /api/clip/ID``     GetClip             the clip's bytes, checked against its SHA-256
@@ -30,7 +30,7 @@ Endpoints (all but the static files need the header):
 =======================  ==================  =================================================
 
 A label is held on the page for ``--undo-seconds`` (default 5) before it is sent, so that
-the labeller can take it back (Backspace): the service has no RPC to withdraw a stored label.
+the labeler can take it back (Backspace): the service has no RPC to withdraw a stored label.
 The page learns the window from ``<meta name="prefdist-undo-seconds">`` in ``index.html``,
 filled in as it is served; 0 sends each label at once.
 
@@ -92,7 +92,7 @@ _SECURITY_HEADERS = {
 CHOICES = {"left": pb.CHOICE_LEFT, "right": pb.CHOICE_RIGHT, "tie": pb.CHOICE_TIE,
            "incomparable": pb.CHOICE_INCOMPARABLE}
 CHOICE_NAMES = {v: k for k, v in CHOICES.items()}
-ROLE_NAMES = {pb.ROLE_LABELLER: "labeller", pb.ROLE_ORACLE: "oracle", pb.ROLE_ADMIN: "admin"}
+ROLE_NAMES = {pb.ROLE_LABELER: "labeler", pb.ROLE_ORACLE: "oracle", pb.ROLE_ADMIN: "admin"}
 
 # gRPC status -> HTTP status, as grpc-gateway maps them (google.rpc.Code's documented
 # HTTP equivalents). The page decides on the gRPC code, which the body always carries.
@@ -171,12 +171,12 @@ def label_json(r: pb.SubmitLabelResponse) -> dict[str, Any]:
     lab = r.label
     return {"label": {"seq": lab.seq, "query_id": lab.query_id, "request_id": lab.request_id,
                       "choice": CHOICE_NAMES.get(lab.choice, str(lab.choice)),
-                      "labeller_id": lab.labeller_id,
+                      "labeler_id": lab.labeler_id,
                       "created_at": lab.created_at.ToNanoseconds() / 1e9},
             "duplicate": r.duplicate}
 
 
-class LabellerServer(ThreadingHTTPServer):
+class LabelerServer(ThreadingHTTPServer):
     """The HTTP server; ``stub`` is its only link to the service."""
 
     daemon_threads = True
@@ -218,9 +218,9 @@ class LabellerServer(ThreadingHTTPServer):
 
 
 class Handler(BaseHTTPRequestHandler):
-    server: LabellerServer
+    server: LabelerServer
     protocol_version = "HTTP/1.1"
-    server_version = "prefdist-labeller"
+    server_version = "prefdist-labeler"
     sys_version = ""
     timeout = 120  # idle keep-alive connections close after this
 
@@ -251,7 +251,7 @@ class Handler(BaseHTTPRequestHandler):
         code = e.code() if hasattr(e, "code") else grpc.StatusCode.UNKNOWN
         details = (e.details() if hasattr(e, "details") else None) or "(no message)"
         if code == grpc.StatusCode.UNAVAILABLE:
-            details = (f"the labelling service at {self.server.target} is unavailable "
+            details = (f"the labeling service at {self.server.target} is unavailable "
                        f"(shutting down or unreachable): {details}")
         self._error(HTTP_STATUS.get(code, 500), code.name, f"{method}: {details}")
 
@@ -341,7 +341,7 @@ class Handler(BaseHTTPRequestHandler):
     def api_identity(self) -> None:
         r = self.server.stub.GetIdentity(pb.GetIdentityRequest(), metadata=self._metadata(),
                                          timeout=CALL_TIMEOUT_S)
-        self._json(200, {"labeller_id": r.labeller_id,
+        self._json(200, {"labeler_id": r.labeler_id,
                          "role": ROLE_NAMES.get(r.role, str(r.role))})
 
     def api_lease(self) -> None:
@@ -435,7 +435,7 @@ class Handler(BaseHTTPRequestHandler):
         s = self.server.stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md,
                                            timeout=CALL_TIMEOUT_S)
         # WatchQueries' first message: the pool's counts as the caller sees them now (for a
-        # labeller, `available` counts only queries with rendered clips).
+        # labeler, `available` counts only queries with rendered clips).
         available = None
         watch = self.server.stub.WatchQueries(pb.WatchQueriesRequest(), metadata=md,
                                               timeout=CALL_TIMEOUT_S)
@@ -448,11 +448,11 @@ class Handler(BaseHTTPRequestHandler):
                 raise
         finally:
             watch.cancel()
-        self._json(200, {"pending": s.pending, "leased": s.leased, "labelled": s.labelled,
+        self._json(200, {"pending": s.pending, "leased": s.leased, "labeled": s.labeled,
                          "offered": s.offered, "labels_per_second": s.labels_per_second,
                          "available": available,
-                         "labellers": [{"labeller_id": x.labeller_id, "labels": x.labels,
-                                        "leased": x.leased} for x in s.labellers]})
+                         "labelers": [{"labeler_id": x.labeler_id, "labels": x.labels,
+                                        "leased": x.leased} for x in s.labelers]})
 
 
 def parse_listen(listen: str) -> tuple[str, int]:
@@ -465,7 +465,7 @@ def parse_listen(listen: str) -> tuple[str, int]:
 def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None = None,
                 tls_cert: str | None = None, tls_key: str | None = None,
                 handler: type[BaseHTTPRequestHandler] | None = None,
-                undo_seconds: float = UNDO_SECONDS) -> LabellerServer:
+                undo_seconds: float = UNDO_SECONDS) -> LabelerServer:
     """Bind the HTTP server (port 0: any free port; see ``server.url``). The page holds each
     label for ``undo_seconds`` before sending it (0: at once)."""
     if (tls_cert is None) != (tls_key is None):
@@ -483,7 +483,7 @@ def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None 
     address = parse_listen(listen)
     channel = open_channel(target, tls_ca)
     try:
-        return LabellerServer(address, channel, target, handler, context, undo_seconds)
+        return LabelerServer(address, channel, target, handler, context, undo_seconds)
     except OSError as e:
         channel.close()
         raise ValueError(f"cannot listen on {listen}: {e}") from None
@@ -491,7 +491,7 @@ def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        description="Serve the web labeller: a page where people compare pairs of clips, "
+        description="Serve the web labeler: a page where people compare pairs of clips, "
                     "backed by a run's LabelingService (gRPC).")
     p.add_argument("--target", required=True,
                    help="HOST:PORT of the run's LabelingService, e.g. 127.0.0.1:50051")
@@ -521,8 +521,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    print(f"web labeller on {server.url} for the LabelingService at {args.target}; "
-          "sign in with your labeller token", flush=True)
+    print(f"web labeler on {server.url} for the LabelingService at {args.target}; "
+          "sign in with your labeler token", flush=True)
     while not stop.wait(1.0):
         pass
     server.shutdown()
