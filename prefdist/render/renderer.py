@@ -11,9 +11,10 @@ clip) and draws the clip again on its next pass, first of all.
 
 A plain class: :meth:`ClipRenderer.start` runs it on a background thread, which wakes on
 every queue change; :meth:`ClipRenderer.render_pending` does one pass synchronously (tests,
-or a caller with its own loop). The drawing itself happens on that thread, or, given
-``workers`` (handles of :class:`prefdist.render.worker.RenderWorker` roles, Ray actors in
-a Ray run), on the workers: the missing clips of a query go to different workers at once.
+or a caller with its own loop). The drawing itself happens on render workers, handles of
+:class:`prefdist.render.worker.RenderWorker` roles (Ray actors in a Ray run, objects of this
+process otherwise, called on the renderer's thread): the missing clips of a query go to
+different workers at once. Given none, the renderer makes one in this process.
 
 If rendering cannot work here (no headless GL for a MuJoCo task) the renderer does not raise
 into the run: it records the reason in :attr:`ClipRenderer.error` and
@@ -79,9 +80,9 @@ class ClipRenderer:
     (None for tasks whose segments carry recorded frames), ``queue`` the run's query queue.
     ``depth`` is how many ready, unleased queries to keep ahead of the labelers.
     ``step_rate`` overrides the task's steps per second (``1 / spec.dt``). ``workers``:
-    render-worker handles to draw on (see the module docstring), else this thread draws.
+    render-worker handles to draw on (see the module docstring); none: one in this process.
     ``side_by_side``: also a composite of each query's two clips in one video (stored under
-    :func:`prefdist.render.clip_store.pair_key`); the query is ready once all three are.
+    :func:`prefdist.core.types.pair_key`); the query is ready once all three are.
     """
 
     def __init__(self, labels: LabelStore, clips: ClipStore, spec: TaskSpec | None,

@@ -3,8 +3,8 @@
 In a Ray run each :class:`RenderWorker` is an actor of its own (a CPU each, and a share of a
 GPU where the run asks for one: MuJoCo's EGL then draws on the card), and the clip renderer
 in the reward model's process hands it the render state of each clip it needs; the clips of
-one query are drawn on different workers at once. In one process the clip renderer draws
-them on its own thread instead, with the same :class:`FrameRenderer` and encoder.
+one query are drawn on different workers at once. In one process the render workers are
+objects of the reward model's process, called on the clip renderer's thread.
 """
 
 from __future__ import annotations
