@@ -148,6 +148,32 @@ def test_reflection_lists_the_services_with_the_plain_reflection_protocol(live: 
                             timeout=TIMEOUT).status == health_pb2.HealthCheckResponse.SERVING
 
 
+def test_reflection_v1_answers_as_v1alpha_does(live: Live) -> None:
+    """grpcurl and buf curl ask for grpc.reflection.v1 first. Its messages are v1alpha's,
+    field for field, so a v1 call made with v1alpha's classes must list the same services
+    and resolve the same files."""
+    def ask(service: str, request: reflection_pb2.ServerReflectionRequest
+            ) -> reflection_pb2.ServerReflectionResponse:
+        with grpc.insecure_channel(live.host.address) as channel:
+            call = channel.stream_stream(
+                f"/{service}/ServerReflectionInfo",
+                request_serializer=reflection_pb2.ServerReflectionRequest.SerializeToString,
+                response_deserializer=reflection_pb2.ServerReflectionResponse.FromString)
+            [reply] = list(call(iter([request]), timeout=TIMEOUT))
+            return reply
+
+    listing = reflection_pb2.ServerReflectionRequest(list_services="")
+    v1, v1alpha = (ask(f"grpc.reflection.{v}.ServerReflection", listing)
+                   for v in ("v1", "v1alpha"))
+    names = {s.name for s in v1.list_services_response.service}
+    assert names == {s.name for s in v1alpha.list_services_response.service}
+    assert {LABELING, "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection"} <= names
+    symbol = reflection_pb2.ServerReflectionRequest(file_containing_symbol=LABELING)
+    files = ask("grpc.reflection.v1.ServerReflection", symbol).file_descriptor_response
+    assert files.file_descriptor_proto  # the service's file and its imports
+
+
 # -- (b) a client generated from proto/ alone ----------------------------------------------------
 
 CLIENT = textwrap.dedent('''

@@ -167,6 +167,7 @@ class QueryQueue:
                                            name="label-commit")
         self._committer.start()
         self._closed = False
+        self._leasing_stopped = False  # stop_leasing(): the run has finished
 
     # -- offering ----------------------------------------------------------------------------
     def offer(self, left: Segment, right: Segment, disagreement: float = float("nan")) -> Query:
@@ -273,7 +274,7 @@ class QueryQueue:
         with self._lock:
             reclaimed = self._reclaim(now)
             chosen = None
-            for qid in self._free:
+            for qid in (() if self._leasing_stopped else self._free):
                 if (ready_only and qid not in self._ready) or self._answered_by(qid, labeler):
                     continue
                 chosen = qid
@@ -325,7 +326,7 @@ class QueryQueue:
         with self._lock:
             self._reclaim(self.clock())
             available = sum(
-                1 for qid in self._free
+                1 for qid in (() if self._leasing_stopped else self._free)
                 if not (ready_only and qid not in self._ready)
                 and not (labeler is not None and self._answered_by(qid, labeler)))
             return QueueCounts(len(self._pending), len(self._leases), available)
@@ -576,6 +577,13 @@ class QueryQueue:
                     1.0, min(_RATE_WINDOW_S, time.monotonic() - self._rate_started)),
                 by_labeler=dict(self._by_labeler),
                 agreement=self._agree_pairs / self._pairs if self._pairs else float("nan"))
+
+    def stop_leasing(self) -> None:
+        """Lease nothing from now on (the run has finished). Labels for queries leased
+        before are still taken: a labeler's work in hand is not thrown away."""
+        with self._lock:
+            self._leasing_stopped = True
+        self._notify()
 
     def close(self) -> None:
         """Commit what was submitted, then stop the writer thread. Idempotent."""

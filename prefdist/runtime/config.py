@@ -75,6 +75,10 @@ class RunConfig:
     # Also render both clips of each query side by side in one video (Query.side_by_side),
     # which the web labeler then plays: two clips in one player cannot drift apart.
     side_by_side_clips: bool = False
+    # Once the run has finished, keep its services up this many seconds (status, clips and
+    # labels readable; no new leases; answers to queries leased before are still stored)
+    # for dashboards and labelers to see the end; -1: until SIGTERM or Ctrl-C.
+    finished_serve_seconds: float = 0.0
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -110,6 +114,9 @@ class RunConfig:
         if not 0 <= self.render_gpus <= 1:
             raise ValueError(f"render_gpus is a share of one GPU per render worker, from 0 "
                              f"to 1; got {self.render_gpus}")
+        if self.finished_serve_seconds < 0 and self.finished_serve_seconds != -1:
+            raise ValueError(f"finished_serve_seconds must be >= 0, or -1 (until SIGTERM); got "
+                             f"{self.finished_serve_seconds}")
         if self.lease_seconds <= 0:
             raise ValueError(f"lease_seconds must be positive, got {self.lease_seconds}")
         if self.listen and self.feedback == "true-reward":
@@ -192,7 +199,7 @@ RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
                    "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
-                   "keep_labeled_clips", "side_by_side_clips")
+                   "keep_labeled_clips", "side_by_side_clips", "finished_serve_seconds")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:

@@ -128,6 +128,11 @@ class RewardModelRole(RoleIdentity):
         """Fit continuously on a thread of this role's (see ContinuousFitter.start)."""
         self.fitting.start(duty_cycle)
 
+    def finish(self) -> None:
+        """The run has finished: no more fitting, and no new leases (the services stay up)."""
+        self.fitting.stop()
+        self.queue.stop_leasing()
+
     def close(self) -> None:
         if self.serving is not None:
             self.serving.close()

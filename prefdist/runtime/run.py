@@ -16,6 +16,7 @@ The only deliberate wait is reward-model pretraining on the initial labels befor
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import deque
@@ -46,6 +47,7 @@ from prefdist.runtime.placement import Placement, current_node
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
+from prefdist.runtime.signals import sigterm_interrupts
 from prefdist.services.auth import TokenTable
 
 __all__ = ["Run", "RunConfig", "RunStopped", "override"]
@@ -229,6 +231,9 @@ class Run:
             self.dir.write_summary(summary)
             if reward is not None and cfg.serves:
                 reward.ask(RewardModelRole.report, self._status(row, "finished"))
+                if cfg.finished_serve_seconds:
+                    reward.ask(RewardModelRole.finish)
+                    self._linger(cfg.finished_serve_seconds)
             return summary
         finally:
             metrics.close()
@@ -253,6 +258,14 @@ class Run:
             "role_nodes": {"driver": current_node(), **{
                 name: who["node"] for name, who in roles.identities.items()}},
         }
+
+    def _linger(self, seconds: float) -> None:
+        """Keep serving the finished run ``seconds`` (-1: until SIGTERM or Ctrl-C)."""
+        where = (self.services or {}).get("address")
+        self.notice(f"finished; serving status, clips and labels on {where} " + (
+            "until SIGTERM or Ctrl-C" if seconds < 0 else f"for {seconds:g} s more"))
+        with contextlib.suppress(KeyboardInterrupt), sigterm_interrupts():
+            time.sleep(math.inf if seconds < 0 else seconds)
 
     def _status(self, row: dict[str, Any], phase: str) -> dict[str, Any]:
         """TrainerService's view of the run, from a metrics row."""

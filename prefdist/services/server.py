@@ -1,12 +1,13 @@
 """One gRPC server for a run's public services, on an asyncio loop of its own thread.
 
-Every server gets standard health checking (``grpc.health.v1``), server reflection (on by
-default, ``reflection=False`` to turn it off), a message-size limit (larger requests end with
-RESOURCE_EXHAUSTED before reaching a handler), a cap on concurrent calls (RESOURCE_EXHAUSTED
-beyond it) and TLS when a certificate and key are given. The default listen address is
-127.0.0.1. :meth:`ServiceHost.stop` is graceful: health flips to NOT_SERVING, watch streams end
-with UNAVAILABLE, new calls are still taken for ``drain_seconds`` (so that health checkers
-polling Check see NOT_SERVING), and then calls in flight get ``grace_seconds`` to finish.
+Every server gets standard health checking (``grpc.health.v1``), server reflection (v1 and
+v1alpha; on by default, ``reflection=False`` to turn it off), a message-size limit (larger
+requests end with RESOURCE_EXHAUSTED before reaching a handler), a cap on concurrent calls
+(RESOURCE_EXHAUSTED beyond it) and TLS when a certificate and key are given. The default
+listen address is 127.0.0.1. :meth:`ServiceHost.stop` is graceful: health flips to
+NOT_SERVING, watch streams end with UNAVAILABLE, new calls are still taken for
+``drain_seconds`` (so that health checkers polling Check see NOT_SERVING), and then calls in
+flight get ``grace_seconds`` to finish.
 
 The host runs in whatever process owns the state it serves (the reward-model role), so
 lease and submit never cross a process boundary.
@@ -26,11 +27,13 @@ from typing import Any, Protocol
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
-from grpc_reflection.v1alpha import reflection
+from grpc_reflection.v1alpha import reflection, reflection_pb2
 
 DEFAULT_HOST = "127.0.0.1"
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 MIN_MESSAGE_BYTES = 256 * 1024
+# grpcurl and buf curl ask for reflection v1 first; grpcio-reflection implements v1alpha only.
+REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
 
 
 class PortInUse(ValueError):
@@ -114,6 +117,21 @@ def _credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
     return grpc.ssl_server_credentials([(key, cert)])
 
 
+def _serve_reflection(server: grpc.aio.Server, names: list[str]) -> None:
+    """Server reflection as ``grpc.reflection.v1`` and ``v1alpha``. v1 is v1alpha under a new
+    package name, message for message and field for field, so grpcio-reflection's v1alpha
+    servicer answers both (one servicer, registered under both service names)."""
+    servicer = reflection.aio.ReflectionServicer(
+        [*names, reflection.SERVICE_NAME, REFLECTION_V1])
+    for service in (reflection.SERVICE_NAME, REFLECTION_V1):
+        handlers = {"ServerReflectionInfo": grpc.stream_stream_rpc_method_handler(
+            servicer.ServerReflectionInfo,
+            request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
+            response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString)}
+        server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service,
+                                                                              handlers),))
+
+
 class ServiceHost:
     """Serve ``services`` until :meth:`stop`. Construction binds the port (so a busy port
     or a bad certificate fails here, in the caller's thread); the loop runs in a daemon
@@ -168,9 +186,8 @@ class ServiceHost:
             service.add_to(self.server)
         names = [s.name for s in self.services]
         if cfg.reflection:
-            reflection.enable_server_reflection(
-                [*names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
-                 reflection.SERVICE_NAME], self.server)
+            _serve_reflection(self.server, [
+                *names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name])
         try:
             if credentials is None:
                 port = self.server.add_insecure_port(cfg.listen)
