@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -18,8 +19,11 @@ from typing import Any
 import numpy as np
 
 from prefdist.rl.buffers import RolloutBatch
+from prefdist.runtime.config import RunConfig
+from prefdist.runtime.placement import current_node
 from prefdist.runtime.roles import Rollout
 from prefdist.runtime.run_dir import METRICS_FILE, TENSORBOARD_DIR
+from prefdist.runtime.workers import WorkerGroup
 
 # The summary's true_reward_per_step_final averages the updates of this many last env steps.
 RATE_WINDOW_STEPS = 10_000
@@ -152,3 +156,26 @@ def update_row(update: int, env_steps: int, rollouts: list[Rollout], batch: Roll
         row["reward_pearson"] = (float(np.corrcoef(pred, true)[0, 1])
                                  if pred.std() > 0 and true.std() > 0 else math.nan)
     return row
+
+
+def run_summary(config: RunConfig, task: str, placement: str, workers: WorkerGroup,
+                identities: dict[str, dict[str, Any]], row: dict[str, Any],
+                returns: list[float], rates: Iterable[float], wall: float) -> dict[str, Any]:
+    """``summary.json``: the run's final figures (``row``: the last update's metrics row) and
+    where its roles ran."""
+    return {
+        "task": task, "feedback": config.feedback, "placement": placement,
+        "workers": config.workers, "seed": config.seed, "env_steps": row.get("env_steps", 0),
+        "labels": row.get("labels", 0),
+        "true_return_final": mean(returns[-16:]),
+        "true_reward_per_step_final": mean(list(rates)),
+        "heldout_accuracy": row.get("heldout_accuracy", math.nan),
+        "reward_pearson": row.get("reward_pearson", math.nan),
+        "wall_seconds": round(wall, 1),
+        "steps_per_second": row.get("steps_per_second", math.nan),
+        "worker_restarts": workers.restarts,
+        "worker_nodes": sorted(workers.nodes),
+        # Where the learner and reward model ran: the driver's node (the head).
+        "role_nodes": {"driver": current_node(), **{
+            name: who["node"] for name, who in identities.items()}},
+    }

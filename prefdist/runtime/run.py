@@ -42,8 +42,8 @@ from prefdist.runtime.builder import (
 )
 from prefdist.runtime.checkpoint import FORMAT, global_rng_state, set_global_rng_state
 from prefdist.runtime.config import RESUME_SETTINGS, RunConfig, override, upgrade_settings
-from prefdist.runtime.metrics import RATE_WINDOW_STEPS, MetricsLog, mean, update_row
-from prefdist.runtime.placement import Placement, current_node
+from prefdist.runtime.metrics import RATE_WINDOW_STEPS, MetricsLog, run_summary, update_row
+from prefdist.runtime.placement import Placement
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
@@ -226,8 +226,9 @@ class Run:
                     saved_update = update
             if update != saved_update:  # always one at the end
                 checkpoint(policy)
-            summary = self._summary(placement, roles, row, steps, returns, rates,
-                                    time.perf_counter() - start)
+            summary = run_summary(cfg, self.task.name, placement.name, roles.workers,
+                                  roles.identities, row, returns, rates,
+                                  time.perf_counter() - start)
             self.dir.write_summary(summary)
             if reward is not None and cfg.serves:
                 reward.ask(RewardModelRole.report, self._status(row, "finished"))
@@ -239,33 +240,15 @@ class Run:
             metrics.close()
             roles.close()
 
-    def _summary(self, placement: Placement, roles: Roles, row: dict[str, Any], steps: int,
-                 returns: list[float], rates: deque[float], wall: float) -> dict[str, Any]:
-        cfg = self.config
-        return {
-            "task": self.task.name, "feedback": cfg.feedback, "placement": placement.name,
-            "workers": cfg.workers, "seed": cfg.seed, "env_steps": steps,
-            "labels": row.get("labels", 0),
-            "true_return_final": mean(returns[-16:]),
-            "true_reward_per_step_final": mean(list(rates)),
-            "heldout_accuracy": row.get("heldout_accuracy", math.nan),
-            "reward_pearson": row.get("reward_pearson", math.nan),
-            "wall_seconds": round(wall, 1),
-            "steps_per_second": row.get("steps_per_second", math.nan),
-            "worker_restarts": roles.workers.restarts,
-            "worker_nodes": sorted(roles.workers.nodes),
-            # Where the learner and reward model ran: the driver's node (the head).
-            "role_nodes": {"driver": current_node(), **{
-                name: who["node"] for name, who in roles.identities.items()}},
-        }
-
     def _linger(self, seconds: float) -> None:
         """Keep serving the finished run ``seconds`` (-1: until SIGTERM or Ctrl-C)."""
         where = (self.services or {}).get("address")
         self.notice(f"finished; serving status, clips and labels on {where} " + (
             "until SIGTERM or Ctrl-C" if seconds < 0 else f"for {seconds:g} s more"))
+        end = math.inf if seconds < 0 else time.monotonic() + seconds
         with contextlib.suppress(KeyboardInterrupt), sigterm_interrupts():
-            time.sleep(math.inf if seconds < 0 else seconds)
+            while (left := end - time.monotonic()) > 0:
+                time.sleep(min(left, 60.0))
 
     def _status(self, row: dict[str, Any], phase: str) -> dict[str, Any]:
         """TrainerService's view of the run, from a metrics row."""
