@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
 from prefdist.envs.tasks import TaskSpec
@@ -187,8 +187,10 @@ RENAMED_SETTINGS = {"keep_labelled_clips": "keep_labeled_clips"}
 
 
 def upgrade_settings(settings: dict[str, Any]) -> dict[str, Any]:
-    """``settings`` (a stored ``asdict(RunConfig)``) under the current names."""
-    return {RENAMED_SETTINGS.get(k, k): v for k, v in settings.items()}
+    """``settings`` (a stored ``asdict(RunConfig)``) under the current names, with the
+    defaults of settings added since it was stored."""
+    defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
+    return {**defaults, **{RENAMED_SETTINGS.get(k, k): v for k, v in settings.items()}}
 
 
 # Settings a resume may change: how long, how many labels, and where and how the work runs.
