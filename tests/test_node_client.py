@@ -54,7 +54,9 @@ def label_cycle(address: str, token: str) -> dict[str, Any]:
     lines = proc.stdout.strip().splitlines()
     assert lines, f"no output from label_cycle.mjs ({proc.returncode}):\n{proc.stderr}"
     result = json.loads(lines[-1])
-    assert proc.returncode == 0 and result["ok"], (result, proc.stderr)
+    assert proc.returncode == 0 and result["ok"], (
+        f"label_cycle.mjs failed at {result.get('failed_step')}: {result.get('error')}\n"
+        f"{lines[-1]}\n{proc.stderr}")
     return result
 
 
