@@ -81,7 +81,9 @@ def test_a_node_client_labels_a_human_feedback_run(tmp_path: Path) -> None:
         {"token": token, "labeler": "noa", "role": "labeler"},
         {"token": secrets.token_hex(16), "labeler": "ops", "role": "admin"}]}))
     run_dir = tmp_path / "run"
-    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}  # pendulum's clips are drawn by pygame
+    # Pendulum's clips are drawn by pygame; without SDL_NO_SIGNAL_HANDLERS its SDL catches
+    # the run's SIGTERM (and only posts a quit event nobody reads), so the run would not stop.
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_NO_SIGNAL_HANDLERS": "1"}
     started = time.monotonic()
     train = subprocess.Popen(
         prefdist_command("train", "pendulum", "--feedback", "human", "--listen", "127.0.0.1:0",
