@@ -131,8 +131,10 @@ def make_render_env(spec: TaskSpec, settings: RenderSettings = DEFAULT_RENDER_SE
     match replayed ones (tests). Close it with :func:`close_render_env`.
     """
     # Classic-control tasks draw with pygame, whose SDL would look for a display (and print
-    # an error without one); offscreen drawing needs none.
+    # an error without one); offscreen drawing needs none. SDL would also install its own
+    # SIGINT/SIGTERM handlers, and a run that draws clips would then ignore SIGTERM.
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
     mujoco = is_mujoco_task(spec)
     if mujoco:
         ensure_gl()  # before gym.make imports mujoco
