@@ -76,6 +76,59 @@ def test_expired_but_not_reassigned_lease_still_accepts_the_label(store: LabelSt
     queue.close()
 
 
+def test_an_old_holders_label_is_refused_only_while_another_holds_a_live_lease(
+        store: LabelStore) -> None:
+    # The documented lease rule (labeling.proto's file comment): not "nobody leased it
+    # since", but "nobody else holds a live lease now".
+    clock = Clock()
+    queue = make_queue(store, lease_seconds=5, clock=clock)
+    q = queue.offer(fake_segment("a"), fake_segment("b"))
+    queue.lease("alice")
+    clock.now = 6  # alice's lease ran out
+    assert queue.lease("bob").query == q
+    with pytest.raises(LeasedToOther):
+        queue.submit(q.id, Choice.LEFT, "alice", "r1", "human")
+    assert queue.release(q.id, "bob")  # bob leased it since, and gave it back
+    assert queue.submit(q.id, Choice.LEFT, "alice", "r1", "human").labeler == "alice"
+    queue.close()
+
+
+def test_seconds_until_a_lease_ends_bounds_the_wait_only_when_all_pending_are_leased(
+        store: LabelStore) -> None:
+    clock = Clock()
+    queue = make_queue(store, lease_seconds=10, clock=clock)
+    assert queue.seconds_until_a_lease_ends() is None  # nothing pending
+    q1 = queue.offer(fake_segment("a"), fake_segment("b"))
+    assert queue.seconds_until_a_lease_ends() is None  # one is free
+    queue.lease("alice")
+    clock.now = 3
+    q2 = queue.offer(fake_segment("c"), fake_segment("d"))
+    queue.lease("bob")
+    clock.now = 4
+    assert queue.seconds_until_a_lease_ends() == 6  # alice's, at 10
+    queue.submit(q1.id, Choice.LEFT, "alice", "r1", "human")
+    assert queue.seconds_until_a_lease_ends() == 9  # bob's, at 13
+    clock.now = 13
+    assert queue.seconds_until_a_lease_ends() is None  # it ran out: q2 is free again
+    assert queue.lease("carol").query == q2
+    queue.close()
+
+
+def test_statistics_count_incomparable_answers_and_keep_them_after_a_restart(
+        tmp_path: Path) -> None:
+    with LabelStore(tmp_path / "l.sqlite") as store:
+        queue = make_queue(store)
+        for i, choice in enumerate([Choice.LEFT, Choice.INCOMPARABLE, Choice.INCOMPARABLE]):
+            q = queue.offer(fake_segment(f"a{i}"), fake_segment(f"b{i}"))
+            queue.submit(q.id, choice, "alice", f"r{i}", "human")
+        stats = queue.statistics()
+        assert (stats.labeled, stats.incomparable) == (3, 2)
+        queue.close()
+        again = make_queue(store)
+        assert (again.statistics().labeled, again.statistics().incomparable) == (3, 2)
+        again.close()
+
+
 def test_a_labeler_holds_several_leases_and_release_returns_one(store: LabelStore) -> None:
     queue = make_queue(store)
     q1 = queue.offer(fake_segment("a"), fake_segment("b"))

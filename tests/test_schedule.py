@@ -22,6 +22,15 @@ def test_mujoco_defaults_follow_the_paper() -> None:
     assert s.owed(1e6, 0) == 700
 
 
+def test_due_is_the_floored_target_that_owed_counts_from() -> None:
+    s = LabelSchedule.mujoco(700, 1e6)
+    assert (s.due(0), s.due(1e6), s.due(5e6)) == (175, 700, 700)
+    for steps in (0, 1, 12_345, 5e5, 999_999):
+        assert s.due(steps) == math.floor(s.target(steps) + 1e-9)
+        assert s.owed(steps, 100) == max(0, s.due(steps) - 100)
+    assert LabelSchedule(12, 6000).due(0) == 3
+
+
 def test_atari_defaults_follow_the_paper() -> None:
     s = LabelSchedule.atari(5500, 5e7)
     assert (s.initial_labels, s.horizon, s.update_every) == (500, 5e6, 5e6)

@@ -582,6 +582,13 @@ class LabelStore:
         with self._connection() as conn:
             return conn.execute(sql).fetchone()[0]
 
+    def incomparable_count(self) -> int:
+        """Labels stored as INCOMPARABLE (kept, never trained on)."""
+        with self._connection() as conn:
+            row = conn.execute(
+                f"SELECT count(*) FROM comparisons WHERE choice = {_INCOMPARABLE}").fetchone()
+        return int(row[0])
+
     def counts_by_labeler(self) -> dict[str, int]:
         """Labels per labeler, incomparable ones included (they cost the labeler as much)."""
         with self._connection() as conn:

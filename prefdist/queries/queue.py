@@ -4,9 +4,12 @@ This is the whole label-source contract, kept apart from any transport: the in-p
 calls it directly, and the gRPC LabelingService wraps the same object, so both follow the
 same rules:
 
-- A query is leased to one labeler at a time; a lease that runs out puts the query back in
-  the pool, and a label from the old holder is still taken as long as nobody has leased the
-  query since.
+- A query is leased to one labeler at a time. A lease only reserves the query: while it is
+  live, labels from other labelers are refused (:class:`LeasedToOther`). It ends when it runs
+  out, is released or its holder's label is stored, and the query goes back to the pool.
+  Without a live lease held by someone else anyone's label is taken, so the label of a
+  labeler whose lease ran out is still taken unless another labeler holds a live lease at
+  that moment (others may have leased and released it meanwhile). A lease is not required.
 - A query collects ``labels_per_query`` labels from different labelers (1 unless a run asks
   for overlapping labels, for agreement statistics); a further label is refused.
 - A label is committed durably before its submission completes. Submissions are group
@@ -103,6 +106,7 @@ class LabelStatistics:
     labels_per_second: float  # over the last minute
     by_labeler: dict[str, int]
     agreement: float  # among label pairs on the same query; nan with no such pairs
+    incomparable: int = 0  # of ``labeled``, the INCOMPARABLE answers (never trained on)
 
 
 @dataclass
@@ -157,6 +161,7 @@ class QueryQueue:
         self.offered = 0
         self._by_labeler: dict[str, int] = store.counts_by_labeler()
         self._labeled = sum(self._by_labeler.values())
+        self._incomparable = store.incomparable_count()
         self._rate_buckets = [0] * _RATE_WINDOW_S
         self._rate_second = int(time.monotonic())
         self._rate_started = time.monotonic()
@@ -341,6 +346,18 @@ class QueryQueue:
     def pending(self) -> int:
         with self._lock:
             return len(self._pending)
+
+    def seconds_until_a_lease_ends(self) -> float | None:
+        """When every pending query is under a live lease, the seconds until the earliest of
+        those leases runs out (a query may come back to the pool then); None when a pending
+        query has no lease (it waits for its clips, or for labelers who have not answered it)
+        or nothing is pending."""
+        now = self.clock()
+        with self._lock:
+            self._reclaim(now)
+            if not self._leases or len(self._leases) < len(self._pending):
+                return None
+            return max(0.0, min(e.expires_at for e in self._leases.values()) - now)
 
     # -- change notification ---------------------------------------------------------------
     def subscribe(self, callback: Callable[[], None]) -> None:
@@ -542,6 +559,8 @@ class QueryQueue:
         elif qid not in self._leases:
             self._free[qid] = None
         self._labeled += 1
+        if record.choice == Choice.INCOMPARABLE:
+            self._incomparable += 1
         self._by_labeler[record.labeler] = self._by_labeler.get(record.labeler, 0) + 1
         self._tick_rate()
 
@@ -575,7 +594,8 @@ class QueryQueue:
                 labels_per_second=sum(self._rate_buckets) / max(
                     1.0, min(_RATE_WINDOW_S, time.monotonic() - self._rate_started)),
                 by_labeler=dict(self._by_labeler),
-                agreement=self._agree_pairs / self._pairs if self._pairs else float("nan"))
+                agreement=self._agree_pairs / self._pairs if self._pairs else float("nan"),
+                incomparable=self._incomparable)
 
     def close(self) -> None:
         """Commit what was submitted, then stop the writer thread. Idempotent."""

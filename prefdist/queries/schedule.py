@@ -163,6 +163,11 @@ class LabelSchedule:
         remaining = self.budget - self.initial()
         return remaining * self._unnormalised_rate(steps) / self._integral(self.total_steps)
 
+    def due(self, steps: float) -> int:
+        """Labels that should have been asked for by ``steps``: :meth:`target` floored (with
+        slack for floating-point error), never above the budget."""
+        return min(self.budget, math.floor(self.target(steps) + _FLOOR_SLACK))
+
     def owed(self, steps: float, labels_so_far: int) -> int:
         """How many more labels to ask for now, given ``labels_so_far`` already collected.
 
@@ -173,8 +178,7 @@ class LabelSchedule:
             raise ValueError(f"labels_so_far must be an integer, got {labels_so_far!r}")
         if labels_so_far < 0:
             raise ValueError(f"labels_so_far must be non-negative, got {labels_so_far}")
-        due = min(self.budget, math.floor(self.target(steps) + _FLOOR_SLACK))
-        return max(0, due - int(labels_so_far))
+        return max(0, self.due(steps) - int(labels_so_far))
 
     def _unnormalised_rate(self, t: float) -> float:
         if self.mode == "constant":
