@@ -235,14 +235,17 @@ def test_webm_decodes_with_frames_size_and_fps() -> None:
     frames = _moving_square(12)
     clip = encode_webm(frames, 31.25)
     assert clip.data[:4] == b"\x1a\x45\xdf\xa3"  # EBML: a Matroska/WebM file
-    assert clip.codec in ("VP90", "VP80") and clip.media_type == "video/webm"
+    assert clip.codec in ("VP90", "VP80") and clip.media_type == {
+        "VP90": 'video/webm; codecs="vp9"', "VP80": 'video/webm; codecs="vp8"'}[clip.codec]
     decoded = decode_webm(clip.data)
     assert len(decoded.frames) == clip.frames == 12
     assert (decoded.width, decoded.height) == (clip.width, clip.height) == (96, 64)
     assert decoded.fps == pytest.approx(31.25, rel=1e-3)
     assert np.abs(decoded.frames.astype(float) - frames).mean() < 4
 
-    vp8 = decode_webm(encode_webm(frames[:, :63, :95], 20.0, codecs=("VP80",)).data)
+    vp8_clip = encode_webm(frames[:, :63, :95], 20.0, codecs=("VP80",))
+    assert (vp8_clip.codec, vp8_clip.media_type) == ("VP80", 'video/webm; codecs="vp8"')
+    vp8 = decode_webm(vp8_clip.data)
     assert (vp8.width, vp8.height, len(vp8.frames)) == (96, 64, 12)  # odd size padded
 
 
@@ -289,6 +292,26 @@ def test_clip_store_round_trip_and_reopen(tmp_path: Path) -> None:
     with ClipStore(root) as store:
         assert store.clip_for("seg-c") is None and "seg-a" in store
         assert not (root / "ab" / "stray.webm").exists()
+
+
+def test_clip_store_keeps_codec_media_types_and_serves_bare_ones_of_old_stores(
+        tmp_path: Path) -> None:
+    root = tmp_path / "clips"
+    vp9, bare = os.urandom(2000), os.urandom(1000)
+    with ClipStore(root) as store:
+        new = store.put("seg-new", vp9, width=32, height=24, fps=20.0, frames=5,
+                        media_type='video/webm; codecs="vp9"')
+        # What a store written before media types named their codec holds.
+        old = store.put("seg-old", bare, width=32, height=24, fps=20.0, frames=5,
+                        media_type="video/webm")
+    # Both are .webm files, and each is served with the type it was stored with.
+    assert (root / new.clip_id[:2] / f"{new.clip_id}.webm").read_bytes() == vp9
+    assert (root / old.clip_id[:2] / f"{old.clip_id}.webm").read_bytes() == bare
+    with ClipStore(root) as store:
+        assert store.read(new.clip_id) == (new, vp9)
+        assert store.read(old.clip_id) == (old, bare)
+        assert store.clip_for("seg-new").media_type == 'video/webm; codecs="vp9"'  # type: ignore[union-attr]
+        assert store.clip_for("seg-old").media_type == "video/webm"  # type: ignore[union-attr]
 
 
 def test_clip_store_detects_corruption(tmp_path: Path) -> None:

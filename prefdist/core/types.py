@@ -118,6 +118,19 @@ def validate_mu(mu: tuple[float, float] | list[float]) -> tuple[float, float]:
 
 # --- clips -------------------------------------------------------------------------------
 
+# A clip's media type names its codec (RFC 6381), by the OpenCV fourcc that encoded it, so
+# that a player can ask whether it plays it (MediaSource.isTypeSupported, canPlayType).
+WEBM_MEDIA_TYPES: dict[str, str] = {
+    "VP80": 'video/webm; codecs="vp8"',
+    "VP90": 'video/webm; codecs="vp9"',
+}
+
+
+def base_media_type(media_type: str) -> str:
+    """``media_type`` without its parameters: ``video/webm`` for each of WEBM_MEDIA_TYPES
+    (and for the bare ``video/webm`` clip stores held before the codec was named)."""
+    return media_type.split(";", 1)[0].strip().lower()
+
 
 @dataclass(frozen=True)
 class ClipMeta:

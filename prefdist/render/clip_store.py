@@ -6,6 +6,10 @@ bytes are stored once however many segments show them. Files live under
 crash never leaves a torn file under a clip's name. The index is a small SQLite file
 (``root/index.sqlite3``) mapping segment ids to clip metadata; it survives restarts, and on
 opening, entries whose file is gone are dropped and files no entry names are deleted.
+Each entry keeps the media type it was put with (with its codec, e.g.
+``video/webm; codecs="vp9"``); an index written before media types named their codec holds the
+bare ``video/webm``, and those clips are served with it as stored (the files are the same
+WebM, VP8 or VP9, under the same names).
 
 Disk use is bounded by ``max_bytes``: each :meth:`ClipStore.put` that takes the store over
 it prunes the oldest clips first, but never a clip that is *needed* (a segment of a query
@@ -31,7 +35,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from prefdist.core.types import ClipMeta
+from prefdist.core.types import ClipMeta, base_media_type
 from prefdist.render.encode import WEBM_MEDIA_TYPE
 
 log = logging.getLogger(__name__)
@@ -100,7 +104,10 @@ class ClipStore:
 
     # -- opening -------------------------------------------------------------------------
     def _path(self, clip_id: str, media_type: str) -> Path:
-        return self.root / clip_id[:2] / f"{clip_id}{_SUFFIXES.get(media_type, '.bin')}"
+        # By the bare type: clips stored as "video/webm" (before media types named their
+        # codec) and as 'video/webm; codecs="vp8"' alike are .webm files.
+        suffix = _SUFFIXES.get(base_media_type(media_type), ".bin")
+        return self.root / clip_id[:2] / f"{clip_id}{suffix}"
 
     def _load(self) -> None:
         rows = self._conn.execute(

@@ -21,6 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from prefdist.core.types import WEBM_MEDIA_TYPES
+
+# The bare type; a clip's media_type also names its codec (WEBM_MEDIA_TYPES[codec]).
 WEBM_MEDIA_TYPE = "video/webm"
 # In order of preference; OpenCV's FFmpeg build may lack VP9.
 WEBM_FOURCCS = ("VP90", "VP80")
@@ -37,7 +40,7 @@ class EncodedClip:
     fps: float
     frames: int
     codec: str  # the fourcc that wrote it: "VP90" or "VP80"
-    media_type: str = WEBM_MEDIA_TYPE
+    media_type: str = WEBM_MEDIA_TYPE  # with its codec, e.g. 'video/webm; codecs="vp8"'
 
 
 @dataclass(frozen=True)
@@ -206,7 +209,8 @@ def encode_webm(frames: np.ndarray | Sequence[np.ndarray], fps: float, *,
             os.unlink(name)
     if not data:
         raise RuntimeError("OpenCV wrote an empty WebM file")
-    return EncodedClip(data, width, height, float(fps), len(arr), writer.codec)
+    return EncodedClip(data, width, height, float(fps), len(arr), writer.codec,
+                       WEBM_MEDIA_TYPES.get(writer.codec, WEBM_MEDIA_TYPE))
 
 
 def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = SIDE_BY_SIDE_GAP,
