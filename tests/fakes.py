@@ -37,7 +37,7 @@ class MemoryClips:
         data = self._rng.bytes(size)
         width, height, fps, frames = self._shape
         meta = ClipMeta(clip_id=f"clip-{segment_id}", segment_id=segment_id,
-                        media_type="video/webm", width=width, height=height, fps=fps,
+                        media_type='video/webm; codecs="vp8"', width=width, height=height, fps=fps,
                         frames=frames, size_bytes=len(data),
                         sha256=hashlib.sha256(data).hexdigest())
         self.by_segment[segment_id] = meta

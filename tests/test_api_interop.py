@@ -97,7 +97,8 @@ def test_a_generic_client_discovers_and_calls_the_service_through_reflection(
         pool = descriptor_pool.DescriptorPool(database)
         service = pool.FindServiceByName(LABELING)
         assert {"LeaseQuery", "GetClip", "SubmitLabel", "ReleaseLease", "WatchQueries",
-                "GetStatistics", "GetIdentity", "ListLabels"} <= set(service.methods_by_name)
+                "GetStatistics", "GetIdentity", "ListLabels", "GetServerInfo"} <= set(
+                    service.methods_by_name)
 
         def unary(name: str):  # (request class, callable) built from reflection alone
             method = service.methods_by_name[name]
@@ -191,14 +192,25 @@ CLIENT = textwrap.dedent('''
                            "sha256": hashlib.sha256(data).hexdigest(),
                            "advertised": clip.sha256,
                            "first_has_clip": messages[0].HasField("clip"),
-                           "true_return": clip.HasField("true_return")}
+                           "true_return": clip.HasField("true_return"),
+                           "media_type": clip.media_type}
         request_id = uuid.uuid4().hex
         request = pb.SubmitLabelRequest(query_id=query.query_id, choice=pb.CHOICE_RIGHT,
                                         request_id=request_id)
         label = stub.SubmitLabel(request, metadata=md, timeout=10)
         again = stub.SubmitLabel(request, metadata=md, timeout=10)
         who = stub.GetIdentity(pb.GetIdentityRequest(), metadata=md, timeout=10)
+        info = stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=md, timeout=10)
     print(json.dumps({
+        "lease_expire_time": lease.HasField("lease_expire_time"),
+        "create_time": query.HasField("create_time"),
+        "server_info": {"max_message_bytes": info.max_message_bytes,
+                        "max_concurrent_rpcs": info.max_concurrent_rpcs,
+                        "per_token_concurrent_rpcs": info.per_token_concurrent_rpcs,
+                        "lease_seconds": info.lease_duration.ToNanoseconds() / 1e9,
+                        "clip_chunk_bytes": info.clip_chunk_bytes,
+                        "labels_per_query": info.labels_per_query,
+                        "clip_media_types": list(info.clip_media_types)},
         "checks": checks, "query_id": query.query_id, "task": query.task.env_id,
         "clips": clips, "request_id": request_id,
         "label": {"seq": label.label.seq, "choice": pb.Choice.Name(label.label.choice),
@@ -258,6 +270,13 @@ def test_a_client_generated_from_the_protos_alone_labels_a_query(live: Live,
         assert clip["size"] == len(data) == 150_000
         assert clip["sha256"] == clip["advertised"] == meta.sha256
         assert clip["true_return"] is False
+        assert clip["media_type"] == 'video/webm; codecs="vp8"'
+    assert out["lease_expire_time"] and out["create_time"]
+    assert out["server_info"] == {
+        "max_message_bytes": 16 * 1024 * 1024, "max_concurrent_rpcs": 1024,
+        "per_token_concurrent_rpcs": 0, "lease_seconds": 60.0, "clip_chunk_bytes": 65536,
+        "labels_per_query": 1,
+        "clip_media_types": ['video/webm; codecs="vp8"', 'video/webm; codecs="vp9"']}
     assert out["label"] == {"seq": out["label"]["seq"], "choice": "CHOICE_RIGHT",
                             "labeler": "alice", "duplicate": False}
     assert out["again_duplicate"] is True and out["again_seq"] == out["label"]["seq"]

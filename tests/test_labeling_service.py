@@ -140,10 +140,12 @@ def make_server(tmp_path: Path) -> Iterator[Callable[..., Server]]:
         queue = QueryQueue(store, lease_seconds=lease_seconds,
                            labels_per_query=labels_per_query)
         source = MemoryClips() if clips else None
+        config = config or ServerConfig(listen="127.0.0.1:0")
         servicer = LabelingServicer(queue, TOKENS, TASK, source,
-                                    no_clips_reason="" if clips else "no renderer configured")
+                                    no_clips_reason="" if clips else "no renderer configured",
+                                    server_config=config)
         try:
-            host = ServiceHost([servicer], config or ServerConfig(listen="127.0.0.1:0"))
+            host = ServiceHost([servicer], config)
         except BaseException:
             queue.close()
             store.close()
@@ -205,6 +207,8 @@ ALL_CALLS: dict[str, Callable[[pb_grpc.LabelingServiceStub, Any], Any]] = {
                                               timeout=TIMEOUT),
     "ListLabels": lambda s, m: s.ListLabels(pb.ListLabelsRequest(), metadata=m,
                                             timeout=TIMEOUT),
+    "GetServerInfo": lambda s, m: s.GetServerInfo(pb.GetServerInfoRequest(), metadata=m,
+                                                  timeout=TIMEOUT),
 }
 
 BAD_METADATA = {
@@ -264,8 +268,8 @@ def test_lease_offers_the_oldest_query_with_its_task_and_clips(srv: Server) -> N
     assert (q.left.segment_id, q.right.segment_id) == (first.left_id, first.right_id)
     assert (q.task.name, q.task.env_id, q.task.instructions) == (
         TASK.name, TASK.env_id, TASK.instructions)
-    assert abs(q.created_at.ToNanoseconds() / 1e9 - first.created_at) < 1e-3
-    expires = got.lease_expires_at.ToNanoseconds() / 1e9
+    assert abs(q.create_time.ToNanoseconds() / 1e9 - first.created_at) < 1e-3
+    expires = got.lease_expire_time.ToNanoseconds() / 1e9
     assert t0 + 59 < expires < time.time() + 61
     assert srv.clips is not None
     for clip in (q.left, q.right):
@@ -314,9 +318,58 @@ def test_labelers_are_offered_only_queries_with_rendered_clips(srv: Server) -> N
 
 def test_lease_with_nothing_pending_is_ok_with_a_retry_hint(srv: Server) -> None:
     got = srv.lease(ALICE)
-    assert not got.HasField("query") and not got.HasField("lease_expires_at")
+    assert not got.HasField("query") and not got.HasField("lease_expire_time")
     assert got.HasField("retry_after") and got.retry_after.ToNanoseconds() > 0
     assert srv.lease(ORACLE, wait=secs(0)).retry_after.ToNanoseconds() > 0
+
+
+def test_retry_after_is_the_wait_until_the_earliest_lease_runs_out(
+        make_server: Callable[..., Server]) -> None:
+    server = make_server(lease_seconds=6.0)
+
+    def leased(token: str) -> tuple[str, float, float]:
+        before = time.monotonic()
+        query_id = server.lease(token).query.query_id
+        return query_id, before, time.monotonic()
+
+    def retry_after(token: str) -> tuple[float, float, float]:
+        before = time.monotonic()
+        got = server.lease(token)
+        assert not got.HasField("query")
+        return got.retry_after.ToNanoseconds() / 1e9, before, time.monotonic()
+
+    # Nothing pending at all: the short default.
+    assert retry_after(ALICE)[0] == pytest.approx(1.0)
+    first = server.offer()
+    alice_id, alice_from, alice_to = leased(ALICE)
+    assert alice_id == first.id
+    time.sleep(1.0)  # so that the two leases end a second apart
+    second = server.offer()
+    bob_id, bob_from, bob_to = leased(BOB)
+    assert bob_id == second.id
+    # Both pending queries are leased: alice's lease ends first.
+    wait, asked, answered = retry_after(CAROL)
+    assert alice_from + 6.0 - answered - 1e-6 <= wait <= alice_to + 6.0 - asked + 1e-6
+    # Her label ends her lease: bob's is the earliest now.
+    server.submit(ALICE, first.id)
+    wait, asked, answered = retry_after(CAROL)
+    assert bob_from + 6.0 - answered - 1e-6 <= wait <= bob_to + 6.0 - asked + 1e-6
+    # A pending query nobody holds but the caller cannot lease (its clips are rendering):
+    # no lease bounds the wait, so the default again.
+    server.offer(ready=False)
+    assert retry_after(CAROL)[0] == pytest.approx(1.0)
+
+
+def test_clips_name_their_codec_in_the_media_type(srv: Server) -> None:
+    srv.offer()
+    q = srv.lease(ALICE).query
+    for clip in (q.left, q.right):
+        assert clip.media_type == 'video/webm; codecs="vp8"'
+        first = srv.get_clip(ALICE, clip.clip_id)[0]
+        assert first.clip.media_type == clip.media_type
+    info = srv.stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=md(ALICE),
+                                  timeout=TIMEOUT)
+    assert q.left.media_type in info.clip_media_types
 
 
 def test_long_poll_returns_as_soon_as_a_query_is_offered(srv: Server) -> None:
@@ -469,7 +522,7 @@ def test_submit_stores_the_label_durably_with_the_callers_identity(srv: Server) 
     assert (label.query_id, label.request_id, label.choice, label.labeler_id,
             label.left_segment_id, label.right_segment_id) == (
         query.id, request_id, pb.CHOICE_TIE, "alice", query.left_id, query.right_id)
-    assert label.seq >= 1 and t0 - 1 < label.created_at.ToNanoseconds() / 1e9 < time.time() + 1
+    assert label.seq >= 1 and t0 - 1 < label.create_time.ToNanoseconds() / 1e9 < time.time() + 1
     [record] = srv.store.comparisons()
     assert (record.seq, record.query_id, record.request_id, record.choice, record.labeler,
             record.source) == (label.seq, query.id, request_id, Choice.TIE, "alice", "human")
@@ -719,7 +772,27 @@ def test_overlapping_labels_take_two_labelers_and_refuse_a_third(
         ("alice", query.id), ("bob", query.id)]
     stats = server.stats(ADMIN)
     assert (stats.labels_per_query, stats.labeled, stats.pending) == (2, 2, 0)
-    assert stats.agreement == 1.0
+    assert stats.HasField("agreement") and stats.agreement == 1.0
+
+
+def test_agreement_is_unset_until_a_query_has_several_labels(
+        make_server: Callable[..., Server]) -> None:
+    server = make_server(labels_per_query=2)
+    first, second = server.offer(), server.offer()
+    assert not server.stats(ADMIN).HasField("agreement")  # no labels at all
+    server.submit(ALICE, first.id)
+    server.submit(ALICE, second.id, pb.CHOICE_RIGHT)
+    one_each = server.stats(ADMIN)
+    assert one_each.labeled == 2 and not one_each.HasField("agreement")  # unset, not NaN
+    assert b"agreement" not in one_each.SerializeToString()
+    server.submit(BOB, first.id, pb.CHOICE_RIGHT)  # disagrees with alice
+    assert server.stats(ADMIN).HasField("agreement") and server.stats(ADMIN).agreement == 0.0
+    server.submit(BOB, second.id, pb.CHOICE_RIGHT)  # agrees
+    assert server.stats(ALICE).agreement == pytest.approx(0.5)
+    # With one label per query there is never any overlap.
+    single = make_server()
+    single.submit(ALICE, single.offer().id)
+    assert not single.stats(ADMIN).HasField("agreement")
 
 
 # -- WatchQueries ----------------------------------------------------------------------------
@@ -800,31 +873,82 @@ def test_list_labels_pages_in_commit_order(srv: Server) -> None:
         srv.offer()
         ids.append(srv.submit(ORACLE, srv.lease(ORACLE).query.query_id).label.request_id)
 
-    def page(after: int, size: int) -> pb.ListLabelsResponse:
-        return srv.stub.ListLabels(pb.ListLabelsRequest(after_seq=after, page_size=size),
+    def page(token: str, size: int) -> pb.ListLabelsResponse:
+        return srv.stub.ListLabels(pb.ListLabelsRequest(page_token=token, page_size=size),
                                    metadata=md(ADMIN), timeout=TIMEOUT)
 
     seen: list[pb.Label] = []
-    after = 0
+    token = ""  # the first page
     sizes = []
+    tokens = []
     while True:
-        got = page(after, 2)
-        if not got.labels:
-            assert got.next_after_seq == after
-            break
+        got = page(token, 2)
+        assert got.labels  # no empty last page: the one before says there is no next
         sizes.append(len(got.labels))
         seen.extend(got.labels)
-        assert got.next_after_seq == got.labels[-1].seq
-        after = got.next_after_seq
+        if not got.next_page_token:
+            break
+        tokens.append(got.next_page_token)
+        token = got.next_page_token
     assert sizes == [2, 2, 1]
+    assert len(set(tokens)) == 2 and "" not in tokens
     assert [label.request_id for label in seen] == ids
     seqs = [label.seq for label in seen]
     assert seqs == sorted(seqs) and len(set(seqs)) == 5
     assert all(label.labeler_id == "oracle" for label in seen)
-    everything = page(0, 0)  # 0: the default page size (100)
-    assert list(everything.labels) == seen and everything.next_after_seq == seqs[-1]
-    assert len(page(0, 1000).labels) == 5
-    refused(srv, grpc.StatusCode.INVALID_ARGUMENT, lambda: page(0, 1001), "1000")
+    everything = page("", 0)  # 0: the default page size (100)
+    assert list(everything.labels) == seen and everything.next_page_token == ""
+    exact = page("", 5)  # a full last page: still no next one
+    assert list(exact.labels) == seen and exact.next_page_token == ""
+    # A token is not tied to the page size it came with.
+    assert list(page(tokens[0], 1000).labels) == seen[2:]
+    assert len(page("", 1000).labels) == 5
+    refused(srv, grpc.StatusCode.INVALID_ARGUMENT, lambda: page("", 1001), "1000")
+
+
+@pytest.mark.parametrize("token", [
+    "not a token", "%%%", "c2VxOg", "c2VxOi0x", "c2VxOjAx", "MTIz", "\u00e9t\u00e9",
+    "c2VxOjk5OTk5OTk5OTk5OTk5OTk5OTk5OTk5", "A" * 5000])
+def test_list_labels_refuses_a_malformed_page_token(srv: Server, token: str) -> None:
+    srv.offer()
+    srv.submit(ORACLE, srv.lease(ORACLE).query.query_id)
+    first = srv.stub.ListLabels(pb.ListLabelsRequest(page_size=1), metadata=md(ADMIN),
+                                timeout=TIMEOUT)
+    assert len(first.labels) == 1 and first.next_page_token == ""
+    refused(srv, grpc.StatusCode.INVALID_ARGUMENT,
+            lambda: srv.stub.ListLabels(pb.ListLabelsRequest(page_token=token),
+                                        metadata=md(ADMIN), timeout=TIMEOUT),
+            "page_token .* is malformed")
+
+
+# -- GetServerInfo ---------------------------------------------------------------------------
+
+
+def test_server_info_reports_the_servers_limits(make_server: Callable[..., Server]) -> None:
+    config = ServerConfig(listen="127.0.0.1:0", max_message_bytes=4 * 1024 * 1024,
+                          max_concurrent_rpcs=64)
+    server = make_server(lease_seconds=42.5, labels_per_query=3, config=config)
+    for token in (ALICE, ORACLE, ADMIN):  # any role
+        info = server.stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=md(token),
+                                         timeout=TIMEOUT)
+        assert (info.max_message_bytes, info.max_concurrent_rpcs,
+                info.per_token_concurrent_rpcs) == (4 * 1024 * 1024, 64, 0)
+        assert info.lease_duration.ToNanoseconds() / 1e9 == 42.5
+        assert (info.clip_chunk_bytes, info.labels_per_query) == (CHUNK_BYTES, 3)
+        assert CHUNK_BYTES == 64 * 1024
+        assert list(info.clip_media_types) == ['video/webm; codecs="vp8"',
+                                               'video/webm; codecs="vp9"']
+    # The defaults, and a server without clips.
+    plain = make_server(clips=False)
+    info = plain.stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=md(ORACLE),
+                                    timeout=TIMEOUT)
+    assert (info.max_message_bytes, info.max_concurrent_rpcs) == (16 * 1024 * 1024, 1024)
+    assert info.lease_duration.ToNanoseconds() / 1e9 == 60.0 and info.labels_per_query == 1
+    assert list(info.clip_media_types) == []
+    # The message-size limit it reports is the one enforced.
+    huge = "x" * (4 * 1024 * 1024)
+    refused(server, grpc.StatusCode.RESOURCE_EXHAUSTED,
+            lambda: server.release(ALICE, huge))
 
 
 # -- graceful shutdown -----------------------------------------------------------------------

@@ -135,7 +135,7 @@ def assert_serving(service: Service) -> None:
     if current is None:
         status = service.trainer.GetRunStatus(trainer_pb2.GetRunStatusRequest(), metadata=MD,
                                               timeout=5)
-        assert status.started_at.seconds > 0
+        assert status.start_time.seconds > 0
         return
     response = service.stub.PredictRewards(predict_request(obs, acts), metadata=MD, timeout=5)
     np.testing.assert_allclose(tensor_to_numpy(response.rewards),
@@ -167,13 +167,13 @@ def test_tensor_round_trip(dtype: type) -> None:
 
 
 def test_tensor_to_numpy_refuses_inconsistent_tensors() -> None:
-    with pytest.raises(ValueError, match="DTYPE_UNSPECIFIED"):
+    with pytest.raises(ValueError, match="D_TYPE_UNSPECIFIED"):
         tensor_to_numpy(common_pb2.Tensor(shape=[1], data=b"\0" * 4), "observations")
     with pytest.raises(ValueError, match=r"observations has 7 bytes.*needs 2 x 4 = 8"):
-        tensor_to_numpy(common_pb2.Tensor(shape=[2], dtype=common_pb2.DTYPE_FLOAT32,
+        tensor_to_numpy(common_pb2.Tensor(shape=[2], dtype=common_pb2.D_TYPE_FLOAT32,
                                           data=b"\0" * 7), "observations")
     with pytest.raises(ValueError, match="negative dimension"):
-        tensor_to_numpy(common_pb2.Tensor(shape=[-1], dtype=common_pb2.DTYPE_FLOAT32))
+        tensor_to_numpy(common_pb2.Tensor(shape=[-1], dtype=common_pb2.D_TYPE_FLOAT32))
     with pytest.raises(ValueError, match="cannot be sent"):
         numpy_to_tensor(np.zeros(2, dtype=np.complex64))
 
@@ -320,9 +320,9 @@ def test_predictions_equal_the_models(service: Service) -> None:
                                rtol=1e-6, atol=1e-6)
 
 
-def _tensor(shape: list[int], dtype: int = common_pb2.DTYPE_FLOAT32,
+def _tensor(shape: list[int], dtype: int = common_pb2.D_TYPE_FLOAT32,
             nbytes: int | None = None) -> common_pb2.Tensor:
-    size = 4 if dtype in (common_pb2.DTYPE_FLOAT32, common_pb2.DTYPE_INT32) else 8
+    size = 4 if dtype in (common_pb2.D_TYPE_FLOAT32, common_pb2.D_TYPE_INT32) else 8
     n = math.prod(shape) * size if nbytes is None else nbytes
     return common_pb2.Tensor(shape=shape, dtype=dtype, data=b"\0" * n)
 
@@ -335,14 +335,14 @@ def _tensor(shape: list[int], dtype: int = common_pb2.DTYPE_FLOAT32,
      "actions must have shape (N, 1) for its action space, got [5, 2]"),
     (_tensor([5, 3]), _tensor([4, 1]), CODE.INVALID_ARGUMENT,
      "batch sizes differ: 5 observations but 4 actions"),
-    (_tensor([5, 3], common_pb2.DTYPE_UNSPECIFIED, 60), _tensor([5, 1]), CODE.INVALID_ARGUMENT,
-     "observations: dtype is DTYPE_UNSPECIFIED"),
-    (_tensor([5, 3]), _tensor([5, 1], common_pb2.DTYPE_UNSPECIFIED, 20), CODE.INVALID_ARGUMENT,
-     "actions: dtype is DTYPE_UNSPECIFIED"),
+    (_tensor([5, 3], common_pb2.D_TYPE_UNSPECIFIED, 60), _tensor([5, 1]), CODE.INVALID_ARGUMENT,
+     "observations: dtype is D_TYPE_UNSPECIFIED"),
+    (_tensor([5, 3]), _tensor([5, 1], common_pb2.D_TYPE_UNSPECIFIED, 20), CODE.INVALID_ARGUMENT,
+     "actions: dtype is D_TYPE_UNSPECIFIED"),
     (_tensor([5, 3], nbytes=59), _tensor([5, 1]), CODE.INVALID_ARGUMENT,
-     "observations has 59 bytes of data, but shape [5, 3] of DTYPE_FLOAT32 needs 15 x 4 = 60"),
-    (_tensor([5, 3]), _tensor([5, 1], common_pb2.DTYPE_FLOAT64, 20), CODE.INVALID_ARGUMENT,
-     "actions has 20 bytes of data, but shape [5, 1] of DTYPE_FLOAT64 needs 5 x 8 = 40"),
+     "observations has 59 bytes of data, but shape [5, 3] of D_TYPE_FLOAT32 needs 15 x 4 = 60"),
+    (_tensor([5, 3]), _tensor([5, 1], common_pb2.D_TYPE_FLOAT64, 20), CODE.INVALID_ARGUMENT,
+     "actions has 20 bytes of data, but shape [5, 1] of D_TYPE_FLOAT64 needs 5 x 8 = 40"),
     (_tensor([MAX_ROWS + 1, 3]), _tensor([MAX_ROWS + 1, 1]), CODE.RESOURCE_EXHAUSTED,
      f"observations has {MAX_ROWS + 1} rows, more than the maximum of 65536: split the batch"),
 ], ids=["obs-shape", "obs-rank", "act-shape", "batch-sizes", "obs-dtype", "act-dtype",
@@ -577,14 +577,15 @@ def test_run_status_round_trips(service: Service) -> None:
                   total_steps=1_000_000, labels=150, label_budget=700, true_return=-812.5,
                   predicted_reward_mean=0.125, reward_pearson=0.5, reward_model_version=7,
                   policy_version=6, heldout_accuracy=0.875, steps_per_second=2500.0,
-                  labels_per_second=0.25, queries_pending=4, started_at=1_700_000_000.5,
-                  updated_at=1_700_000_100.25)
+                  labels_per_second=0.25, queries_pending=4, start_time=1_700_000_000.5,
+                  update_time=1_700_000_100.25, initial_labels=175, labels_answered=160,
+                  next_label_target=190)
     service.board.update(phase="training", **fields)
     status = service.trainer.GetRunStatus(trainer_pb2.GetRunStatusRequest(), metadata=MD,
                                           timeout=5)
     assert status.phase == trainer_pb2.RUN_PHASE_TRAINING
     for name, value in fields.items():
-        if name in ("started_at", "updated_at"):
+        if name in ("start_time", "update_time"):
             assert getattr(status, name).ToNanoseconds() / 1e9 == pytest.approx(value)
         else:
             assert getattr(status, name) == value, name
@@ -592,7 +593,28 @@ def test_run_status_round_trips(service: Service) -> None:
     status = service.trainer.GetRunStatus(trainer_pb2.GetRunStatusRequest(), metadata=MD,
                                           timeout=5)
     assert status.phase == trainer_pb2.RUN_PHASE_FINISHED and status.env_steps == 12_000
-    assert status.updated_at.ToNanoseconds() / 1e9 > 1_700_000_100.25  # stamped anew
+    assert status.update_time.ToNanoseconds() / 1e9 > 1_700_000_100.25  # stamped anew
+
+
+def test_run_status_board_reads_live_figures_on_every_call() -> None:
+    counts = {"labels": 3, "labels_answered": 4, "queries_pending": 2}
+    board = RunStatusBoard(lambda: dict(counts), labels=1, labels_answered=1, env_steps=10)
+    assert board.to_proto().labels == 3  # the live figure, not the reported one
+    counts["labels_answered"] = 9
+    status = board.to_proto()
+    assert (status.labels, status.labels_answered, status.queries_pending,
+            status.env_steps) == (3, 9, 2, 10)
+    board.update(labels=100, queries_pending=50)  # a later report does not hide them
+    assert (board.to_proto().labels, board.snapshot()["queries_pending"]) == (3, 2)
+
+    def broken() -> dict[str, int]:
+        raise RuntimeError("the queue is gone")
+
+    for live in (broken, lambda: {"labels": -1}, lambda: {"phase": "finished"},
+                 lambda: {"no_such_field": 1}):
+        fallback = RunStatusBoard(live, labels=5, labels_answered=6)
+        status = fallback.to_proto()  # never fails: the reported figures stand
+        assert (status.labels, status.labels_answered) == (5, 6)
 
 
 def test_run_status_board_refuses_bad_fields() -> None:

@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 from fakes import fake_segment
 
-from prefdist.core.types import Choice, ClipMeta, pair_key
+from prefdist.core.types import WEBM_MEDIA_TYPES, Choice, ClipMeta, pair_key
 from prefdist.envs.instructions import instructions_for
 from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.queue import QueryQueue, QueueCounts
@@ -118,7 +118,10 @@ class WebmClips:
             n = self._n
         data = make_webm(self.workdir / f"clip{n}.webm", n, frames, width)
         digest = hashlib.sha256(data).hexdigest()
-        meta = ClipMeta(clip_id=digest, segment_id=segment_id, media_type="video/webm",
+        # The type a renderer gives it: with its codec (the WebM header's CodecID says which).
+        codec = "VP90" if b"V_VP9" in data[:4096] else "VP80"
+        meta = ClipMeta(clip_id=digest, segment_id=segment_id,
+                        media_type=WEBM_MEDIA_TYPES[codec],
                         width=width, height=HEIGHT, fps=FPS, frames=frames,
                         size_bytes=len(data), sha256=digest)
         with self._lock:
@@ -325,7 +328,8 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
     query = json.loads(body)["query"]
     assert query["query_id"] == qid and query["task"]["instructions"] == TASK.instructions
     status, headers, clip = http(base + "/api/clip/" + query["left"]["clip_id"], token=ALICE)
-    assert status == 200 and headers["Content-Type"] == "video/webm"
+    assert status == 200 and headers["Content-Type"] == query["left"]["media_type"]
+    assert query["left"]["media_type"] in ('video/webm; codecs="vp8"', 'video/webm; codecs="vp9"')
     assert hashlib.sha256(clip).hexdigest() == query["left"]["sha256"]
     assert clip[:4] == b"\x1a\x45\xdf\xa3"  # EBML: a Matroska/WebM file
     assert error_of(http(base + "/api/label", "POST", BOB,

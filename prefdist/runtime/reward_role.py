@@ -72,8 +72,10 @@ class RewardModelRole(RoleIdentity):
         """Start the public services (and, with clip settings, the clip renderer) in this
         process; returns the address bound."""
         if self.serving is None:
-            self.serving = Serving(settings, self.spec, self.queue, self.store, run_status,
-                                   render_workers)
+            target = self.queries.schedule.due(run_status.get("env_steps", 0))
+            self.serving = Serving(settings, self.spec, self.queue, self.store,
+                                   {**run_status, "next_label_target": target},
+                                   render_workers, live=self.live_status)
             self.fitting.add_publisher(self.serving.publish)
         return self.serving.start()
 
@@ -82,11 +84,23 @@ class RewardModelRole(RoleIdentity):
         if self.serving is None:
             return
         own = self.status()
+        steps = run_status.get("env_steps", 0)
         self.serving.report({**run_status, "labels": own["labels"],
                              "reward_model_version": own["reward_version"],
                              "heldout_accuracy": own["heldout_accuracy"],
                              "labels_per_second": own["labels_per_second"],
-                             "queries_pending": own["queries_pending"]})
+                             "queries_pending": own["queries_pending"],
+                             "labels_answered": own["labels_answered"],
+                             "next_label_target": self.queries.schedule.due(steps)})
+
+    def live_status(self) -> dict[str, Any]:
+        """TrainerService's label and query counts, read from the queue when asked (quick:
+        the fitter's lock, held for a whole fit round, is not taken). ``labels`` counts the
+        stored labels the fitter trains on: all but the incomparable ones."""
+        stats = self.queue.statistics()
+        return {"labels": stats.labeled - stats.incomparable, "labels_answered": stats.labeled,
+                "queries_pending": self.queue.pending(),
+                "labels_per_second": round(stats.labels_per_second, 3)}
 
     def add_segments(self, segments: list[Segment]) -> None:
         self.queries.add_segments(segments)

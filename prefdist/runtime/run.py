@@ -260,7 +260,8 @@ class Run:
         status: dict[str, Any] = {
             "task": self.task.name, "feedback": cfg.feedback, "phase": phase,
             "total_steps": cfg.steps, "label_budget": cfg.labels,
-            "started_at": self.started_at, "updated_at": time.time(),
+            "start_time": self.started_at, "update_time": time.time(),
+            "initial_labels": self._initial_labels(),
         }
         for key in ("env_steps", "true_return", "predicted_reward_mean", "reward_pearson",
                     "steps_per_second"):
@@ -269,6 +270,15 @@ class Run:
         if "update" in row:
             status["policy_version"] = row["update"]
         return status
+
+    def _initial_labels(self) -> int:
+        """Labels RL waits for (GetRunStatusResponse.initial_labels): the schedule's initial
+        count, or 0 without a schedule or with human feedback that does not wait."""
+        cfg = self.config
+        schedule = self.roles.schedule if self.roles is not None else None
+        if schedule is None or (cfg.feedback == "human" and not cfg.wait_for_initial_labels):
+            return 0
+        return schedule.initial()
 
     def _pretrain(self, roles: Roles, policy: dict[str, Any]) -> None:
         """Label segments of the untrained policy and fit on them before RL starts; with

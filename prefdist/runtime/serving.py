@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from prefdist.core.calls import Handle
+from prefdist.core.types import WEBM_MEDIA_TYPES
 from prefdist.envs.tasks import TaskSpec
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
@@ -26,7 +27,7 @@ from prefdist.services.auth import TokenTable
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.reward_model import PublishedModel, RewardModelServicer
 from prefdist.services.server import ServerConfig, ServiceHost
-from prefdist.services.trainer import RunStatusBoard, TrainerServicer
+from prefdist.services.trainer import LiveFigures, RunStatusBoard, TrainerServicer
 
 
 @dataclass(frozen=True)
@@ -54,22 +55,27 @@ class ServeSettings:
 
 
 class Serving:
-    """The services over ``queue`` and ``store`` (see the module docstring)."""
+    """The services over ``queue`` and ``store`` (see the module docstring). ``live``:
+    TrainerService's figures read on every call (see RunStatusBoard)."""
 
     def __init__(self, settings: ServeSettings, spec: RewardNetSpec, queue: QueryQueue,
                  store: LabelStore, run_status: Mapping[str, Any],
-                 render_workers: Sequence[Handle[RenderWorker]] = ()) -> None:
+                 render_workers: Sequence[Handle[RenderWorker]] = (),
+                 live: LiveFigures | None = None) -> None:
         self.published = PublishedModel(spec)
-        self.board = RunStatusBoard()
+        self.board = RunStatusBoard(live)
         self.board.update(**run_status)
         self.renderer: ClipRenderer | None = None
         self.clip_store: ClipStore | None = None
         reason = "this run renders no clips (started without --feedback human)"
         if settings.clips is not None:
             reason = self._start_renderer(settings.clips, queue, store, render_workers)
+        codecs = settings.clips.codecs if settings.clips is not None else ()
         self._servicers = [
             LabelingServicer(queue, settings.tokens, settings.task, clips=self.clip_store,
-                             no_clips_reason=reason),
+                             no_clips_reason=reason, server_config=settings.server,
+                             clip_media_types=[WEBM_MEDIA_TYPES[c] for c in codecs
+                                               if c in WEBM_MEDIA_TYPES]),
             RewardModelServicer(self.published, settings.tokens),
             TrainerServicer(self.board, settings.tokens),
         ]

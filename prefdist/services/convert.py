@@ -17,24 +17,24 @@ from prefdist.v1 import common_pb2 as pb
 
 # The wire format is little-endian whatever the host's byte order (common.proto).
 _NUMPY_OF: dict[int, np.dtype] = {
-    pb.DTYPE_FLOAT32: np.dtype("<f4"),
-    pb.DTYPE_FLOAT64: np.dtype("<f8"),
-    pb.DTYPE_UINT8: np.dtype("u1"),
-    pb.DTYPE_INT32: np.dtype("<i4"),
-    pb.DTYPE_INT64: np.dtype("<i8"),
+    pb.D_TYPE_FLOAT32: np.dtype("<f4"),
+    pb.D_TYPE_FLOAT64: np.dtype("<f8"),
+    pb.D_TYPE_UINT8: np.dtype("u1"),
+    pb.D_TYPE_INT32: np.dtype("<i4"),
+    pb.D_TYPE_INT64: np.dtype("<i8"),
 }
 _DTYPE_OF: dict[np.dtype, int] = {
-    np.dtype(np.float32): pb.DTYPE_FLOAT32,
-    np.dtype(np.float64): pb.DTYPE_FLOAT64,
-    np.dtype(np.uint8): pb.DTYPE_UINT8,
-    np.dtype(np.int32): pb.DTYPE_INT32,
-    np.dtype(np.int64): pb.DTYPE_INT64,
+    np.dtype(np.float32): pb.D_TYPE_FLOAT32,
+    np.dtype(np.float64): pb.D_TYPE_FLOAT64,
+    np.dtype(np.uint8): pb.D_TYPE_UINT8,
+    np.dtype(np.int32): pb.D_TYPE_INT32,
+    np.dtype(np.int64): pb.D_TYPE_INT64,
 }
-INTEGER_DTYPES = frozenset({pb.DTYPE_UINT8, pb.DTYPE_INT32, pb.DTYPE_INT64})
+INTEGER_DTYPES = frozenset({pb.D_TYPE_UINT8, pb.D_TYPE_INT32, pb.D_TYPE_INT64})
 
 
 def dtype_name(dtype: int) -> str:
-    """``DTYPE_FLOAT32`` etc., or the number for a value this version does not know."""
+    """``D_TYPE_FLOAT32`` etc., or the number for a value this version does not know."""
     try:
         return pb.DType.Name(dtype)
     except ValueError:
@@ -43,9 +43,9 @@ def dtype_name(dtype: int) -> str:
 
 def numpy_dtype(dtype: int) -> np.dtype:
     """The numpy dtype of a wire DType (native byte order). ValueError for UNSPECIFIED."""
-    if dtype == pb.DTYPE_UNSPECIFIED:
-        raise ValueError("dtype is DTYPE_UNSPECIFIED: set it to the elements' type "
-                         "(DTYPE_FLOAT32 for observations and continuous actions)")
+    if dtype == pb.D_TYPE_UNSPECIFIED:
+        raise ValueError("dtype is D_TYPE_UNSPECIFIED: set it to the elements' type "
+                         "(D_TYPE_FLOAT32 for observations and continuous actions)")
     if dtype not in _NUMPY_OF:
         raise ValueError(f"dtype {dtype} is not a known DType")
     return _NUMPY_OF[dtype].newbyteorder("=")

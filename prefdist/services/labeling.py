@@ -9,17 +9,20 @@ callers are offered only queries whose clips are rendered, from a :class:`ClipSo
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
 import contextlib
 import functools
 import math
 import threading
+from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Protocol
 
 import grpc
 
-from prefdist.core.types import Choice, ClipMeta, pair_key
+from prefdist.core.types import WEBM_MEDIA_TYPES, Choice, ClipMeta, pair_key
 from prefdist.labels.store import ComparisonRecord
 from prefdist.queries.queue import (
     AlreadyLabeled,
@@ -31,6 +34,7 @@ from prefdist.queries.queue import (
 )
 from prefdist.services.auth import Identity, Role, TokenTable, caller, requires
 from prefdist.services.convert import duration, timestamp
+from prefdist.services.server import ServerConfig
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
@@ -38,7 +42,11 @@ CHUNK_BYTES = 64 * 1024
 MAX_REQUEST_ID = 128
 MAX_LEASE_WAIT_S = 30.0
 MAX_PAGE = 1000
-_RETRY_AFTER_S = 1.0
+DEFAULT_PAGE = 100
+# No per-token concurrency budget: GetServerInfo says 0 (one token may use the whole cap).
+PER_TOKEN_CONCURRENT_RPCS = 0
+_RETRY_AFTER_S = 1.0  # retry_after when no lease's end bounds the wait
+_PAGE_TOKEN_PREFIX = "seq:"
 _WATCH_COALESCE_S = 0.05
 _WATCH_TICK_S = 0.5  # also re-count this often: leases run out without any call
 
@@ -66,20 +74,56 @@ def label_message(record: ComparisonRecord) -> pb.Label:
                     request_id=record.request_id, choice=int(record.choice),
                     labeler_id=record.labeler, left_segment_id=record.left_id,
                     right_segment_id=record.right_id,
-                    created_at=timestamp(record.created_at))
+                    create_time=timestamp(record.created_at))
+
+
+def page_token(after_seq: int) -> str:
+    """ListLabels' opaque page token for the labels after store seq ``after_seq``."""
+    raw = f"{_PAGE_TOKEN_PREFIX}{after_seq}".encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def parse_page_token(token: str) -> int:
+    """The store seq a :func:`page_token` continues after (0 for the empty first-page
+    token); ValueError for anything this server did not hand out."""
+    if not token:
+        return 0
+    try:
+        raw = base64.urlsafe_b64decode(token + "=" * (-len(token) % 4)).decode("ascii")
+    except (binascii.Error, UnicodeDecodeError, ValueError):
+        raw = ""
+    digits = raw[len(_PAGE_TOKEN_PREFIX):] if raw.startswith(_PAGE_TOKEN_PREFIX) else ""
+    if not digits.isdigit() or int(digits) >= 2**63 or page_token(int(digits)) != token:
+        raise ValueError(f"page_token {token[:64]!r} is malformed: pass the next_page_token "
+                         "of an earlier ListLabels response as it was received, or an empty "
+                         "page_token for the first page")
+    return int(digits)
 
 
 class LabelingServicer(pb_grpc.LabelingServiceServicer):
     name = pb.DESCRIPTOR.services_by_name["LabelingService"].full_name
 
     def __init__(self, queue: QueryQueue, tokens: TokenTable, task: TaskDescription,
-                 clips: ClipSource | None = None, no_clips_reason: str = "") -> None:
+                 clips: ClipSource | None = None, no_clips_reason: str = "",
+                 server_config: ServerConfig | None = None,
+                 clip_media_types: Sequence[str] | None = None) -> None:
+        """``server_config``: the configuration of the ServiceHost this servicer is added
+        to (its defaults when None), for GetServerInfo's limits. ``clip_media_types``: the
+        media types ``clips`` may hold (None: any WebM type prefdist writes; none without
+        clips)."""
         self.queue = queue
         self.tokens = tokens
         self.task = pb.TaskInfo(name=task.name, env_id=task.env_id,
                                 instructions=task.instructions)
         self.clips = clips
         self.no_clips_reason = no_clips_reason or "this run renders no clips"
+        self.server_config = server_config or ServerConfig()
+        if clips is None:
+            self.clip_media_types: list[str] = []
+        elif clip_media_types is None:
+            self.clip_media_types = list(WEBM_MEDIA_TYPES.values())
+        else:
+            self.clip_media_types = list(clip_media_types)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._changed: asyncio.Event | None = None
         self._closing = False
@@ -196,12 +240,18 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         query = pb.Query(query_id=q.id,
                          left=self._clip(q.left_id, q.left_return, q.steps, oracle),
                          right=self._clip(q.right_id, q.right_return, q.steps, oracle),
-                         task=self.task, created_at=timestamp(q.created_at))
+                         task=self.task, create_time=timestamp(q.created_at))
         composite = self._clip(pair_key(q.left_id, q.right_id), None, q.steps, False)
         if composite.clip_id:
             composite.segment_id = ""  # it shows two
             query.side_by_side.CopyFrom(composite)
-        return pb.LeaseQueryResponse(query=query, lease_expires_at=timestamp(lease.expires_wall))
+        return pb.LeaseQueryResponse(query=query,
+                                     lease_expire_time=timestamp(lease.expires_wall))
+
+    def _retry_after(self) -> float:
+        """LeaseQueryResponse.retry_after without a query (documented in the proto)."""
+        wait = self.queue.seconds_until_a_lease_ends()
+        return _RETRY_AFTER_S if wait is None else wait
 
     # -- RPCs --------------------------------------------------------------------------------
     @requires()
@@ -230,7 +280,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
                     return self._query_message(lease, identity)
                 left = deadline - loop.time()
                 if left <= 0 or self._closing:
-                    return pb.LeaseQueryResponse(retry_after=duration(_RETRY_AFTER_S))
+                    return pb.LeaseQueryResponse(retry_after=duration(self._retry_after()))
                 await self._wait_for_change(left)
         finally:
             if may_wait:
@@ -351,12 +401,15 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         names = set(stats.by_labeler) | set(leases)
         if identity.role != Role.ADMIN:
             names = {identity.labeler}
-        return pb.GetStatisticsResponse(
+        response = pb.GetStatisticsResponse(
             pending=counts.pending, leased=counts.leased, labeled=stats.labeled,
             offered=stats.offered, labels_per_second=stats.labels_per_second,
-            labels_per_query=self.queue.labels_per_query, agreement=stats.agreement,
+            labels_per_query=self.queue.labels_per_query,
             labelers=[pb.LabelerStatistics(labeler_id=n, labels=stats.by_labeler.get(n, 0),
                                              leased=leases.get(n, 0)) for n in sorted(names)])
+        if math.isfinite(stats.agreement):  # NaN: no query has several labels (unset)
+            response.agreement = stats.agreement
+        return response
 
     @requires()
     async def GetIdentity(self, request: pb.GetIdentityRequest,
@@ -367,12 +420,30 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
     @requires(Role.ADMIN)
     async def ListLabels(self, request: pb.ListLabelsRequest,
                          context: grpc.aio.ServicerContext) -> pb.ListLabelsResponse:
-        size = request.page_size or 100
+        size = request.page_size or DEFAULT_PAGE
         if size > MAX_PAGE:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                                 f"page_size {size} is above the maximum of {MAX_PAGE}")
+        try:
+            after = parse_page_token(request.page_token)
+        except ValueError as e:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        # One more than a page: whether there is a next page, without an empty last one.
         records = await asyncio.to_thread(self.queue.store.comparisons,
-                                          since_seq=request.after_seq, limit=size)
-        return pb.ListLabelsResponse(
-            labels=[label_message(r) for r in records],
-            next_after_seq=records[-1].seq if records else request.after_seq)
+                                          since_seq=after, limit=size + 1)
+        page = records[:size]
+        more = len(records) > size
+        return pb.ListLabelsResponse(labels=[label_message(r) for r in page],
+                                     next_page_token=page_token(page[-1].seq) if more else "")
+
+    @requires()
+    async def GetServerInfo(self, request: pb.GetServerInfoRequest,
+                            context: grpc.aio.ServicerContext) -> pb.GetServerInfoResponse:
+        cfg = self.server_config
+        return pb.GetServerInfoResponse(
+            max_message_bytes=cfg.max_message_bytes,
+            max_concurrent_rpcs=cfg.max_concurrent_rpcs,
+            per_token_concurrent_rpcs=PER_TOKEN_CONCURRENT_RPCS,
+            lease_duration=duration(self.queue.lease_seconds),
+            clip_chunk_bytes=CHUNK_BYTES, labels_per_query=self.queue.labels_per_query,
+            clip_media_types=self.clip_media_types)

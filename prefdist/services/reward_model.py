@@ -265,7 +265,7 @@ def check_inputs(spec: RewardNetSpec, observations: common_pb2.Tensor,
     if isinstance(spec.act_space, gym.spaces.Discrete):
         if actions.dtype not in INTEGER_DTYPES:
             raise ValueError(f"actions of a Discrete action space must be integers "
-                             f"(DTYPE_INT64 or DTYPE_INT32), got {dtype_name(actions.dtype)}")
+                             f"(D_TYPE_INT64 or D_TYPE_INT32), got {dtype_name(actions.dtype)}")
         low, high = int(spec.act_space.start), int(spec.act_space.start + spec.act_space.n)
         if len(acts) and (acts.min() < low or acts.max() >= high):
             raise ValueError(f"actions must lie in [{low}, {high - 1}] for the Discrete "

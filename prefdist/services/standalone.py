@@ -216,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         started = time.perf_counter()
         producer.fill()  # serve with a full pool, so the first clients find work
         producer.start()
-        host = ServiceHost([LabelingServicer(queue, tokens, TASK)], config)
+        host = ServiceHost([LabelingServicer(queue, tokens, TASK, server_config=config)],
+                           config)
         # What exists now (modules, protobuf descriptors, the pool) lives as long as the
         # process: keep the garbage collector from scanning it again and again.
         gc.freeze()

@@ -1,17 +1,20 @@
-"""TrainerService: the run's progress, as the driver last reported it.
+"""TrainerService: the run's progress, as the driver last reported it, with live counts.
 
 The driver (or whichever role owns the figures) writes into a :class:`RunStatusBoard` after
 each policy update; the servicer only reads it. Field names are those of
 ``GetRunStatusResponse``, so a misspelt one is an error at the ``update`` call rather than a
-figure that silently never changes.
+figure that silently never changes. Figures that change between updates (label and query
+counts) come from the board's ``live`` callable, read on every GetRunStatus.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import operator
 import threading
 import time
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import grpc
@@ -21,6 +24,8 @@ from prefdist.services.convert import timestamp
 from prefdist.v1 import trainer_pb2 as pb
 from prefdist.v1 import trainer_pb2_grpc as pb_grpc
 
+log = logging.getLogger(__name__)
+
 PHASES: dict[str, int] = {
     "pretraining": pb.RUN_PHASE_PRETRAINING,
     "training": pb.RUN_PHASE_TRAINING,
@@ -29,11 +34,12 @@ PHASES: dict[str, int] = {
 
 _STRINGS = ("task", "feedback")
 _COUNTS = ("env_steps", "total_steps", "labels", "label_budget", "reward_model_version",
-           "policy_version", "queries_pending")
+           "policy_version", "queries_pending", "initial_labels", "labels_answered",
+           "next_label_target")
 # NaN until first reported: "no figure yet" must not read as a measured 0.
 _FIGURES_NAN = ("true_return", "predicted_reward_mean", "reward_pearson", "heldout_accuracy")
 _FIGURES_ZERO = ("steps_per_second", "labels_per_second")
-_TIMES = ("started_at", "updated_at")
+_TIMES = ("start_time", "update_time")
 FIELDS = frozenset((*_STRINGS, *_COUNTS, *_FIGURES_NAN, *_FIGURES_ZERO, *_TIMES, "phase"))
 
 
@@ -66,17 +72,26 @@ def _check(name: str, value: Any) -> Any:
     return number
 
 
-class RunStatusBoard:
-    """Thread-safe run status. Times are Unix seconds; ``updated_at`` is stamped on each
-    :meth:`update` unless given."""
+LiveFigures = Callable[[], Mapping[str, Any]]
 
-    def __init__(self, **fields: Any) -> None:
+
+class RunStatusBoard:
+    """Thread-safe run status. Times are Unix seconds; ``update_time`` is stamped on each
+    :meth:`update` unless given.
+
+    ``live``, if given, returns fields read at every :meth:`snapshot` instead of the reported
+    ones (e.g. label counts straight from the query queue). It must be quick and must not
+    block: it runs on the server's event loop. Should it fail or return bad values, the
+    reported figures are used."""
+
+    def __init__(self, live: LiveFigures | None = None, **fields: Any) -> None:
         now = time.time()
         self._lock = threading.Lock()
+        self._live = live
         self._fields: dict[str, Any] = {
             **dict.fromkeys(_STRINGS, ""), **dict.fromkeys(_COUNTS, 0),
             **dict.fromkeys(_FIGURES_NAN, math.nan), **dict.fromkeys(_FIGURES_ZERO, 0.0),
-            "phase": None, "started_at": now, "updated_at": now,
+            "phase": None, "start_time": now, "update_time": now,
         }
         if fields:
             self.update(**fields)
@@ -88,14 +103,29 @@ class RunStatusBoard:
             raise ValueError(f"unknown run status field(s) {', '.join(unknown)}; known: "
                              f"{', '.join(sorted(FIELDS))}")
         checked = {name: _check(name, value) for name, value in fields.items()}
-        checked.setdefault("updated_at", time.time())
+        checked.setdefault("update_time", time.time())
         with self._lock:
             self._fields.update(checked)
 
     def snapshot(self) -> dict[str, Any]:
-        """All fields, as one consistent copy."""
+        """All fields, as one consistent copy, with the live ones read now."""
+        live = self._read_live()
         with self._lock:
-            return dict(self._fields)
+            return {**self._fields, **live}
+
+    def _read_live(self) -> dict[str, Any]:
+        if self._live is None:
+            return {}
+        try:
+            figures = dict(self._live())
+            bad = sorted((set(figures) - FIELDS) | (set(figures) & {"phase", *_TIMES}))
+            if bad:
+                raise ValueError(f"live run status fields must be known figures, got "
+                                 f"{', '.join(bad)}")
+            return {name: _check(name, value) for name, value in figures.items()}
+        except Exception:  # never fail GetRunStatus: the reported figures stand
+            log.exception("live run status figures failed; reporting the last update's")
+            return {}
 
     def to_proto(self) -> pb.GetRunStatusResponse:
         fields = self.snapshot()

@@ -24,15 +24,16 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18prefdist/v1/common.proto\x12\x0bprefdist.v1\"H\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12!\n\x05\x64type\x18\x02 \x01(\x0e\x32\x12.prefdist.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"e\n\x05Space\x12$\n\x03\x62ox\x18\x01 \x01(\x0b\x32\x15.prefdist.v1.BoxSpaceH\x00\x12.\n\x08\x64iscrete\x18\x02 \x01(\x0b\x32\x1a.prefdist.v1.DiscreteSpaceH\x00\x42\x06\n\x04kind\"W\n\x08\x42oxSpace\x12\r\n\x05shape\x18\x01 \x03(\x03\x12!\n\x05\x64type\x18\x02 \x01(\x0e\x32\x12.prefdist.v1.DType\x12\x0b\n\x03low\x18\x03 \x03(\x01\x12\x0c\n\x04high\x18\x04 \x03(\x01\")\n\rDiscreteSpace\x12\t\n\x01n\x18\x01 \x01(\x03\x12\r\n\x05start\x18\x02 \x01(\x03*w\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x12\x11\n\rDTYPE_FLOAT64\x10\x02\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x03\x12\x0f\n\x0b\x44TYPE_INT32\x10\x04\x12\x0f\n\x0b\x44TYPE_INT64\x10\x05\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18prefdist/v1/common.proto\x12\x0bprefdist.v1\"H\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12!\n\x05\x64type\x18\x02 \x01(\x0e\x32\x12.prefdist.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"e\n\x05Space\x12$\n\x03\x62ox\x18\x01 \x01(\x0b\x32\x15.prefdist.v1.BoxSpaceH\x00\x12.\n\x08\x64iscrete\x18\x02 \x01(\x0b\x32\x1a.prefdist.v1.DiscreteSpaceH\x00\x42\x06\n\x04kind\"W\n\x08\x42oxSpace\x12\r\n\x05shape\x18\x01 \x03(\x03\x12!\n\x05\x64type\x18\x02 \x01(\x0e\x32\x12.prefdist.v1.DType\x12\x0b\n\x03low\x18\x03 \x03(\x01\x12\x0c\n\x04high\x18\x04 \x03(\x01\")\n\rDiscreteSpace\x12\t\n\x01n\x18\x01 \x01(\x03\x12\r\n\x05start\x18\x02 \x01(\x03*}\n\x05\x44Type\x12\x16\n\x12\x44_TYPE_UNSPECIFIED\x10\x00\x12\x12\n\x0e\x44_TYPE_FLOAT32\x10\x01\x12\x12\n\x0e\x44_TYPE_FLOAT64\x10\x02\x12\x10\n\x0c\x44_TYPE_UINT8\x10\x03\x12\x10\n\x0c\x44_TYPE_INT32\x10\x04\x12\x10\n\x0c\x44_TYPE_INT64\x10\x05\x42\\\n\x0eio.prefdist.v1P\x01Z:github.com/prefdist/prefdist/gen/go/prefdist/v1;prefdistv1\xaa\x02\x0bPrefdist.V1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'prefdist.v1.common_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
-  DESCRIPTOR._loaded_options = None
+  _globals['DESCRIPTOR']._loaded_options = None
+  _globals['DESCRIPTOR']._serialized_options = b'\n\016io.prefdist.v1P\001Z:github.com/prefdist/prefdist/gen/go/prefdist/v1;prefdistv1\252\002\013Prefdist.V1'
   _globals['_DTYPE']._serialized_start=350
-  _globals['_DTYPE']._serialized_end=469
+  _globals['_DTYPE']._serialized_end=475
   _globals['_TENSOR']._serialized_start=41
   _globals['_TENSOR']._serialized_end=113
   _globals['_SPACE']._serialized_start=115

@@ -72,20 +72,20 @@ class TaskInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., env_id: _Optional[str] = ..., instructions: _Optional[str] = ...) -> None: ...
 
 class Query(_message.Message):
-    __slots__ = ("query_id", "left", "right", "task", "created_at", "side_by_side")
+    __slots__ = ("query_id", "left", "right", "task", "create_time", "side_by_side")
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     LEFT_FIELD_NUMBER: _ClassVar[int]
     RIGHT_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
-    CREATED_AT_FIELD_NUMBER: _ClassVar[int]
+    CREATE_TIME_FIELD_NUMBER: _ClassVar[int]
     SIDE_BY_SIDE_FIELD_NUMBER: _ClassVar[int]
     query_id: str
     left: Clip
     right: Clip
     task: TaskInfo
-    created_at: _timestamp_pb2.Timestamp
+    create_time: _timestamp_pb2.Timestamp
     side_by_side: Clip
-    def __init__(self, query_id: _Optional[str] = ..., left: _Optional[_Union[Clip, _Mapping]] = ..., right: _Optional[_Union[Clip, _Mapping]] = ..., task: _Optional[_Union[TaskInfo, _Mapping]] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., side_by_side: _Optional[_Union[Clip, _Mapping]] = ...) -> None: ...
+    def __init__(self, query_id: _Optional[str] = ..., left: _Optional[_Union[Clip, _Mapping]] = ..., right: _Optional[_Union[Clip, _Mapping]] = ..., task: _Optional[_Union[TaskInfo, _Mapping]] = ..., create_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., side_by_side: _Optional[_Union[Clip, _Mapping]] = ...) -> None: ...
 
 class LeaseQueryRequest(_message.Message):
     __slots__ = ("wait",)
@@ -94,14 +94,14 @@ class LeaseQueryRequest(_message.Message):
     def __init__(self, wait: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ...) -> None: ...
 
 class LeaseQueryResponse(_message.Message):
-    __slots__ = ("query", "lease_expires_at", "retry_after")
+    __slots__ = ("query", "lease_expire_time", "retry_after")
     QUERY_FIELD_NUMBER: _ClassVar[int]
-    LEASE_EXPIRES_AT_FIELD_NUMBER: _ClassVar[int]
+    LEASE_EXPIRE_TIME_FIELD_NUMBER: _ClassVar[int]
     RETRY_AFTER_FIELD_NUMBER: _ClassVar[int]
     query: Query
-    lease_expires_at: _timestamp_pb2.Timestamp
+    lease_expire_time: _timestamp_pb2.Timestamp
     retry_after: _duration_pb2.Duration
-    def __init__(self, query: _Optional[_Union[Query, _Mapping]] = ..., lease_expires_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., retry_after: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ...) -> None: ...
+    def __init__(self, query: _Optional[_Union[Query, _Mapping]] = ..., lease_expire_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., retry_after: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ...) -> None: ...
 
 class GetClipRequest(_message.Message):
     __slots__ = ("clip_id",)
@@ -130,7 +130,7 @@ class SubmitLabelRequest(_message.Message):
     def __init__(self, query_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., request_id: _Optional[str] = ...) -> None: ...
 
 class Label(_message.Message):
-    __slots__ = ("seq", "query_id", "request_id", "choice", "labeler_id", "left_segment_id", "right_segment_id", "created_at")
+    __slots__ = ("seq", "query_id", "request_id", "choice", "labeler_id", "left_segment_id", "right_segment_id", "create_time")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
@@ -138,7 +138,7 @@ class Label(_message.Message):
     LABELER_ID_FIELD_NUMBER: _ClassVar[int]
     LEFT_SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
     RIGHT_SEGMENT_ID_FIELD_NUMBER: _ClassVar[int]
-    CREATED_AT_FIELD_NUMBER: _ClassVar[int]
+    CREATE_TIME_FIELD_NUMBER: _ClassVar[int]
     seq: int
     query_id: str
     request_id: str
@@ -146,8 +146,8 @@ class Label(_message.Message):
     labeler_id: str
     left_segment_id: str
     right_segment_id: str
-    created_at: _timestamp_pb2.Timestamp
-    def __init__(self, seq: _Optional[int] = ..., query_id: _Optional[str] = ..., request_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., labeler_id: _Optional[str] = ..., left_segment_id: _Optional[str] = ..., right_segment_id: _Optional[str] = ..., created_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+    create_time: _timestamp_pb2.Timestamp
+    def __init__(self, seq: _Optional[int] = ..., query_id: _Optional[str] = ..., request_id: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., labeler_id: _Optional[str] = ..., left_segment_id: _Optional[str] = ..., right_segment_id: _Optional[str] = ..., create_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
 
 class SubmitLabelResponse(_message.Message):
     __slots__ = ("label", "duplicate")
@@ -230,17 +230,39 @@ class GetIdentityResponse(_message.Message):
     def __init__(self, labeler_id: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ...) -> None: ...
 
 class ListLabelsRequest(_message.Message):
-    __slots__ = ("after_seq", "page_size")
-    AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    __slots__ = ("page_size", "page_token")
     PAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
-    after_seq: int
+    PAGE_TOKEN_FIELD_NUMBER: _ClassVar[int]
     page_size: int
-    def __init__(self, after_seq: _Optional[int] = ..., page_size: _Optional[int] = ...) -> None: ...
+    page_token: str
+    def __init__(self, page_size: _Optional[int] = ..., page_token: _Optional[str] = ...) -> None: ...
 
 class ListLabelsResponse(_message.Message):
-    __slots__ = ("labels", "next_after_seq")
+    __slots__ = ("labels", "next_page_token")
     LABELS_FIELD_NUMBER: _ClassVar[int]
-    NEXT_AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    NEXT_PAGE_TOKEN_FIELD_NUMBER: _ClassVar[int]
     labels: _containers.RepeatedCompositeFieldContainer[Label]
-    next_after_seq: int
-    def __init__(self, labels: _Optional[_Iterable[_Union[Label, _Mapping]]] = ..., next_after_seq: _Optional[int] = ...) -> None: ...
+    next_page_token: str
+    def __init__(self, labels: _Optional[_Iterable[_Union[Label, _Mapping]]] = ..., next_page_token: _Optional[str] = ...) -> None: ...
+
+class GetServerInfoRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class GetServerInfoResponse(_message.Message):
+    __slots__ = ("max_message_bytes", "max_concurrent_rpcs", "per_token_concurrent_rpcs", "lease_duration", "clip_chunk_bytes", "labels_per_query", "clip_media_types")
+    MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_CONCURRENT_RPCS_FIELD_NUMBER: _ClassVar[int]
+    PER_TOKEN_CONCURRENT_RPCS_FIELD_NUMBER: _ClassVar[int]
+    LEASE_DURATION_FIELD_NUMBER: _ClassVar[int]
+    CLIP_CHUNK_BYTES_FIELD_NUMBER: _ClassVar[int]
+    LABELS_PER_QUERY_FIELD_NUMBER: _ClassVar[int]
+    CLIP_MEDIA_TYPES_FIELD_NUMBER: _ClassVar[int]
+    max_message_bytes: int
+    max_concurrent_rpcs: int
+    per_token_concurrent_rpcs: int
+    lease_duration: _duration_pb2.Duration
+    clip_chunk_bytes: int
+    labels_per_query: int
+    clip_media_types: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, max_message_bytes: _Optional[int] = ..., max_concurrent_rpcs: _Optional[int] = ..., per_token_concurrent_rpcs: _Optional[int] = ..., lease_duration: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ..., clip_chunk_bytes: _Optional[int] = ..., labels_per_query: _Optional[int] = ..., clip_media_types: _Optional[_Iterable[str]] = ...) -> None: ...

@@ -75,6 +75,11 @@ class LabelingServiceStub:
                 request_serializer=prefdist_dot_v1_dot_labeling__pb2.ListLabelsRequest.SerializeToString,
                 response_deserializer=prefdist_dot_v1_dot_labeling__pb2.ListLabelsResponse.FromString,
                 _registered_method=True)
+        self.GetServerInfo = channel.unary_unary(
+                '/prefdist.v1.LabelingService/GetServerInfo',
+                request_serializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoRequest.SerializeToString,
+                response_deserializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoResponse.FromString,
+                _registered_method=True)
 
 
 class LabelingServiceServicer:
@@ -82,9 +87,9 @@ class LabelingServiceServicer:
     """
 
     def LeaseQuery(self, request, context):
-        """Lease the oldest query nobody holds a live lease on. The lease is the caller's for
-        `lease_duration`; a query whose lease expires goes back to the pool, and a label for it
-        is still accepted from the old holder as long as nobody else has leased it since.
+        """Lease the oldest query nobody holds a live lease on (and the caller has not answered).
+        The lease is the caller's for `lease_duration`; what it reserves, and what happens when
+        it runs out, is the lease rule of the file comment.
         With nothing to lease, the call waits up to `wait` (and its deadline) for a query, then
         answers OK with no `query` and a `retry_after` hint: that is the documented "nothing
         pending" answer, not an error. Callers with the labeler role are offered only queries
@@ -97,9 +102,10 @@ class LabelingServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetClip(self, request, context):
-        """Stream a clip's bytes in order, in chunks of at most 64 KiB. Concatenate the `data` of
-        every message; the first message also carries the clip's metadata. Clip ids are the
-        SHA-256 of the clip's bytes; any authenticated caller may fetch a clip it knows the id of.
+        """Stream a clip's bytes in order, in chunks of at most `clip_chunk_bytes` (64 KiB).
+        Concatenate the `data` of every message; the first message also carries the clip's
+        metadata, whose `media_type` names the codec. Clip ids are the SHA-256 of the clip's
+        bytes; any authenticated caller may fetch a clip it knows the id of.
         Errors: INVALID_ARGUMENT for an empty `clip_id`; NOT_FOUND for a clip id the server
         does not hold (never rendered, or pruned by the retention policy); DATA_LOSS when the
         stored clip fails its checksum (the server re-renders it; lease again).
@@ -118,9 +124,10 @@ class LabelingServiceServicer:
         query id the server never offered; ALREADY_EXISTS when the query already has its labels
         (from another labeler, or from the caller under another request id) or the request id
         was already used by another labeler; FAILED_PRECONDITION when another labeler holds a
-        live lease on the query. A lease is not required (it only reserves a query): a label for
-        a query nobody holds is accepted. A call that ends with DEADLINE_EXCEEDED or UNAVAILABLE
-        may still have stored the label: retry with the same request id to learn the outcome.
+        live lease on the query. A lease is not required: see the lease rule in the file
+        comment for whose labels are accepted. A call that ends with DEADLINE_EXCEEDED or
+        UNAVAILABLE may still have stored the label: retry with the same request id to learn
+        the outcome.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -163,9 +170,17 @@ class LabelingServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def ListLabels(self, request, context):
-        """Admin only: the stored labels in commit order, a page at a time.
+        """Admin only: the stored labels in commit order, a page at a time (AIP-158 paging).
         Errors: PERMISSION_DENIED for non-admin callers; INVALID_ARGUMENT for a page_size
-        above 1000.
+        above 1000 or a `page_token` this server did not hand out.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def GetServerInfo(self, request, context):
+        """This server's limits (see "Limits" in the file comment), so that a client can size its
+        requests and its concurrency. Any authenticated caller; never fails otherwise.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -213,6 +228,11 @@ def add_LabelingServiceServicer_to_server(servicer, server):
                     servicer.ListLabels,
                     request_deserializer=prefdist_dot_v1_dot_labeling__pb2.ListLabelsRequest.FromString,
                     response_serializer=prefdist_dot_v1_dot_labeling__pb2.ListLabelsResponse.SerializeToString,
+            ),
+            'GetServerInfo': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetServerInfo,
+                    request_deserializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoRequest.FromString,
+                    response_serializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -432,6 +452,33 @@ class LabelingService:
             '/prefdist.v1.LabelingService/ListLabels',
             prefdist_dot_v1_dot_labeling__pb2.ListLabelsRequest.SerializeToString,
             prefdist_dot_v1_dot_labeling__pb2.ListLabelsResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetServerInfo(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/prefdist.v1.LabelingService/GetServerInfo',
+            prefdist_dot_v1_dot_labeling__pb2.GetServerInfoRequest.SerializeToString,
+            prefdist_dot_v1_dot_labeling__pb2.GetServerInfoResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -25,7 +25,7 @@ class GetRunStatusRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class GetRunStatusResponse(_message.Message):
-    __slots__ = ("task", "feedback", "phase", "env_steps", "total_steps", "labels", "label_budget", "true_return", "predicted_reward_mean", "reward_pearson", "reward_model_version", "policy_version", "heldout_accuracy", "steps_per_second", "labels_per_second", "queries_pending", "started_at", "updated_at")
+    __slots__ = ("task", "feedback", "phase", "env_steps", "total_steps", "labels", "label_budget", "true_return", "predicted_reward_mean", "reward_pearson", "reward_model_version", "policy_version", "heldout_accuracy", "steps_per_second", "labels_per_second", "queries_pending", "start_time", "update_time", "initial_labels", "labels_answered", "next_label_target")
     TASK_FIELD_NUMBER: _ClassVar[int]
     FEEDBACK_FIELD_NUMBER: _ClassVar[int]
     PHASE_FIELD_NUMBER: _ClassVar[int]
@@ -42,8 +42,11 @@ class GetRunStatusResponse(_message.Message):
     STEPS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
     LABELS_PER_SECOND_FIELD_NUMBER: _ClassVar[int]
     QUERIES_PENDING_FIELD_NUMBER: _ClassVar[int]
-    STARTED_AT_FIELD_NUMBER: _ClassVar[int]
-    UPDATED_AT_FIELD_NUMBER: _ClassVar[int]
+    START_TIME_FIELD_NUMBER: _ClassVar[int]
+    UPDATE_TIME_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_LABELS_FIELD_NUMBER: _ClassVar[int]
+    LABELS_ANSWERED_FIELD_NUMBER: _ClassVar[int]
+    NEXT_LABEL_TARGET_FIELD_NUMBER: _ClassVar[int]
     task: str
     feedback: str
     phase: RunPhase
@@ -60,6 +63,9 @@ class GetRunStatusResponse(_message.Message):
     steps_per_second: float
     labels_per_second: float
     queries_pending: int
-    started_at: _timestamp_pb2.Timestamp
-    updated_at: _timestamp_pb2.Timestamp
-    def __init__(self, task: _Optional[str] = ..., feedback: _Optional[str] = ..., phase: _Optional[_Union[RunPhase, str]] = ..., env_steps: _Optional[int] = ..., total_steps: _Optional[int] = ..., labels: _Optional[int] = ..., label_budget: _Optional[int] = ..., true_return: _Optional[float] = ..., predicted_reward_mean: _Optional[float] = ..., reward_pearson: _Optional[float] = ..., reward_model_version: _Optional[int] = ..., policy_version: _Optional[int] = ..., heldout_accuracy: _Optional[float] = ..., steps_per_second: _Optional[float] = ..., labels_per_second: _Optional[float] = ..., queries_pending: _Optional[int] = ..., started_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., updated_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+    start_time: _timestamp_pb2.Timestamp
+    update_time: _timestamp_pb2.Timestamp
+    initial_labels: int
+    labels_answered: int
+    next_label_target: int
+    def __init__(self, task: _Optional[str] = ..., feedback: _Optional[str] = ..., phase: _Optional[_Union[RunPhase, str]] = ..., env_steps: _Optional[int] = ..., total_steps: _Optional[int] = ..., labels: _Optional[int] = ..., label_budget: _Optional[int] = ..., true_return: _Optional[float] = ..., predicted_reward_mean: _Optional[float] = ..., reward_pearson: _Optional[float] = ..., reward_model_version: _Optional[int] = ..., policy_version: _Optional[int] = ..., heldout_accuracy: _Optional[float] = ..., steps_per_second: _Optional[float] = ..., labels_per_second: _Optional[float] = ..., queries_pending: _Optional[int] = ..., start_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., update_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., initial_labels: _Optional[int] = ..., labels_answered: _Optional[int] = ..., next_label_target: _Optional[int] = ...) -> None: ...

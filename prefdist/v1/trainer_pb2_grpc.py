@@ -47,8 +47,11 @@ class TrainerServiceServicer:
     """
 
     def GetRunStatus(self, request, context):
-        """Where the run is: steps, labels, returns, versions and rates, as of the last policy
-        update. Never fails for an authenticated caller.
+        """Where the run is: steps, labels, returns, versions and rates. The label and query
+        counts (`labels`, `labels_answered`, `queries_pending`, `labels_per_second`) are read
+        when the call is answered; the training figures (steps, returns, r̂ statistics,
+        versions, `next_label_target`) are as of the last policy update (`update_time`), and
+        during pretraining as of the run's start. Never fails for an authenticated caller.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -163,8 +163,8 @@ def lease_json(r: pb.LeaseQueryResponse) -> dict[str, Any]:
                       if q.HasField("side_by_side") else None,
                       "task": {"name": q.task.name, "env_id": q.task.env_id,
                                "instructions": q.task.instructions},
-                      "created_at": q.created_at.ToNanoseconds() / 1e9},
-            "lease_expires_at": r.lease_expires_at.ToNanoseconds() / 1e9}
+                      "create_time": q.create_time.ToNanoseconds() / 1e9},
+            "lease_expire_time": r.lease_expire_time.ToNanoseconds() / 1e9}
 
 
 def label_json(r: pb.SubmitLabelResponse) -> dict[str, Any]:
@@ -172,7 +172,7 @@ def label_json(r: pb.SubmitLabelResponse) -> dict[str, Any]:
     return {"label": {"seq": lab.seq, "query_id": lab.query_id, "request_id": lab.request_id,
                       "choice": CHOICE_NAMES.get(lab.choice, str(lab.choice)),
                       "labeler_id": lab.labeler_id,
-                      "created_at": lab.created_at.ToNanoseconds() / 1e9},
+                      "create_time": lab.create_time.ToNanoseconds() / 1e9},
             "duplicate": r.duplicate}
 
 
@@ -405,9 +405,11 @@ class Handler(BaseHTTPRequestHandler):
         if first.sha256 and hashlib.sha256(data).hexdigest() != first.sha256.lower():
             raise HttpError(502, "DATA_LOSS", f"GetClip: clip {clip_id!r} arrived corrupt "
                             "(its bytes do not match its SHA-256); lease again")
+        # The clip's media type with its codec, e.g. 'video/webm; codecs="vp8"', as the
+        # Content-Type: the page plays the blob it makes of the reply.
         media = first.media_type or "application/octet-stream"
-        if not media.startswith("video/"):  # never let a reply be taken for a page
-            media = "application/octet-stream"
+        if not (media.startswith("video/") and media.isascii() and media.isprintable()):
+            media = "application/octet-stream"  # never let a reply be taken for a page
         self._send(200, data, media, {"X-Clip-Sha256": first.sha256})
 
     def api_label(self) -> None:

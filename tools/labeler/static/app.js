@@ -282,7 +282,7 @@
       setTimeout(() => {
         if (current === pair && !stale()) {
           showMessage('This pair has been open a while: its lease ran out. Your answer still '
-            + 'counts unless someone else has taken the pair meanwhile.', 'warn');
+            + 'counts unless someone else holds the pair now or has answered it.', 'warn');
         }
       }, ms);
     }
@@ -357,11 +357,13 @@
           setState('waiting');
           if (failures) await sleep(backoff(failures)); // after a broken query: not at once
           else if (longPoll && Date.now() - asked < 1000) {
-            await sleep(1000 * Math.max(1, r.retry_after_s || 1)); // it answered without waiting
+            // It answered without waiting: wait as it says (the time until a leased pair may
+            // come back, or 1 s), but never longer than a long poll would have.
+            await sleep(1000 * Math.min(LEASE_WAIT_S, Math.max(1, r.retry_after_s || 1)));
           }
           continue;
         }
-        if (await present(r.query, r.lease_expires_at, stale)) return; // a label (choose) starts the next round
+        if (await present(r.query, r.lease_expire_time, stale)) return; // a label (choose) starts the next round
         if (stale()) return;
         broken = r.query.query_id;
         failures += 1;
