@@ -135,14 +135,18 @@ def label_one(stub, md, n: int) -> int:
 
 def test_a_labeler_labels_rendered_clips_of_a_running_training(tmp_path: Path) -> None:
     """The human path without the oracle: a labeler-role token leases queries whose clips
-    the run rendered, fetches both WebM clips, and answers; RL starts once it has."""
+    the run rendered, fetches both WebM clips, and answers; RL starts once it has. Meanwhile
+    GetRunStatus shows the run's progress: the initial labels it waits for, every answer at
+    once (not only at the next policy update), and the label schedule's target."""
     import threading
 
     import grpc
 
+    from prefdist.runtime.builder import label_schedule
     from prefdist.runtime.run import Run, RunConfig
     from prefdist.services.auth import metadata
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+    from prefdist.v1 import trainer_pb2, trainer_pb2_grpc
 
     tokens = tmp_path / "tokens.json"
     tokens.write_text(json.dumps({"tokens": [
@@ -162,11 +166,27 @@ def test_a_labeler_labels_rendered_clips_of_a_running_training(tmp_path: Path) -
             time.sleep(0.1)
         channel = grpc.insecure_channel(run.services["address"])
         stub = pb_grpc.LabelingServiceStub(channel)
+        trainer = trainer_pb2_grpc.TrainerServiceStub(channel)
         md = metadata("h" * 32)
+
+        def run_status() -> trainer_pb2.GetRunStatusResponse:
+            return trainer.GetRunStatus(trainer_pb2.GetRunStatusRequest(), metadata=md,
+                                        timeout=10)
+
+        initial = label_schedule(config, run.task).initial()
+        assert initial == 3  # a quarter of the 12 labels
+        first = run_status()
+        assert first.phase == trainer_pb2.RUN_PHASE_PRETRAINING
+        assert (first.initial_labels, first.next_label_target, first.label_budget) == (
+            initial, initial, 12)
+        assert (first.labels_answered, first.labels) == (0, 0)
+        statuses = []  # (labels answered so far, the run status right after)
         answered = 0
         while thread.is_alive() and answered < 12:
             try:
-                answered += label_one(stub, md, answered)
+                if label_one(stub, md, answered):
+                    answered += 1
+                    statuses.append((answered, run_status()))
             except grpc.RpcError:
                 thread.join(timeout=10)  # the run finished and stopped its services meanwhile
                 if thread.is_alive():
@@ -175,6 +195,22 @@ def test_a_labeler_labels_rendered_clips_of_a_running_training(tmp_path: Path) -
     finally:
         thread.join(timeout=120)
     assert not thread.is_alive() and summary["env_steps"] >= 6000
+    # Every answer shows at once, in pretraining too (where the driver reports nothing).
+    assert [n for n, _ in statuses] == list(range(1, len(statuses) + 1))
+    assert len(statuses) >= initial
+    for n, status in statuses:
+        assert status.labels_answered == status.labels == n  # no incomparable answers
+        assert status.initial_labels == initial
+        assert initial <= status.next_label_target <= 12
+    pretraining = [s for _, s in statuses if s.phase == trainer_pb2.RUN_PHASE_PRETRAINING]
+    assert len(pretraining) >= initial - 1  # RL starts only once the initial ones are in
+    assert all(s.next_label_target == initial and s.env_steps == 0 for s in pretraining)
+    targets = [s.next_label_target for _, s in statuses]
+    assert targets == sorted(targets)
+    training = [s for _, s in statuses if s.phase == trainer_pb2.RUN_PHASE_TRAINING]
+    for status in training:  # the schedule's target where the run reported it
+        assert status.next_label_target == label_schedule(config, run.task).due(
+            status.env_steps)
     with LabelStore(tmp_path / "run" / "labels.sqlite") as store:
         records = store.comparisons()
     # At least the initial queries; a submit cut short by the run's end may still be stored.
