@@ -22,8 +22,10 @@ from prefdist.runtime.evaluate import random_policy_return
 pytestmark = pytest.mark.slow
 
 # The in-process oracle test's settings (tests/test_runtime.py): 40k steps, 100 labels.
+# Each update's fit rounds wait for the queries offered so far to be answered, as the
+# in-process oracle answers them at once: the external oracle's run is then as reproducible.
 SETTINGS = ["--steps", "40000", "--labels", "100", "--set", "pretrain_epochs=30",
-            "--set", "fit_rounds_per_update=3", "--quiet"]
+            "--set", "fit_rounds_per_update=3", "--set", "await_labels=true", "--quiet"]
 
 
 def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:

@@ -521,8 +521,10 @@ class QueryQueue:
                     sub.query_id not in self._leases and not self._full(sub.query_id):
                 self._free[sub.query_id] = None  # its commit failed: leasable again
             followers = list(sub.followers)
-        if created and record is not None and self.on_label is not None:
-            self.on_label(record)
+            # Under the lock, so that whoever sees the query answered (pending() down)
+            # also finds the label handed on.
+            if created and record is not None and self.on_label is not None:
+                self.on_label(record)
         for i, future in enumerate([sub.future, *followers]):
             # A caller may have cancelled its future (a gRPC handler whose call was
             # cancelled or ran past its deadline): setting a result on it would raise and

@@ -57,6 +57,10 @@ class RunConfig:
     reflection: bool = True  # gRPC server reflection
     lease_seconds: float = 60.0  # how long a labeler holds a query
     labels_per_query: int = 1  # >1: overlapping labels from different labelers (human only)
+    # Each policy update waits, before its fit rounds, until every query offered so far is
+    # answered: a run labeled by a script over gRPC is then as reproducible as one with the
+    # in-process oracle. RL stalls while nobody labels: for tests and benchmarks.
+    await_labels: bool = False
     # With human feedback, RL starts only once the initial queries are answered (the paper's
     # pretraining); False starts at once and fits on labels as they come.
     wait_for_initial_labels: bool = True
@@ -201,7 +205,8 @@ RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
                    "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
-                   "keep_labeled_clips", "side_by_side_clips", "finished_serve_seconds")
+                   "keep_labeled_clips", "side_by_side_clips", "finished_serve_seconds",
+                   "await_labels")
 
 
 def rl_preset_for(task: TaskSpec) -> RLPreset:

@@ -14,6 +14,7 @@ state. A label reaches the fitter by the queue's ``on_label`` callback, once it 
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -113,8 +114,8 @@ class RewardModelRole(RoleIdentity):
         return self.fitting.fit_round(epochs)
 
     def ingest(self, segments: list[Segment], env_steps: int, fit_rounds: int = 0,
-               epochs: float = 1.0, run_status: Mapping[str, Any] | None = None
-               ) -> dict[str, Any]:
+               epochs: float = 1.0, run_status: Mapping[str, Any] | None = None,
+               await_labels: bool = False) -> dict[str, Any]:
         """After a rollout, in order: take the driver's run status (for TrainerService),
         keep the rollout's segments, offer the queries now owed, let the in-process oracle
         answer them, optionally fit; returns :meth:`status`. One call, so a remote reward
@@ -125,6 +126,8 @@ class RewardModelRole(RoleIdentity):
         self.request_labels(env_steps)
         if self.oracle is not None:
             self.oracle.drain()
+        while await_labels and self.queue.pending():  # answered by labelers elsewhere
+            time.sleep(0.01)
         for _ in range(fit_rounds):
             self.fitting.fit_round(epochs)
         return self.status()

@@ -216,7 +216,8 @@ class Run:
                     row.update(reward.ask(
                         RewardModelRole.ingest, [s for r in rollouts for s in r.segments],
                         steps, cfg.fit_rounds_per_update, cfg.fit_epochs_per_round,
-                        self._status(row, "training") if cfg.serves else None))
+                        self._status(row, "training") if cfg.serves else None,
+                        cfg.await_labels))
                     row["time/ingest"] = round(time.perf_counter() - updated, 4)
                 metrics.write(row)
                 if self.progress is not None:
