@@ -1,6 +1,7 @@
-"""Learners and policies: PPO and TRPO on Gaussian MLP policies, fed by a rollout collector
-whose rewards come only from a reward source (the reward model, or the true reward for the
-baseline)."""
+"""Learners and policies: PPO and TRPO on Gaussian MLP policies, A2C on categorical MLP and
+CNN policies (Atari), each a :class:`prefdist.rl.registry.Learner`, fed by a rollout
+collector whose rewards come only from a reward source (the reward model, or the true reward
+for the baseline)."""
 
 from prefdist.rl.buffers import RolloutBatch, compute_gae
 from prefdist.rl.normalization import ReturnScaler

@@ -19,6 +19,8 @@ import uuid
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from prefdist.core.calls import Handle
 from prefdist.core.types import Segment
 from prefdist.labels.oracle import SyntheticOracle
@@ -56,7 +58,9 @@ class RewardModelRole(RoleIdentity):
         self.oracle = OracleLabeler(self.queries.queue, oracle, self.store) if oracle else None
         self.serving: Serving | None = None
 
-    def _recent_steps(self, n: int) -> Any:
+    def _recent_steps(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        # The fitter renormalises on the query source's buffer, which is built after it
+        # (its queue hands each label to the fitter).
         return self.queries.recent_steps(n)
 
     @property
