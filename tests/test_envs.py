@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import pickle
 from typing import Any
 
@@ -288,3 +289,24 @@ def test_oracle_without_needed_info_key_says_which() -> None:
 def test_task_spec_rejects_missing_clip_length() -> None:
     with pytest.raises(ValueError, match="segment_seconds or segment_steps"):
         TaskSpec(name="x", env_id="Pendulum-v1", segment_seconds=None)
+
+
+def test_mujoco_warnings_are_logged_and_gymnasiums_known_deprecation_is_quiet(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Gymnasium's MuJoCo models still use a compiler attribute MuJoCo deprecates, and
+    MuJoCo printed its warning at every start; a user reads "WARNING:" as a failure."""
+    import subprocess
+    import sys
+
+    from prefdist.envs import tasks
+
+    with caplog.at_level(logging.DEBUG, logger="mujoco"):
+        make_env(resolve_task("half-cheetah")).close()  # loads a model with settotalmass
+        tasks._route_mujoco_warning("Nan, Inf or huge value in QACC at DOF 0.")
+    levels = [(r.levelno, r.getMessage()[:26]) for r in caplog.records if r.name == "mujoco"]
+    assert (logging.DEBUG, "compiler attribute 'settot") in levels
+    assert (logging.WARNING, "Nan, Inf or huge value in ") in levels
+    presets = subprocess.run([sys.executable, "-m", "prefdist.cli", "presets"],
+                             capture_output=True, text=True, timeout=120)
+    assert presets.returncode == 0 and "half-cheetah" in presets.stdout
+    assert "WARNING" not in presets.stderr and "settotalmass" not in presets.stderr

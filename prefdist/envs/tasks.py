@@ -15,6 +15,8 @@ Hopper (dt 0.008) gets 188-step clips. Override ``segment_steps`` to get shorter
 
 from __future__ import annotations
 
+import functools
+import logging
 import math
 import types
 import typing
@@ -197,12 +199,43 @@ def is_atari_id(env_id: str) -> bool:
     return env_id.startswith("ALE/")
 
 
+# MuJoCo warnings that come from models prefdist does not own and that say nothing about the
+# run: Gymnasium's MuJoCo XMLs still set the compiler attribute MuJoCo 3.3 deprecated, and
+# MuJoCo printed "WARNING: compiler attribute 'settotalmass' is deprecated ..." at every start.
+_KNOWN_MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+_mujoco_log = logging.getLogger("mujoco")
+
+
+def _route_mujoco_warning(message: str) -> None:
+    known = message.startswith(_KNOWN_MUJOCO_WARNINGS)
+    _mujoco_log.log(logging.DEBUG if known else logging.WARNING, "%s", message)
+
+
+@functools.cache
+def route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings (printed to stderr by default) to the ``mujoco`` logger: the
+    known ones at DEBUG, every other at WARNING. Once per process, before the first MuJoCo
+    model loads; a no-op without MuJoCo."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    mujoco.set_mju_user_warning(_route_mujoco_warning)
+
+
+def _make(env_id: str, **kwargs: Any) -> gym.Env:
+    """``gym.make``, with MuJoCo's warnings routed first where the env is a MuJoCo one."""
+    if "mujoco" in str(gym.spec(env_id).entry_point):
+        route_mujoco_warnings()
+    return gym.make(env_id, **kwargs)
+
+
 def env_dt(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> float | None:
     """The env's own ``unwrapped.dt`` (MuJoCo: timestep x frame_skip), cached per id+kwargs."""
     kwargs = dict(env_kwargs or {})
     key = (env_id, repr(sorted(kwargs.items())))
     if key not in _DT_CACHE:
-        env = gym.make(env_id, **kwargs)
+        env = _make(env_id, **kwargs)
         try:
             dt = getattr(env.unwrapped, "dt", None)
             _DT_CACHE[key] = None if dt is None else float(dt)
@@ -420,7 +453,7 @@ def _apply_overrides(spec: TaskSpec, overrides: Mapping[str, Any]) -> TaskSpec:
 
 def _generic_spec(env_id: str) -> TaskSpec:
     try:
-        env = gym.make(env_id)
+        env = _make(env_id)
     except gym.error.Error as e:
         raise ValueError(
             f"unknown task {env_id!r}: not a preset ({', '.join(PRESETS)}) and Gymnasium"
@@ -488,7 +521,7 @@ def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None
                               record_frames=spec.clip_unmasked,
                               oracle_reward=spec.oracle_reward(),
                               episode_ends=episode_ends, render_mode=render_mode)
-    env = gym.make(
+    env = _make(
         spec.env_id,
         max_episode_steps=spec.episode_steps,
         render_mode=render_mode,
