@@ -77,10 +77,9 @@ class RewardModelRole(RoleIdentity):
         """Start the public services (and, with clip settings, the clip renderer) in this
         process; returns the address bound."""
         if self.serving is None:
-            target = self.queries.schedule.due(run_status.get("env_steps", 0))
-            self.serving = Serving(settings, self.spec, self.queue, self.store,
-                                   {**run_status, "next_label_target": target},
+            self.serving = Serving(settings, self.spec, self.queue, self.store, run_status,
                                    render_workers, live=self.live_status)
+            self.report(run_status)  # this role's figures too, before anyone can ask
             self.fitting.add_publisher(self.serving.publish)
         return self.serving.start()
 
