@@ -10,15 +10,18 @@ import numpy as np
 import pytest
 from fakes import Spy
 
-from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
+from prefdist.envs import RENDER_STATE_KEY, TRAIN_REWARD_KEY, TRUE_REWARD_KEY
 from prefdist.envs.atari import (
     ATARI_GAMES,
     FRAME_KEY,
     GAME_OVER_KEY,
-    GAME_OVER_PENALTY,
+    LIFE_LOSS_PENALTY,
+    LIFE_LOST_KEY,
     RAW_SHAPE,
+    REWARD_CLIP,
     SCORE_MASKS,
     ContinuousEpisode,
+    LifeEpisodes,
     MaxPoolFrameskip,
     NoopReset,
     atari_oracle_reward,
@@ -33,13 +36,16 @@ GAMES = list(ATARI_GAMES)
 
 class FakeScreen(gym.Env):
     """Random 210x160 RGB frames from a seeded generator; the game ends after ``game_len``
-    steps (``terminated``, or ``truncated`` with ``truncate``), with ALE-style ``lives``."""
+    steps (``terminated``, or ``truncated`` with ``truncate``), with ALE-style ``lives``: 3,
+    one lost every ``life_len`` steps if given, 0 at a game over (not at a truncation)."""
 
-    def __init__(self, game_len: int = 1000, truncate: bool = False) -> None:
+    def __init__(self, game_len: int = 1000, truncate: bool = False,
+                 life_len: int | None = None) -> None:
         self.observation_space = gym.spaces.Box(0, 255, (*RAW_SHAPE, 3), np.uint8)
         self.action_space = gym.spaces.Discrete(3)
         self.game_len = game_len
         self.truncate = truncate
+        self.life_len = life_len
         self.frames: list[np.ndarray] = []  # every frame emitted, in order
         self.steps = 0  # steps since the last reset
         self.resets = 0
@@ -62,8 +68,9 @@ class FakeScreen(gym.Env):
         self.steps += 1
         self.actions.append(int(action))
         ended = self.steps >= self.game_len
-        info = {"lives": 0 if ended else 3, "episode_frame_number": self.steps}
         terminated = ended and not self.truncate
+        lives = 3 - (self.steps // self.life_len if self.life_len else 0)
+        info = {"lives": 0 if terminated else lives, "episode_frame_number": self.steps}
         truncated = ended and self.truncate
         return self._frame(), 1.0, terminated, truncated, info
 
@@ -235,22 +242,127 @@ def test_game_end_is_hidden_reset_underneath_and_marked(truncate: bool, penalise
     assert marks == [(False, False), (False, False), (True, penalised)] * 3
 
 
-def test_real_game_over_is_invisible_to_the_agent_and_penalised_for_the_oracle() -> None:
+def test_every_life_lost_is_marked_and_penalised_once() -> None:
+    fake = FakeScreen(game_len=7, life_len=3)  # lives 3, 3, 2, 2, 2, 1, game over
+    env = ContinuousEpisode(fake)
+    env.reset(seed=0)
+    marks = [(i[LIFE_LOST_KEY], i[UNHEALTHY_KEY], i[GAME_OVER_KEY])
+             for i in (env.step(0)[-1] for _ in range(8))]
+    lost = [(True, True, False)]
+    assert marks == [(False, False, False)] * 2 + lost + [(False, False, False)] * 2 + lost \
+        + [(True, True, True)] + [(False, False, False)]  # then the new game's first step
+
+
+def test_real_life_losses_are_invisible_to_the_agent_and_penalised_for_the_oracle() -> None:
     env, spy = spied("breakout", seed=0)
     env.reset()
-    ends = 0
+    losses = ends = 0
     for _ in range(250):
         _, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert reward == 0.0 and not terminated and not truncated
         assert set(info) == {TRUE_REWARD_KEY, RENDER_STATE_KEY}  # no lives, no end marks
-        if spy.last_info[GAME_OVER_KEY]:
-            ends += 1
+        clipped = float(np.clip(spy.last_reward, -1, 1))
+        ends += spy.last_info[GAME_OVER_KEY]
+        if spy.last_info[LIFE_LOST_KEY]:
+            losses += 1
             assert spy.last_info[UNHEALTHY_KEY]
-            assert info[TRUE_REWARD_KEY] == spy.last_reward - GAME_OVER_PENALTY
+            assert info[TRUE_REWARD_KEY] == clipped - LIFE_LOSS_PENALTY
         else:
-            assert info[TRUE_REWARD_KEY] == spy.last_reward
+            assert info[TRUE_REWARD_KEY] == clipped
     assert ends >= 1, "random Breakout loses its 5 lives within 250 steps"
+    assert losses >= 5 * ends
     env.close()
+
+
+# Steps of random play by which each game has lost a life (seed 0; Enduro has no lives:
+# its day ends, a game over, at step ~3,320 whatever the agent does).
+FIRST_LOSS_WITHIN = {"beamrider": 900, "breakout": 100, "enduro": 3600, "pong": 1200,
+                     "qbert": 150, "seaquest": 200, "space-invaders": 300}
+
+
+@pytest.mark.parametrize("game", GAMES)
+def test_the_first_life_lost_costs_the_penalty_in_every_game_but_pong(game: str) -> None:
+    env, spy = spied(game, seed=0)
+    env.reset()
+    env.action_space.seed(0)
+    for _ in range(FIRST_LOSS_WITHIN[game]):
+        _, _, _, _, info = env.step(env.action_space.sample())
+        if spy.last_info[LIFE_LOST_KEY]:
+            break
+    assert spy.last_info[LIFE_LOST_KEY], f"no life lost in {game}"
+    clipped = float(np.clip(spy.last_reward, -1, 1))
+    penalty = 0.0 if game == "pong" else LIFE_LOSS_PENALTY  # Pong: a lost point, no penalty
+    assert spy.last_info[UNHEALTHY_KEY] == (game != "pong")
+    assert info[TRUE_REWARD_KEY] == clipped - penalty
+    env.close()
+
+
+def test_the_oracle_sums_clipped_rewards_on_real_frames() -> None:
+    from prefdist.envs.recorder import random_policy_segments
+    from prefdist.envs.tasks import resolve_task
+
+    env, spy = spied("space-invaders", seed=0)  # aliens are worth 5 to 30 points
+    env.reset()
+    env.action_space.seed(0)
+    raw = []
+    for _ in range(400):
+        _, _, _, _, info = env.step(env.action_space.sample())
+        raw.append(spy.last_reward)
+        if not spy.last_info[LIFE_LOST_KEY]:
+            assert info[TRUE_REWARD_KEY] == np.sign(spy.last_reward)
+    assert max(raw) >= 5, "random Space Invaders shoots an alien within 400 steps"
+    env.close()
+    segments = random_policy_segments(resolve_task("space-invaders"), 12, seed=0)
+    returns = [s.truth.rewards for s in segments]
+    assert all(set(np.unique(r)) <= {-1.0, 0.0, 1.0, 1.0 - LIFE_LOSS_PENALTY,
+                                     -LIFE_LOSS_PENALTY} for r in returns)
+    assert any(r.sum() >= 1 for r in returns)
+
+
+def test_the_baseline_ends_an_episode_at_every_life_and_learns_the_clipped_score() -> None:
+    """The true-reward baseline as the standard wrappers: a life lost ends its episode, the
+    game goes on underneath (no new game until the game over), its reward is the clipped
+    score with no penalty; the oracle's reward (metrics) is what preference runs see."""
+    env, spy = spied("breakout", seed=0, baseline=True)
+    env.reset()
+    episodes = games = 0
+    for _ in range(300):
+        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert reward == 0.0 and not truncated
+        clipped = float(np.clip(spy.last_reward, -1, 1))
+        assert info[TRAIN_REWARD_KEY] == clipped
+        lost = spy.last_info[LIFE_LOST_KEY]
+        assert terminated == lost
+        assert info[TRUE_REWARD_KEY] == clipped - (LIFE_LOSS_PENALTY if lost else 0.0)
+        if terminated:
+            episodes += 1
+            games += spy.last_info[GAME_OVER_KEY]
+            frames = find(env, NoopReset).unwrapped.ale.getEpisodeFrameNumber()
+            obs, _ = env.reset()
+            after = find(env, NoopReset).unwrapped.ale.getEpisodeFrameNumber()
+            # Within a game the reset changes nothing; after a game over a new game starts.
+            assert (after < frames) == bool(spy.last_info[GAME_OVER_KEY]) or after == 0
+            assert obs.shape == (4, 84, 84)
+    assert games >= 1 and episodes >= 5 * games
+    env.close()
+
+
+def test_life_episodes_reset_only_after_a_game_over() -> None:
+    fake = FakeScreen(game_len=7, life_len=3)
+    env = LifeEpisodes(fake)
+    env.reset(seed=0)
+    ends = []
+    for _ in range(14):
+        _, _, terminated, truncated, _info = env.step(0)
+        assert not truncated
+        ends.append(terminated)
+        if terminated:
+            env.reset()
+    # Lives lost at steps 3 and 6 of each game, the game over at 7; only that resets.
+    assert ends == [False, False, True, False, False, True, True] * 2
+    assert fake.resets == 1 + 2  # the first reset, and one after each game over
+    with pytest.raises(ValueError, match="exclude each other"):
+        make_atari_env("pong", baseline=True, episode_ends=True)
 
 
 def test_pong_match_end_is_not_penalised() -> None:
@@ -267,12 +379,15 @@ def test_pong_match_end_is_not_penalised() -> None:
     env.close()
 
 
-def test_oracle_reward_charges_only_marked_steps() -> None:
+def test_oracle_reward_clips_and_charges_only_marked_steps() -> None:
     env = gym.make("CartPole-v1")  # unused by the oracle
-    assert atari_oracle_reward(env, None, 5.0, {}) == 5.0
-    assert atari_oracle_reward(env, None, 5.0, {UNHEALTHY_KEY: False, GAME_OVER_KEY: True}) == 5.0
-    assert atari_oracle_reward(env, None, 5.0, {UNHEALTHY_KEY: True}) == 5.0 - GAME_OVER_PENALTY
-    assert GAME_OVER_PENALTY > 0
+    assert REWARD_CLIP == 1.0
+    assert atari_oracle_reward(env, None, 5.0, {}) == 1.0
+    assert atari_oracle_reward(env, None, -30.0, {}) == -1.0
+    assert atari_oracle_reward(env, None, 0.5, {}) == 0.5
+    assert atari_oracle_reward(env, None, 5.0, {UNHEALTHY_KEY: False, GAME_OVER_KEY: True}) == 1.0
+    assert atari_oracle_reward(env, None, 5.0, {UNHEALTHY_KEY: True}) == 1.0 - LIFE_LOSS_PENALTY
+    assert LIFE_LOSS_PENALTY > REWARD_CLIP  # a death outweighs any one reward
 
 
 def test_record_frames_is_off_by_default_and_gives_the_unmasked_frame() -> None:
@@ -324,7 +439,7 @@ def test_presets_build_the_atari_stack_with_frames_for_clips() -> None:
     assert (spec.is_atari, spec.learner, spec.segment_length, spec.reward_std) == (
         True, "a2c", 25, 0.05)
     assert spec.termination_penalty == 0.0  # Pong: a game over is not penalised
-    assert resolve_task("breakout").termination_penalty == GAME_OVER_PENALTY
+    assert resolve_task("breakout").termination_penalty == LIFE_LOSS_PENALTY
     env = make_env(spec, seed=0)
     obs, info = env.reset()
     frame = info[RENDER_STATE_KEY]["frames"]

@@ -9,3 +9,7 @@ returned observation was taken in.
 
 TRUE_REWARD_KEY = "prefdist.true_reward"
 RENDER_STATE_KEY = "prefdist.render_state"
+# Only in envs built for the true-reward baseline (``make_env(..., baseline=True)``), where
+# what the learner is trained on differs from the oracle's reward (Atari: the clipped score,
+# the episode ending at a life loss instead of a penalty). ``TrueReward`` prefers it.
+TRAIN_REWARD_KEY = "prefdist.train_reward"

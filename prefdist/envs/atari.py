@@ -10,10 +10,13 @@
     ResizeObservation    (gymnasium, OpenCV INTER_AREA) 84x84
     MaskScore            score area (and BeamRider's enemy count, Enduro's speedometer) := 0
     RecordFrame          (record_frames=False) the masked 84x84 frame in info[FRAME_KEY]
-    ContinuousEpisode    game over -> reset underneath; the agent never sees an episode end
+    ContinuousEpisode    game over -> reset underneath; the agent never sees an episode end;
+                         each life lost marked for the oracle's penalty (not in Pong)
+      (or LifeEpisodes   baseline=True, the true-reward baseline: an episode per life)
     FrameStackObservation (gymnasium) 4 frames, shape (4, 84, 84) uint8, newest last
     SeedOnFirstReset     (seed given) as make_env does
-    HideReward           outermost: reward 0.0, the oracle's reward in info[TRUE_REWARD_KEY]
+    HideReward           outermost: reward 0.0, the oracle's reward in info[TRUE_REWARD_KEY]:
+                         the score clipped to [-1, 1], minus LIFE_LOSS_PENALTY per life lost
 
 Why ``frameskip=1, repeat_action_probability=0.0``: ALE v5 defaults to frameskip 4 *without*
 max-pooling and to sticky actions (p = 0.25). Max-pooling needs the two last raw frames, so
@@ -45,6 +48,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any, NamedTuple, SupportsFloat
 
 import ale_py
@@ -68,15 +72,26 @@ FRAME_KEY = "prefdist.frame"
 # HideReward drops both from what the agent sees: they are exactly the signal A.2 removes.
 GAME_OVER_KEY = "prefdist.game_over"
 
-# The synthetic oracle's charge for a game over ("we replace episode ends with a penalty in
-# all games except Pong", Appendix A), on the game's own (unclipped) score scale. The paper
-# gives no value. Game overs are rare (one per several lives), and most 25-step clips score
-# nothing, so what the penalty mostly decides is "dying clip vs. uneventful clip": any
-# positive value does that. 10 outweighs a typical clip's score in Breakout (1-7 per brick),
-# Enduro (1 per car) and Space Invaders (5-30 per alien), but not one BeamRider kill (44) or
-# Seaquest shark (20+). For another value use OracleReward("env", termination_penalty=x),
-# which reads the same UNHEALTHY_KEY.
-GAME_OVER_PENALTY = 10.0
+# Set on every step: True where the agent lost a life (the ALE's ``lives`` fell), game overs
+# included; what the standard wrappers end an episode at. Dropped by HideReward like the rest.
+LIFE_LOST_KEY = "prefdist.life_lost"
+
+# The oracle compares sums of rewards clipped to [-1, 1] (§3.3, "we clipped rewards and
+# effectively only predicted the sign"; A.2's standard wrappers clip too): one unit per
+# reward event, a BeamRider kill counting as much as a Breakout brick.
+REWARD_CLIP = 1.0
+
+# The synthetic oracle's charge, in those clipped units, for every episode end of the
+# standard wrappers: each life lost, the game over being the last one ("we replace episode
+# ends with a penalty in all games except Pong", Appendix A; the standard wrappers end an
+# episode at a life loss). The paper gives no value. 3 makes one death outweigh the
+# clipped score of all but the rarest 25-step clips of early play (docs/fidelity... see
+# docs/benchmarks.md "The Atari oracle"), so a dying clip loses to an uneventful one and to
+# nearly every scoring one, as a life ending an episode makes it the worst event for the
+# true-reward baseline; and it stays the same size as the score of a few rewards, so a clip
+# with many kills and a death is not ranked below one with nothing. The agent never sees it:
+# it has to learn it from preferences.
+LIFE_LOSS_PENALTY = 3.0
 
 NOOP_MAX = 30
 FRAMESKIP = 4
@@ -287,17 +302,37 @@ class MaskScore(gym.ObservationWrapper):
         return out
 
 
+class _Lives:
+    """Reads the ALE's ``lives`` from step infos and tells when one was lost."""
+
+    def __init__(self) -> None:
+        self.lives: int | None = None
+
+    def reset(self, info: Mapping[str, Any]) -> None:
+        self.lives = info.get("lives")
+
+    def lost(self, info: Mapping[str, Any], terminated: bool) -> bool:
+        """Whether this step lost a life: ``lives`` fell, or the game was over (the last life:
+        some games end without counting it down)."""
+        lives, before = info.get("lives"), self.lives
+        self.lives = lives
+        fell = lives is not None and before is not None and lives < before
+        return fell or terminated
+
+
 class ContinuousEpisode(gym.Wrapper):
     """One endless episode: when the game ends it is reset underneath and play goes on.
 
     The agent never sees ``terminated``/``truncated`` (Appendix A: "we do not send life loss
     or episode end signals to the agent (we do continue to actually reset the environment)").
     The step on which a game ended returns the new game's first observation, with
-    ``info[GAME_OVER_KEY]`` True; ``info[UNHEALTHY_KEY]`` is True too when that end was a game
-    over (``terminated``) in a game whose end is penalised, so that the oracle charges it
-    (:data:`atari_oracle_reward`). Hitting the ALE's frame cap (``truncated``) is not the
-    agent's doing and is never penalised. ``lives`` and ``episode_frame_number`` are dropped
-    from info: both reveal life losses and game restarts.
+    ``info[GAME_OVER_KEY]`` True. ``info[LIFE_LOST_KEY]`` marks every life lost (a game over
+    is the last one), and ``info[UNHEALTHY_KEY]`` the same steps in a game whose episode
+    ends are penalised, so that the oracle charges them (:data:`atari_oracle_reward`): those
+    are the episode ends of the standard wrappers, which end an episode at a life loss.
+    Hitting the ALE's frame cap (``truncated``) is not the agent's doing and is never
+    penalised. ``lives`` and ``episode_frame_number`` are dropped from info: both reveal
+    life losses and game restarts.
     """
 
     HIDDEN_INFO = ("lives", "episode_frame_number")
@@ -305,6 +340,7 @@ class ContinuousEpisode(gym.Wrapper):
     def __init__(self, env: gym.Env, penalise_game_over: bool = True) -> None:
         super().__init__(env)
         self.penalise_game_over = penalise_game_over
+        self._lives = _Lives()
 
     def _strip(self, info: Mapping[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in info.items() if k not in self.HIDDEN_INFO}
@@ -313,26 +349,83 @@ class ContinuousEpisode(gym.Wrapper):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
+        self._lives.reset(info)
         return obs, self._strip(info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         out = self._strip(info)
+        lost = self._lives.lost(info, bool(terminated))
         ended = bool(terminated) or bool(truncated)
         if ended:
             obs, reset_info = self.env.reset()
+            self._lives.reset(reset_info)
             # The reset's info (e.g. FRAME_KEY) describes the observation returned.
             out.update(self._strip(reset_info))
         out[GAME_OVER_KEY] = ended
-        out[UNHEALTHY_KEY] = bool(terminated) and self.penalise_game_over
+        out[LIFE_LOST_KEY] = lost
+        out[UNHEALTHY_KEY] = lost and self.penalise_game_over
         return obs, reward, False, False, out
 
 
-# The game's score for the step (the ALE's, summed over the skipped frames and not clipped:
-# what the paper's curves report) minus GAME_OVER_PENALTY on a penalised game over. Which
-# game overs are penalised (all games but Pong) is decided by ContinuousEpisode, which marks
-# them in info[UNHEALTHY_KEY]: exactly what OracleReward charges its penalty on.
-atari_oracle_reward = OracleReward("env", GAME_OVER_PENALTY)
+class LifeEpisodes(ContinuousEpisode):
+    """The standard wrappers' episodes, for the true-reward baseline only: an episode ends
+    (``terminated``) at every life lost, and at the ALE's frame cap (``truncated``).
+
+    Only a game over resets the game: after a life loss :meth:`reset` hands back the last
+    observation and play goes on in the same game (as OpenAI baselines' ``EpisodicLifeEnv``,
+    minus its extra no-op step). The oracle's marks are set exactly as
+    :class:`ContinuousEpisode` sets them, so the true reward in the metrics is the same
+    function in both; the baseline learns from ``TRAIN_REWARD_KEY`` instead (the clipped
+    score, no penalty: the episode end is its signal).
+    """
+
+    def __init__(self, env: gym.Env, penalise_game_over: bool = True) -> None:
+        super().__init__(env, penalise_game_over)
+        self._game_over = True
+        self._last: tuple[Any, dict[str, Any]] | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if self._game_over or self._last is None or seed is not None:
+            self._game_over = False
+            obs, info = super().reset(seed=seed, options=options)
+            return obs, info
+        obs, info = self._last
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        out = self._strip(info)
+        lost = self._lives.lost(info, bool(terminated))
+        out[GAME_OVER_KEY] = bool(terminated) or bool(truncated)
+        out[LIFE_LOST_KEY] = lost
+        out[UNHEALTHY_KEY] = lost and self.penalise_game_over
+        self._game_over = bool(out[GAME_OVER_KEY])
+        self._last = (obs, {k: v for k, v in out.items() if k == FRAME_KEY})
+        return obs, reward, lost, bool(truncated) and not lost, out
+
+
+# The oracle's reward for a step: the game's score for it (the ALE's, summed over the
+# skipped frames) clipped to [-1, 1], minus LIFE_LOSS_PENALTY for each life lost in a game
+# whose episode ends are penalised (all but Pong). Which steps those are is decided by
+# ContinuousEpisode, which marks them in info[UNHEALTHY_KEY]: exactly what OracleReward
+# charges its penalty on.
+atari_oracle_reward = OracleReward("env", LIFE_LOSS_PENALTY, clip=REWARD_CLIP)
+
+# What the true-reward baseline learns from (TRAIN_REWARD_KEY): the clipped score alone.
+atari_baseline_reward = OracleReward("env", clip=REWARD_CLIP)
+
+
+def _baseline_reward(oracle: Callable[..., float] | None) -> OracleReward:
+    """The oracle's reward without its penalty: what the true-reward baseline learns from."""
+    if oracle is None:
+        return atari_baseline_reward
+    if isinstance(oracle, OracleReward):
+        return replace(oracle, termination_penalty=0.0)
+    raise ValueError("baseline=True needs the oracle reward as an OracleReward (it drops the"
+                     f" penalty from it for the baseline), got {oracle!r}")
 
 
 def _resolve(game: str) -> tuple[str, bool]:
@@ -355,7 +448,7 @@ def _resolve(game: str) -> tuple[str, bool]:
 def make_atari_env(
     game: str, *, seed: int | None = None, mask: bool = True, record_frames: bool = False,
     oracle_reward: Callable[[gym.Env, Any, float, Mapping[str, Any]], float] | None = None,
-    episode_ends: bool = False, render_mode: str | None = None,
+    episode_ends: bool = False, baseline: bool = False, render_mode: str | None = None,
 ) -> gym.Env:
     """The agent-facing env for an Atari game: reward 0 (:class:`HideReward` outermost),
     observations ``(4, 84, 84)`` uint8, never an episode end. See the module docstring.
@@ -367,7 +460,10 @@ def make_atari_env(
     unmasked RGB frame with ``record_frames``, else the masked 84x84 frame the agent sees.
     ``oracle_reward`` replaces :data:`atari_oracle_reward` (a task's own oracle).
     ``episode_ends=True`` is for evaluation only: each game is an episode that ends, as the
-    agent never sees in training (no :class:`ContinuousEpisode`).
+    agent never sees in training (no :class:`ContinuousEpisode`). ``baseline=True`` builds
+    the true-reward baseline's env, as the standard wrappers (Appendix A.2): an episode ends
+    at every life lost (:class:`LifeEpisodes`) and ``info[TRAIN_REWARD_KEY]`` is the clipped
+    score, while the oracle's reward (metrics) stays what it is in preference runs.
     """
     env_id, penalise = _resolve(game)
     rects: tuple[Rect, ...] = ()
@@ -394,10 +490,15 @@ def make_atari_env(
         env = MaskScore(env, rects)
     if not record_frames:
         env = RecordFrame(env)
-    if not episode_ends:
+    if baseline and episode_ends:
+        raise ValueError("episode_ends (evaluation) and baseline (training) exclude each other")
+    if baseline:
+        env = LifeEpisodes(env, penalise_game_over=penalise)
+    elif not episode_ends:
         env = ContinuousEpisode(env, penalise_game_over=penalise)
     env = FrameStackObservation(env, FRAME_STACK)
     if seed is not None:
         env = SeedOnFirstReset(env, seed)
     return HideReward(env, oracle_reward or atari_oracle_reward,
-                      keep_info=(FRAME_KEY,) if record_frames else (), frames_key=FRAME_KEY)
+                      keep_info=(FRAME_KEY,) if record_frames else (), frames_key=FRAME_KEY,
+                      train_reward=_baseline_reward(oracle_reward) if baseline else None)

@@ -79,6 +79,8 @@ class TaskSpec:
     entropy_coef: float = 0.01
     reward_std: float = 1.0
     oracle: str = "env"
+    # The oracle's per-step reward is clipped to [-reward_clip, reward_clip] (Atari: 1).
+    reward_clip: float | None = None
     no_termination: bool = False
     termination_penalty: float = 0.0
     episode_steps: int = DEFAULT_EPISODE_STEPS
@@ -189,7 +191,7 @@ class TaskSpec:
     def oracle_reward(self) -> OracleReward:
         """The oracle's per-step reward function for this task (penalty only without ends)."""
         penalty = self.termination_penalty if self.no_termination else 0.0
-        return OracleReward(self.oracle, penalty)
+        return OracleReward(self.oracle, penalty, clip=self.reward_clip)
 
 
 _DT_CACHE: dict[tuple[str, str], float | None] = {}
@@ -334,8 +336,9 @@ PRESETS: dict[str, TaskSpec] = {
 
 def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
     """Appendix A.2: A2C (γ 0.99, entropy 0.01), 25-step clips, r̂ normalised to std 0.05,
-    one endless episode per worker with game overs penalised for the oracle (not in Pong)."""
-    from prefdist.envs.atari import GAME_OVER_PENALTY
+    one endless episode per worker; the oracle sums clipped rewards and charges every life
+    lost (not in Pong)."""
+    from prefdist.envs.atari import LIFE_LOSS_PENALTY, REWARD_CLIP
 
     return TaskSpec(
         name=name,
@@ -348,9 +351,10 @@ def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
         lam=1.0,
         entropy_coef=0.01,
         reward_std=0.05,
-        oracle="env",  # the unclipped game score
-        no_termination=True,  # the agent never sees a game end (make_atari_env)
-        termination_penalty=GAME_OVER_PENALTY if penalise_game_over else 0.0,
+        oracle="env",  # the game score, clipped to [-1, 1]
+        reward_clip=REWARD_CLIP,
+        no_termination=True,  # the agent never sees a life loss or game end (make_atari_env)
+        termination_penalty=LIFE_LOSS_PENALTY if penalise_game_over else 0.0,
         # The ALE ends every game by 108,000 frames (27,000 agent steps).
         episode_steps=27_000,
         pretrain_epochs=200,
@@ -505,11 +509,14 @@ def resolve_task(name_or_env_id: str, **overrides: Any) -> TaskSpec:
 
 
 def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None = None,
-             episode_ends: bool = False) -> gym.Env:
+             episode_ends: bool = False, baseline: bool = False) -> gym.Env:
     """The agent-facing env for ``spec``: its reward is always 0 (:class:`HideReward` outermost).
 
     Atari tasks: :func:`prefdist.envs.atari.make_atari_env`; ``episode_ends`` (evaluation
-    only) makes each game an episode that ends there. Otherwise the stack, inside out:
+    only) makes each game an episode that ends there; ``baseline`` (the true-reward
+    baseline's envs) ends an episode at every life lost and reports the clipped score as
+    what the baseline learns from. Other tasks ignore ``baseline``: their baseline learns
+    from the oracle's reward. Otherwise the stack, inside out:
     ``gym.make`` (with ``spec.env_kwargs`` and a TimeLimit of ``spec.episode_steps``),
     :class:`NoTermination` if ``spec.no_termination``, seeding of the first reset if ``seed``
     is given, then :class:`HideReward` with the task's oracle reward.
@@ -520,7 +527,8 @@ def make_env(spec: TaskSpec, *, seed: int | None = None, render_mode: str | None
         return make_atari_env(spec.env_id, seed=seed, mask=spec.score_mask,
                               record_frames=spec.clip_unmasked,
                               oracle_reward=spec.oracle_reward(),
-                              episode_ends=episode_ends, render_mode=render_mode)
+                              episode_ends=episode_ends, baseline=baseline,
+                              render_mode=render_mode)
     env = _make(
         spec.env_id,
         max_episode_steps=spec.episode_steps,

@@ -21,7 +21,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
+from prefdist.envs import RENDER_STATE_KEY, TRAIN_REWARD_KEY, TRUE_REWARD_KEY
 
 # Set by NoTermination on every step: True where the env would have ended the episode
 # (fallen over, pole down). Only oracle rewards read it; HideReward strips it from what the
@@ -94,14 +94,18 @@ BASE_ORACLE_REWARDS: dict[str, OracleRewardFn] = {
 
 @dataclass(frozen=True)
 class OracleReward:
-    """A named base reward minus ``termination_penalty`` on every unhealthy step.
+    """A named base reward, clipped to ``[-clip, clip]`` when ``clip`` is set, minus
+    ``termination_penalty`` on every unhealthy step.
 
     A picklable value (not a closure) so that an env factory can travel to a Ray actor.
-    The penalty applies only where :class:`NoTermination` marked the step unhealthy.
+    The penalty applies only where :class:`NoTermination` (or, for Atari,
+    :class:`prefdist.envs.atari.ContinuousEpisode`) marked the step unhealthy. Atari's
+    oracle clips (§3.3: "we clipped rewards and effectively only predicted the sign").
     """
 
     base: str = "env"
     termination_penalty: float = 0.0
+    clip: float | None = None
 
     def __post_init__(self) -> None:
         if self.base not in BASE_ORACLE_REWARDS:
@@ -112,9 +116,13 @@ class OracleReward:
             raise ValueError(
                 f"termination_penalty must be finite and >= 0, got {self.termination_penalty}"
             )
+        if self.clip is not None and not (np.isfinite(self.clip) and self.clip > 0):
+            raise ValueError(f"clip must be finite and > 0 (or None), got {self.clip}")
 
     def __call__(self, env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
         value = BASE_ORACLE_REWARDS[self.base](env, obs, reward, info)
+        if self.clip is not None:
+            value = min(max(value, -self.clip), self.clip)
         if info.get(UNHEALTHY_KEY, False):
             value -= self.termination_penalty
         return value
@@ -149,6 +157,8 @@ class HideReward(gym.Wrapper):
     ``{TRUE_REWARD_KEY: float, RENDER_STATE_KEY: ...}``, plus only the keys listed in
     ``keep_info`` (default none): every other key is dropped, since env info commonly carries
     reward terms. Render state describes the state the returned observation was taken in.
+    With ``train_reward`` (envs built for the true-reward baseline only) each step's info
+    also holds ``TRAIN_REWARD_KEY``: what that baseline learns from.
     """
 
     def __init__(
@@ -158,14 +168,18 @@ class HideReward(gym.Wrapper):
         *,
         keep_info: Collection[str] = (),
         frames_key: str | None = None,
+        train_reward: OracleRewardFn | None = None,
     ) -> None:
         super().__init__(env)
         self.oracle_reward = oracle_reward
+        # The true-reward baseline's own reward, where it is not the oracle's (Atari).
+        self.train_reward = train_reward
         self.keep_info = frozenset(keep_info)
         # Envs whose state cannot be replayed (Atari) put each step's frame in info under
         # this key; it becomes the render state ``{"frames": frame}``.
         self.frames_key = frames_key
-        forbidden = self.keep_info & {TRUE_REWARD_KEY, RENDER_STATE_KEY, UNHEALTHY_KEY}
+        forbidden = self.keep_info & {TRUE_REWARD_KEY, RENDER_STATE_KEY, UNHEALTHY_KEY,
+                                      TRAIN_REWARD_KEY}
         if forbidden:
             raise ValueError(f"keep_info may not name prefdist's own keys: {sorted(forbidden)}")
 
@@ -192,6 +206,8 @@ class HideReward(gym.Wrapper):
         true_reward = float(self.oracle_reward(self.env, obs, float(reward), info))
         out = self._kept(info)
         out[TRUE_REWARD_KEY] = true_reward
+        if self.train_reward is not None:
+            out[TRAIN_REWARD_KEY] = float(self.train_reward(self.env, obs, float(reward), info))
         out[RENDER_STATE_KEY] = self._render_state(info)
         return obs, 0.0, terminated, truncated, out
 

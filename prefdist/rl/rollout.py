@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from prefdist.core.stats import RunningMeanStd
-from prefdist.envs import RENDER_STATE_KEY, TRUE_REWARD_KEY
+from prefdist.envs import RENDER_STATE_KEY, TRAIN_REWARD_KEY, TRUE_REWARD_KEY
 from prefdist.rl.buffers import RolloutBatch
 from prefdist.rl.policies import Policy
 
@@ -48,12 +48,16 @@ class RewardSource(Protocol):
 
 class TrueReward:
     """The env's hidden reward, for the true-reward baseline only: the one place where
-    the oracle's reward is allowed to reach a learner, and only when asked for by name."""
+    the oracle's reward is allowed to reach a learner, and only when asked for by name.
+    Where the env reports a separate baseline reward (``TRAIN_REWARD_KEY``: Atari's clipped
+    score, its episodes ending at life losses instead of being penalised) that one."""
 
     def rewards(
         self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, infos: Sequence[Info]
     ) -> np.ndarray:
-        return np.array([_true_reward(info) for info in infos], dtype=np.float32)
+        return np.array(
+            [info[TRAIN_REWARD_KEY] if TRAIN_REWARD_KEY in info else _true_reward(info)
+             for info in infos], dtype=np.float32)
 
 
 class ModelReward:

@@ -50,10 +50,14 @@ def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
     if task.label_schedule == "atari":  # 500 labels up front, then ∝ 5e6/(T+5e6) frames
         from prefdist.envs.atari import FRAMESKIP
 
-        return LabelSchedule.atari(config.labels, config.steps, mode=mode,
-                                   frames_per_step=FRAMESKIP)
-    return LabelSchedule(budget=config.labels, total_steps=config.steps, mode=mode,
-                         initial_fraction=config.initial_fraction)
+        schedule = LabelSchedule.atari(config.labels, config.steps, mode=mode,
+                                       frames_per_step=FRAMESKIP)
+    else:
+        schedule = LabelSchedule(budget=config.labels, total_steps=config.steps, mode=mode,
+                                 initial_fraction=config.initial_fraction)
+    if config.initial_labels > 0:
+        schedule = replace(schedule, initial_labels=min(config.initial_labels, config.labels))
+    return schedule
 
 
 def fit_duty_cycle(task: TaskSpec) -> float:

@@ -27,6 +27,9 @@ class RunConfig:
     labels: int = 200
     schedule: str = "anneal"  # "anneal" | "constant" | "offline"
     initial_fraction: float = 0.25
+    # Labels asked for before RL starts, overriding the schedule's (0): MuJoCo's
+    # initial_fraction of the budget, Atari's 500. Scales Atari's pretraining to a CPU.
+    initial_labels: int = 0
     pretrain_epochs: int = 0  # 0: the task's (the paper's 50 MuJoCo... 200 Atari)
     fit_epochs_per_round: float = 1.0
     # 0: fit continuously on the reward model's own thread (the paper's asynchronous
@@ -101,6 +104,9 @@ class RunConfig:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if self.labels < 2 and self.feedback != "true-reward":
             raise ValueError(f"labels must be >= 2 with preference feedback, got {self.labels}")
+        if self.initial_labels < 0:
+            raise ValueError(f"initial_labels must be >= 0 (0: the schedule's), got "
+                             f"{self.initial_labels}")
         if self.labels_per_query < 1:
             raise ValueError(f"labels_per_query must be >= 1, got {self.labels_per_query}")
         if self.labels_per_query > 1 and self.feedback != "human":

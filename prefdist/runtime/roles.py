@@ -70,7 +70,9 @@ class EnvWorker:
         self.host = os.uname().nodename
         self.pid = os.getpid()
         base = seed + 1000 * worker_index
-        self.envs = [make_env(task, seed=base + i) for i in range(rl.n_envs)]
+        # The true-reward baseline's envs end episodes where the standard wrappers do (Atari).
+        self.envs = [make_env(task, seed=base + i, baseline=reward_spec is None)
+                     for i in range(rl.n_envs)]
         space_env = self.envs[0]
         self.policy = make_policy(space_env.observation_space, space_env.action_space,
                                   rl.hidden_sizes, rl.log_std_init, seed=seed)
