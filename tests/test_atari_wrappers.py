@@ -175,7 +175,7 @@ def test_frame_stack_is_channel_first_uint8_with_the_newest_frame_last() -> None
         np.testing.assert_array_equal(obs[-1], newest)
     # The reward CNN reads this layout as (C, H, W) without a permute.
     net = CnnRewardEnsemble(env.observation_space, env.action_space, members=1)
-    assert not net.channels_last
+    assert not net.hwc_input
     env.close()
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -150,12 +151,55 @@ class MlpRewardEnsemble(nn.Module):
         return sum(layer.weight.pow(2).sum(dim=(1, 2)) for layer in layers)  # type: ignore[return-value]
 
 
+# The memory layout the reward CNN computes in (see CnnRewardEnsemble).
+MEMORY_FORMAT = torch.channels_last
+
+
 def _conv_out(size: int, kernel: int, stride: int) -> int:
     return (size - kernel) // stride + 1
 
 
+class _MaskedScale(torch.autograd.Function):
+    """``x * mask`` whose backward is ``grad * mask``: dropout's product, with the mask made
+    outside (no autograd graph of its own) and kept for the backward."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(mask)
+        return x * mask
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        (mask,) = ctx.saved_tensors
+        return grad * mask, None
+
+
+class ByteDropout(nn.Dropout):
+    """:class:`torch.nn.Dropout` whose mask comes from random bytes when ``p`` is a multiple
+    of 1/256 (the paper's 0.5 is): a byte per element compared with ``256 p``, instead of
+    ``bernoulli_``'s double-precision draw per element, which on CPU took a fifth of a reward
+    CNN fit step. The same distribution (each element kept with probability exactly
+    ``1 - p``, scaled by ``1 / (1 - p)``); other ``p`` fall back to ``nn.Dropout``. The mask
+    has the input's memory format (channels-last here), so the products stay fast."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        threshold = self.p * 256
+        if not self.training or self.p == 0:
+            return x
+        if self.p >= 1 or threshold != int(threshold):
+            return super().forward(x)
+        draws = torch.empty_like(x, dtype=torch.uint8).random_(0, 256)
+        mask = (draws >= int(threshold)).to(x.dtype).mul_(1.0 / (1.0 - self.p))
+        return _MaskedScale.apply(x, mask)
+
+
 class CnnRewardNet(nn.Module):
-    """One member of the paper's Atari predictor."""
+    """One member of the paper's Atari predictor.
+
+    ``input_scale`` multiplies the input (1/255 for uint8 frames); it is folded into the first
+    convolution's weights rather than applied to the (large) input. In eval mode each batch
+    norm is folded into the convolution before it, and activations are applied in place.
+    """
 
     KERNELS = (7, 5, 3, 3)
     STRIDES = (3, 2, 1, 1)
@@ -170,6 +214,7 @@ class CnnRewardNet(nn.Module):
         dropout: float = 0.5,
         negative_slope: float = 0.01,
         batch_norm: bool = True,
+        input_scale: float = 1.0,
     ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
@@ -180,7 +225,7 @@ class CnnRewardNet(nn.Module):
                 layers.append(nn.BatchNorm2d(filters))
             layers.append(nn.LeakyReLU(negative_slope))
             if dropout > 0:
-                layers.append(nn.Dropout(dropout))
+                layers.append(ByteDropout(dropout))
             channels, h, w = filters, _conv_out(h, k, s), _conv_out(w, k, s)
             if h < 1 or w < 1:
                 raise ValueError(f"images of {height}x{width} are too small for the reward CNN")
@@ -189,14 +234,77 @@ class CnnRewardNet(nn.Module):
             nn.Flatten(), nn.Linear(channels * h * w, fc), nn.LeakyReLU(negative_slope)
         )
         self.out = nn.Linear(fc, 1)
+        self.negative_slope = negative_slope
+        self.input_scale = input_scale
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (n, C, H, W) float in [0, 1]
-        return self.out(self.fc(self.conv(x))).squeeze(-1)
+    def blocks(self) -> list[tuple[nn.Conv2d, nn.BatchNorm2d | None, list[nn.Module]]]:
+        """Each convolution with its batch norm (if any) and the layers after them."""
+        out: list[tuple[nn.Conv2d, nn.BatchNorm2d | None, list[nn.Module]]] = []
+        for layer in self.conv:
+            if isinstance(layer, nn.Conv2d):
+                out.append((layer, None, []))
+            elif isinstance(layer, nn.BatchNorm2d) and out[-1][1] is None and not out[-1][2]:
+                out[-1] = (out[-1][0], layer, [])
+            else:
+                out[-1][2].append(layer)
+        return out
+
+    def folded(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Convolution ``index``'s weight and bias with its eval-mode batch norm (and, for the
+        first, the input scale) folded in: ``bn(conv(s x)) == conv'(x)``."""
+        conv, bn, _ = self.blocks()[index]
+        weight = conv.weight * self.input_scale if index == 0 else conv.weight
+        bias = conv.bias if conv.bias is not None else torch.zeros_like(weight[:, 0, 0, 0])
+        if bn is not None:
+            assert bn.running_mean is not None and bn.running_var is not None
+            gain = torch.rsqrt(bn.running_var + bn.eps)
+            if bn.weight is not None:
+                gain = gain * bn.weight
+            shift = bn.bias if bn.bias is not None else torch.zeros_like(gain)
+            weight = weight * gain.reshape(-1, 1, 1, 1)
+            bias = (bias - bn.running_mean) * gain + shift
+        # The input's layout: a weight in another one costs oneDNN a reorder per call.
+        return weight.contiguous(memory_format=MEMORY_FORMAT), bias
+
+    def forward(self, x: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
+        """``x``: (n, C, H, W) float, unscaled. ``first``: the first convolution's output
+        (batch norm included, eval mode), when the caller computed it (shared inputs)."""
+        blocks = self.blocks()
+        if self.training:
+            for i, (conv, bn, rest) in enumerate(blocks):
+                weight = conv.weight * self.input_scale if i == 0 else conv.weight
+                x = nn.functional.conv2d(x, weight, conv.bias, conv.stride)
+                if bn is not None:
+                    x = bn(x)
+                for layer in rest:
+                    x = layer(x)
+        else:
+            for i, (conv, _, rest) in enumerate(blocks):
+                if i == 0 and first is not None:
+                    x = first
+                else:
+                    weight, bias = self.folded(i)
+                    x = nn.functional.conv2d(x, weight, bias, conv.stride)
+                for layer in rest:  # eval: leaky ReLUs (in place), dropout is the identity
+                    if isinstance(layer, nn.LeakyReLU):
+                        x = nn.functional.leaky_relu(x, layer.negative_slope, inplace=True)
+        return self.out(self.fc(x)).squeeze(-1)
 
 
 class CnnRewardEnsemble(nn.Module):
     """Paper's Atari predictor, ``members`` of them; observations are uint8 frame stacks
-    laid out (H, W, C) or (C, H, W) with C the smallest dimension (4 for the paper)."""
+    laid out (H, W, C) or (C, H, W) with C the smallest dimension (4 for the paper).
+
+    How it is made fast on CPU (``tools/bench/reward_cnn.py``; docs/benchmarks.md): the nets
+    compute channels-last; dropout masks come from random bytes (:class:`ByteDropout`); the
+    input's 1/255 is folded into the first convolution. In eval mode (predictions, the fit's
+    evaluation pass) batch norms are folded into their convolutions, the members' first
+    convolutions run as one on the shared input, and batches go through in chunks of
+    ``EVAL_CHUNK`` stacks, whose activations stay in cache (per stack, 2,000 at once ran at
+    half the speed of 64).
+    """
+
+    EVAL_CHUNK = 64
 
     def __init__(
         self,
@@ -212,8 +320,8 @@ class CnnRewardEnsemble(nn.Module):
         shape = self.inputs.obs_shape
         if len(shape) != 3:
             raise ValueError(f"the reward CNN needs image observations (3 dims), got {shape}")
-        self.channels_last = shape[-1] < shape[0]
-        c, h, w = (shape[2], shape[0], shape[1]) if self.channels_last else shape
+        self.hwc_input = shape[-1] < shape[0]
+        c, h, w = (shape[2], shape[0], shape[1]) if self.hwc_input else shape
         high = np.asarray(obs_space.high).max() if isinstance(obs_space, gym.spaces.Box) else 1
         self.scale = 1.0 / 255.0 if high > 1 else 1.0
         self.members = members
@@ -222,17 +330,29 @@ class CnnRewardEnsemble(nn.Module):
         # prefers them too. Parameters keep their shapes (checkpoints are unchanged).
         self.nets = nn.ModuleList(
             CnnRewardNet(c, h, w, dropout=dropout, negative_slope=negative_slope,
-                         batch_norm=batch_norm)
+                         batch_norm=batch_norm, input_scale=self.scale)
             for _ in range(members)
-        ).to(memory_format=torch.channels_last)
+        ).to(memory_format=MEMORY_FORMAT)
 
     def _images(self, obs: torch.Tensor) -> torch.Tensor:
+        """Unscaled float images (n, C, H, W) laid out channels-last (the nets scale)."""
         x = obs.reshape(-1, *self.inputs.obs_shape)
-        if self.channels_last:
+        if self.hwc_input:
             x = x.permute(0, 3, 1, 2)
-        if x.dtype == torch.uint8:  # a new tensor: scale it in place
-            return x.to(torch.float32, memory_format=torch.channels_last).mul_(self.scale)
-        return x.to(torch.float32, memory_format=torch.channels_last) * self.scale
+        # Converting first and then reordering is twice as fast as both in one call.
+        return x.to(torch.float32).contiguous(memory_format=MEMORY_FORMAT)
+
+    def _shared_first(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Eval mode, one input for all members: every member's first convolution (its batch
+        norm folded in) as one convolution with all their filters, split back per member.
+        One pass over the input instead of one per member (the first layer is two thirds
+        of the net's arithmetic)."""
+        folded = [net.folded(0) for net in self.nets]  # type: ignore[operator]
+        weight = torch.cat([w for w, _ in folded]).contiguous(memory_format=MEMORY_FORMAT)
+        conv = self.nets[0].conv[0]  # type: ignore[index]
+        out = nn.functional.conv2d(x, weight, torch.cat([b for _, b in folded]), conv.stride)
+        return [part.contiguous(memory_format=MEMORY_FORMAT)
+                for part in out.split(weight.shape[0] // self.members, dim=1)]
 
     def forward(
         self, obs: torch.Tensor, acts: torch.Tensor, per_member: bool = False
@@ -242,8 +362,19 @@ class CnnRewardEnsemble(nn.Module):
             _check_members(lead, self.members)
             return torch.stack([net(self._images(obs[m])) for m, net in enumerate(self.nets)])\
                 .reshape(*lead)
-        x = self._images(obs)
-        return torch.stack([net(x) for net in self.nets]).reshape(self.members, *lead)
+        if self.training:
+            x = self._images(obs)
+            return torch.stack([net(x) for net in self.nets]).reshape(self.members, *lead)
+        flat = obs.reshape(-1, *self.inputs.obs_shape)
+        outs = []
+        for i in range(0, len(flat), self.EVAL_CHUNK):
+            x = self._images(flat[i : i + self.EVAL_CHUNK])
+            firsts = self._shared_first(x)
+            outs.append(torch.stack([net(x, first)
+                                     for net, first in zip(self.nets, firsts, strict=True)]))
+        if not outs:
+            return torch.zeros((self.members, *lead))
+        return torch.cat(outs, dim=1).reshape(self.members, *lead)
 
     def update_input_stats(self, obs: torch.Tensor) -> None:
         """Images are scaled to [0, 1] instead; nothing to track."""
