@@ -31,7 +31,10 @@ class RunningMeanStd(nn.Module):
     @torch.no_grad()
     def update(self, x: np.ndarray | torch.Tensor) -> None:
         """Merge a batch ``x`` of shape ``(batch, *shape)`` into the running moments."""
-        x = torch.as_tensor(x, dtype=torch.float64).reshape(-1, *self.mean.shape)
+        # On the statistics' device, wherever the batch was: a normaliser inside a policy or
+        # a reward net on a GPU takes numpy batches from the CPU.
+        x = torch.as_tensor(x, dtype=torch.float64, device=self.mean.device).reshape(
+            -1, *self.mean.shape)
         if x.shape[0] == 0:
             return
         batch_mean = x.mean(dim=0)

@@ -6,6 +6,7 @@ import json
 from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
+from prefdist.core.devices import parse_amp, parse_device
 from prefdist.envs.tasks import TaskSpec
 from prefdist.rl.registry import RLPreset, default_preset
 from prefdist.services.server import DEFAULT_HOST, ServerConfig
@@ -42,6 +43,24 @@ class RunConfig:
     # (16 for A2C: one worker is the paper's 16 x 5 batch; 16 workers of 1 env are too).
     envs_per_worker: int = 0
     worker_cpus: float = 1.0
+    # Where the networks compute: "auto" (CUDA where torch sees a GPU, else the CPU), "cpu",
+    # "cuda" or "cuda:N". The learner's updates; the reward model's fitting, selection and
+    # served predictions; the env workers' rollout inference (their policy and r̂ replicas:
+    # the CPU by default; under Ray a worker sees a GPU only with worker_gpus > 0). Under
+    # Ray, "auto" is CUDA where the cluster has a GPU for the role. A resume may change
+    # them: checkpoints hold CPU tensors and load on any device.
+    learner_device: str = "auto"
+    reward_device: str = "auto"
+    worker_device: str = "cpu"
+    # Ray placement: the share of one GPU that the learner and the reward model each ask
+    # for when they compute on CUDA (0.5: both fit on one GPU), and that each env worker
+    # asks for (0: none; > 0 puts workers on GPU nodes).
+    role_gpus: float = 0.5
+    worker_gpus: float = 0.0
+    # Mixed precision where a role computes on CUDA: "off", "bf16" or "fp16" (with a
+    # gradient scaler) for the learner's updates (A2C, PPO; TRPO's second-order step stays
+    # float32) and the reward fit. On the CPU everything is float32 whatever this says.
+    amp: str = "off"
     # Write checkpoint.pt every this many policy updates (and always at the end); 0: only
     # at the end. A killed run resumes from its latest checkpoint (`train --resume`).
     checkpoint_every: int = 10
@@ -97,6 +116,15 @@ class RunConfig:
                              f"{self.envs_per_worker}")
         if self.workers < 1:
             raise ValueError(f"workers must be at least 1, got {self.workers}")
+        for setting in ("learner_device", "reward_device", "worker_device"):
+            setattr(self, setting, parse_device(getattr(self, setting), setting))
+        self.amp = parse_amp(self.amp)
+        if not 0 < self.role_gpus <= 1:
+            raise ValueError(f"role_gpus is the share of one GPU the learner and the reward "
+                             f"model each ask for, above 0 and at most 1; got {self.role_gpus}")
+        if not 0 <= self.worker_gpus <= 1:
+            raise ValueError(f"worker_gpus is a share of one GPU per env worker, from 0 to 1; "
+                             f"got {self.worker_gpus}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if self.labels < 2 and self.feedback != "true-reward":
@@ -197,11 +225,13 @@ def upgrade_settings(settings: dict[str, Any]) -> dict[str, Any]:
     return {**defaults, **{RENAMED_SETTINGS.get(k, k): v for k, v in settings.items()}}
 
 
-# Settings a resume may change: how long, how many labels, and where and how the work runs.
+# Settings a resume may change: how long, how many labels, and where and how the work runs
+# (devices included: a run started on a GPU resumes on a CPU-only machine and the reverse).
 # The others fix what the checkpointed state means (task, seed, nets, selection, ...).
 RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
                    "fit_rounds_per_update", "fit_epochs_per_round", "placement", "address",
-                   "workers", "worker_cpus",
+                   "workers", "worker_cpus", "learner_device", "reward_device",
+                   "worker_device", "role_gpus", "worker_gpus", "amp",
                    "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
                    "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
