@@ -58,15 +58,20 @@ def _notice(message: str) -> None:
 
 def _start(run: Run) -> dict[str, Any] | None:
     """``run.run()``; the errors it raises before touching the run directory (no Ray cluster
-    at the address, fewer CPUs than the workers ask for) become one line on stderr and
-    None. Anything raised by training itself propagates with its traceback."""
-    from prefdist.runtime.placement import ClusterUnreachable, NotEnoughCapacity
+    at the address, fewer CPUs than the workers ask for, a device setting that asks for a
+    GPU there is none of) become one line on stderr and None. Anything raised by training
+    itself propagates with its traceback."""
+    from prefdist.runtime.placement import (
+        ClusterUnreachable,
+        DeviceUnavailable,
+        NotEnoughCapacity,
+    )
     from prefdist.runtime.run import RunStopped
     from prefdist.services.server import PortInUse
 
     try:
         return run.run()
-    except (ClusterUnreachable, NotEnoughCapacity, PortInUse) as e:
+    except (ClusterUnreachable, DeviceUnavailable, NotEnoughCapacity, PortInUse) as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return None
     except RunStopped as e:

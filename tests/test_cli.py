@@ -81,6 +81,23 @@ def test_bad_input_is_one_line_and_touches_nothing(
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # no runs/ or stray files either
 
 
+@pytest.mark.parametrize("setting", ["learner_device", "reward_device"])
+def test_a_gpu_this_machine_lacks_is_one_line_and_leaves_no_run_dir(
+        tmp_path: Path, setting: str) -> None:
+    import torch
+
+    # No CUDA here: any CUDA is refused; with GPUs, one beyond their count is.
+    value = "cuda:99" if torch.cuda.is_available() else "cuda"
+    run_dir = tmp_path / "run"
+    result = prefdist("train", "pendulum", "--run-dir", str(run_dir), "--steps", "1000",
+                      "--set", f"{setting}={value}", cwd=tmp_path)
+    line = assert_refused(result, f"prefdist: {setting}={value} ")
+    if value == "cuda":
+        assert "asks for CUDA but" in line and f"set {setting}=cpu" in line
+    assert not run_dir.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_more_workers_than_the_cluster_has_cpus_is_refused(tmp_path: Path) -> None:
     # A private Ray with this machine's CPUs (2 here); 64 workers of 1 CPU cannot fit.
     run_dir = tmp_path / "run"

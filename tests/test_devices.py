@@ -130,3 +130,100 @@ def test_devices_may_change_on_resume_and_old_runs_get_the_defaults() -> None:
            if k not in ("learner_device", "reward_device", "worker_device", "amp")}
     upgraded = RunConfig(**upgrade_settings(old))
     assert upgraded.learner_device == "auto" and upgraded.amp == "off"
+
+
+# -- placement: where the roles of a run compute ----------------------------------------------
+def test_in_one_process_auto_follows_this_machine() -> None:
+    from prefdist.runtime.placement import LocalPlacement
+
+    devices = LocalPlacement().place_devices("auto", "auto", "cpu")
+    expected = "cuda:0" if HAS_CUDA else "cpu"
+    assert (devices.learner, devices.reward, devices.worker) == (expected, expected, "cpu")
+    assert LocalPlacement().place_devices("cpu", None, "cpu").reward == "cpu"
+
+
+def plan(learner: str = "auto", reward: str | None = "auto", worker: str = "cpu", *,
+         nodes: tuple[float, ...] = (0.0,), driver: float = 0.0, worker_gpus: float = 0.0):
+    from prefdist.runtime.placement import cluster_devices
+
+    return cluster_devices(learner, reward, worker, node_gpus=list(nodes), driver_gpus=driver,
+                           role_gpus=0.5, worker_gpus=worker_gpus)
+
+
+def test_on_a_cluster_auto_is_cuda_where_the_role_can_have_a_gpu() -> None:
+    assert plan() == plan("cpu", "cpu")  # no GPU anywhere: all on CPUs
+    on_gpu_worker = plan(nodes=(0.0, 1.0), driver=0.0)
+    # The learner may go to the GPU node; the reward model stays with the run directory.
+    assert (on_gpu_worker.learner, on_gpu_worker.reward) == ("cuda", "cpu")
+    on_gpu_head = plan(nodes=(1.0,), driver=1.0)
+    assert (on_gpu_head.learner, on_gpu_head.reward, on_gpu_head.worker) == (
+        "cuda", "cuda", "cpu")
+    assert on_gpu_head.gpu_roles == ["learner", "reward"]
+
+
+def test_on_a_cluster_cuda_without_a_gpu_is_refused_in_one_line() -> None:
+    from prefdist.runtime.placement import NotEnoughCapacity
+
+    with pytest.raises(NotEnoughCapacity, match=r"^learner_device=cuda needs 0.5 GPU on a "
+                                                r"node of the Ray cluster, but it has 0: add"):
+        plan("cuda", None)
+    with pytest.raises(NotEnoughCapacity, match=r"^reward_device=cuda needs 0.5 GPU on the "
+                                                r"driver's node"):
+        plan("auto", "cuda", nodes=(0.0, 4.0))
+    with pytest.raises(DeviceUnavailable, match=r"under Ray each role sees only the GPU"):
+        plan("cuda:1", None, nodes=(4.0,))
+    with pytest.raises(DeviceUnavailable, match=r"worker_device=cuda under Ray needs a GPU share"):
+        plan(worker="cuda", nodes=(4.0,))
+    assert plan(worker="cuda", nodes=(4.0,), worker_gpus=0.25).worker == "cuda"
+    assert plan(worker="auto", nodes=(4.0,)).worker == "cpu"  # its process sees no GPU
+
+
+class FakeRay:
+    """What RayPlacement asks of Ray about the cluster: its resources and nodes."""
+
+    def __init__(self, nodes: list[tuple[str, float, float]]) -> None:
+        self._nodes = [{"NodeID": node, "Alive": True, "Resources": {"CPU": cpus, "GPU": gpus}}
+                       for node, cpus, gpus in nodes]
+
+    def nodes(self) -> list[dict]:
+        return self._nodes
+
+    def cluster_resources(self) -> dict[str, float]:
+        return {"CPU": sum(n["Resources"]["CPU"] for n in self._nodes),
+                "GPU": sum(n["Resources"]["GPU"] for n in self._nodes)}
+
+
+def fake_placement(nodes: list[tuple[str, float, float]], monkeypatch: pytest.MonkeyPatch,
+                   **settings: float):
+    from prefdist.runtime import placement as module
+
+    placement = object.__new__(module.RayPlacement)  # no Ray session: only its arithmetic
+    placement._ray = FakeRay(nodes)
+    placement.worker_cpus = 1.0
+    placement.render_gpus = 0.0
+    placement.role_gpus = settings.get("role_gpus", 0.5)
+    placement.worker_gpus = settings.get("worker_gpus", 0.0)
+    placement.devices = module.Devices()
+    monkeypatch.setattr(module, "current_node", lambda: "head")
+    return placement
+
+
+def test_ray_placement_counts_every_gpu_ask_against_the_cluster(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from prefdist.runtime.placement import NotEnoughCapacity
+
+    placement = fake_placement([("head", 8, 1.0)], monkeypatch)
+    devices = placement.place_devices("auto", "auto", "cpu")
+    assert devices.gpu_roles == ["learner", "reward"]
+    placement.check_capacity(workers=4)  # 0.5 + 0.5 of one GPU
+    with pytest.raises(NotEnoughCapacity, match=r"^the learner \+ the reward model \+ 2 render "
+                                                r"workers x 0.5 GPU need 2 GPUs but the Ray "
+                                                r"cluster has 1: add a GPU node"):
+        placement.check_capacity(workers=4, render_workers=2, render_gpus=0.5)
+    busy = fake_placement([("head", 8, 1.0)], monkeypatch, worker_gpus=0.25)
+    busy.place_devices("cpu", "cpu", "cuda")
+    with pytest.raises(NotEnoughCapacity, match=r"^8 env workers x 0.25 GPU need 2 GPUs"):
+        busy.check_capacity(workers=8)
+    none = fake_placement([("head", 8, 0.0)], monkeypatch)
+    assert none.place_devices("auto", "auto", "cpu").gpu_roles == []
+    none.check_capacity(workers=4)

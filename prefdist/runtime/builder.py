@@ -35,7 +35,8 @@ def make_placement(config: RunConfig) -> Placement:
     """One process, or Ray (a local one, or the cluster at ``address``)."""
     if config.placement == "ray" or config.address:
         return RayPlacement(config.address or None, worker_cpus=config.worker_cpus,
-                            render_gpus=config.render_gpus)
+                            render_gpus=config.render_gpus, role_gpus=config.role_gpus,
+                            worker_gpus=config.worker_gpus)
     return LocalPlacement()
 
 
@@ -95,7 +96,7 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     worker_seed = config.seed if resumed is None else config.seed + 7919 * int(resumed["update"])
     workers = [placement.spawn(Kind.WORKER, EnvWorker, task, rl, spec, worker_seed, i)
                for i in range(config.workers)]
-    learner = placement.spawn(Kind.ROLE, LearnerRole, obs_space, act_space, rl, config.seed)
+    learner = placement.spawn(Kind.LEARNER, LearnerRole, obs_space, act_space, rl, config.seed)
     reward, schedule = None, None
     if spec is not None:
         schedule = label_schedule(config, task)
@@ -105,7 +106,7 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
             selection=config.selection, lease_seconds=config.lease_seconds,
             labels_per_query=config.labels_per_query)
         oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
-        reward = placement.spawn(Kind.ROLE, RewardModelRole, spec, role_config, schedule,
+        reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
                                  str(run_dir.labels), config.seed, oracle)
     group = WorkerGroup(workers, placement.share,
                         restarts=int(resumed.get("worker_restarts", 0)) if resumed else 0,

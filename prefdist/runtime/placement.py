@@ -13,16 +13,19 @@ import os
 import socket
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, Concatenate, ParamSpec, Protocol, TypeVar
 
 from prefdist.core.calls import Future, Handle, LocalHandle, WorkerLost
+from prefdist.core.devices import DeviceUnavailable, parse_device, resolve_device
 
 T = TypeVar("T")
 R = TypeVar("R")
 P = ParamSpec("P")
 
-__all__ = ["ClusterUnreachable", "Kind", "LocalPlacement", "NotEnoughCapacity", "Placement",
-           "RayPlacement", "WorkerLost", "current_node"]
+__all__ = ["ClusterUnreachable", "DeviceUnavailable", "Devices", "Kind", "LocalPlacement",
+           "NotEnoughCapacity", "Placement", "RayPlacement", "WorkerLost", "cluster_devices",
+           "current_node", "local_devices"]
 
 
 class Kind(enum.Enum):
@@ -30,7 +33,28 @@ class Kind(enum.Enum):
 
     WORKER = "worker"  # an env worker: spread over nodes, restarted when lost
     RENDER = "render"  # a render worker: spread, on GPU nodes with a GPU share, restarted
-    ROLE = "role"  # learner, reward model: on the driver's node, never restarted
+    ROLE = "role"  # any other role: on the driver's node, never restarted
+    # The learner: as ROLE; computing on CUDA, with a GPU share, on a GPU node (the
+    # driver's if it has one).
+    LEARNER = "learner"
+    # The reward model: as ROLE (it holds the label store of the run directory, on the
+    # driver's node); computing on CUDA, with a GPU share of the driver's node.
+    REWARD_MODEL = "reward_model"
+
+
+@dataclass(frozen=True)
+class Devices:
+    """Where a run's roles compute, as each role's own process then resolves it
+    (:func:`prefdist.core.devices.resolve_device`): ``cpu``, ``cuda`` or ``cuda:N``."""
+
+    learner: str = "cpu"
+    reward: str = "cpu"
+    worker: str = "cpu"
+
+    @property
+    def gpu_roles(self) -> list[str]:
+        return [name for name, device in (("learner", self.learner), ("reward", self.reward))
+                if device.startswith("cuda")]
 
 
 class Placement(Protocol):
@@ -40,6 +64,8 @@ class Placement(Protocol):
               **kwargs: P.kwargs) -> Handle[T]: ...
 
     def share(self, value: T) -> T: ...
+
+    def place_devices(self, learner: str, reward: str | None, worker: str) -> Devices: ...
 
     def check_capacity(self, workers: int, render_workers: int = 0,
                        render_gpus: float = 0.0) -> None: ...
@@ -52,7 +78,61 @@ class ClusterUnreachable(ConnectionError):
 
 
 class NotEnoughCapacity(ValueError):
-    """The Ray cluster has fewer CPUs than the env workers ask for."""
+    """The Ray cluster has fewer CPUs (or GPUs) than the run's roles ask for."""
+
+
+def local_devices(learner: str, reward: str | None, worker: str) -> Devices:
+    """Every role in this process: each setting resolved here (``auto``: CUDA where torch
+    sees a GPU). ``reward`` None: no reward model. Raises DeviceUnavailable naming the
+    setting that asks for a GPU this machine lacks."""
+    return Devices(learner=str(resolve_device(learner, "learner_device")),
+                   reward=str(resolve_device(reward, "reward_device")) if reward else "cpu",
+                   worker=str(resolve_device(worker, "worker_device")))
+
+
+def _ray_role_device(setting: str, value: str, gpus: float, need: float, where: str) -> str:
+    value = parse_device(value, setting)
+    if value == "cpu":
+        return "cpu"
+    if value not in ("auto", "cuda", "cuda:0"):
+        raise DeviceUnavailable(f"{setting}={value}: under Ray each role sees only the GPU "
+                                f"Ray gives it; set {setting}=cuda (or auto)")
+    if gpus + 1e-9 >= need:
+        return "cuda"
+    if value == "auto":
+        return "cpu"
+    raise NotEnoughCapacity(f"{setting}={value} needs {need:g} GPU on {where}, but it has "
+                            f"{gpus:g}: add a GPU node (see deploy/README.md), or set "
+                            f"{setting}=cpu (or auto)")
+
+
+def cluster_devices(learner: str, reward: str | None, worker: str, *,
+                    node_gpus: Sequence[float], driver_gpus: float, role_gpus: float,
+                    worker_gpus: float) -> Devices:
+    """Where the roles compute on a Ray cluster whose live nodes have ``node_gpus`` GPUs
+    (``driver_gpus`` of them on the driver's node). ``auto`` means CUDA where a role can
+    have one: the learner on any node with ``role_gpus`` free in total, the reward model on
+    the driver's node (where the run directory is), env workers only with a
+    ``worker_gpus`` share (without one Ray hides the GPUs from their processes)."""
+    largest = max(node_gpus, default=0.0)
+    devices = Devices(
+        learner=_ray_role_device("learner_device", learner, largest, role_gpus,
+                                 "a node of the Ray cluster"),
+        reward=_ray_role_device("reward_device", reward, driver_gpus, role_gpus,
+                                "the driver's node (which holds the run directory)")
+        if reward else "cpu",
+        worker="cpu")
+    worker = parse_device(worker, "worker_device")
+    if worker != "cpu":
+        if not worker_gpus:
+            if worker != "auto":
+                raise DeviceUnavailable(f"worker_device={worker} under Ray needs a GPU share "
+                                        "per env worker: set worker_gpus (e.g. 0.25), or "
+                                        "worker_device=cpu")
+        else:
+            devices = Devices(devices.learner, devices.reward, _ray_role_device(
+                "worker_device", worker, largest, worker_gpus, "a node of the Ray cluster"))
+    return devices
 
 
 def current_node() -> str:
@@ -126,6 +206,10 @@ class LocalPlacement:
     def share(self, value: T) -> T:
         return value
 
+    def place_devices(self, learner: str, reward: str | None, worker: str) -> Devices:
+        """Each setting resolved in this process (:func:`local_devices`)."""
+        return local_devices(learner, reward, worker)
+
     def check_capacity(self, workers: int, render_workers: int = 0,
                        render_gpus: float = 0.0) -> None:
         """Nothing to check: every role is an object of this process."""
@@ -181,12 +265,16 @@ class RayPlacement:
     name = "ray"
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None,
-                 worker_cpus: float = 1.0, render_gpus: float = 0.0) -> None:
+                 worker_cpus: float = 1.0, render_gpus: float = 0.0, role_gpus: float = 0.5,
+                 worker_gpus: float = 0.0) -> None:
         import ray
 
         self._ray = ray
         self.worker_cpus = worker_cpus
         self.render_gpus = render_gpus
+        self.role_gpus = role_gpus
+        self.worker_gpus = worker_gpus
+        self.devices = Devices()  # until place_devices: every role on the CPU
         # Shut Ray down at the end only if this placement started it: a caller (a notebook,
         # a test) that initialised Ray itself keeps its session.
         self.owned = False
@@ -224,6 +312,8 @@ class RayPlacement:
             self.check_capacity(workers=1)  # one Ray could never place would stall the run
             options = {"num_cpus": self.worker_cpus, "max_restarts": -1,
                        "max_task_retries": 0, "scheduling_strategy": "SPREAD"}
+            if self.worker_gpus:
+                options["num_gpus"] = self.worker_gpus
         elif kind is Kind.RENDER:
             # The CPU an env worker has, and the GPU share asked for (EGL then draws on the
             # card); restarted if its process dies (the clip it was drawing fails once and
@@ -235,11 +325,18 @@ class RayPlacement:
             # thread while it answers calls; no CPU reservation, they share the driver's,
             # on the driver's node (they read and write the run directory). Not restarted:
             # losing them stops the run, which resumes from its checkpoint.
+            # On CUDA, the learner and the reward model ask for their GPU share (Ray then
+            # shows each its GPU as cuda:0). The learner may leave the driver's node for a
+            # GPU node; the reward model holds the run directory's label store and may not.
             from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+            gpu = ((kind is Kind.LEARNER and self.devices.learner != "cpu")
+                   or (kind is Kind.REWARD_MODEL and self.devices.reward != "cpu"))
             options = {"num_cpus": 0, "max_concurrency": 4,
                        "scheduling_strategy": NodeAffinitySchedulingStrategy(
-                           current_node(), soft=False)}
+                           current_node(), soft=gpu and kind is Kind.LEARNER)}
+            if gpu:
+                options["num_gpus"] = self.role_gpus
         if options.get("max_restarts"):
             # A restart rebuilds the actor from its constructor arguments. Ray keeps those
             # over 100 kB (an Atari worker's spaces and nets' spec) only until the actor
@@ -258,11 +355,24 @@ class RayPlacement:
         hands the value itself to the role it is passed to."""
         return self._ray.put(value)  # type: ignore[no-any-return]
 
+    def place_devices(self, learner: str, reward: str | None, worker: str) -> Devices:
+        """Where the roles compute on this cluster (:func:`cluster_devices`), remembered
+        for :meth:`spawn` (GPU shares) and :meth:`check_capacity` (GPUs in all)."""
+        nodes = [n for n in self._ray.nodes() if n.get("Alive")]
+        here = current_node()
+        self.devices = cluster_devices(
+            learner, reward, worker,
+            node_gpus=[float(n.get("Resources", {}).get("GPU", 0.0)) for n in nodes],
+            driver_gpus=sum(float(n.get("Resources", {}).get("GPU", 0.0)) for n in nodes
+                            if n.get("NodeID") == here),
+            role_gpus=self.role_gpus, worker_gpus=self.worker_gpus)
+        return self.devices
+
     def check_capacity(self, workers: int, render_workers: int = 0,
                        render_gpus: float = 0.0) -> None:
         """Rollouts are gathered synchronously, so a worker Ray cannot place would stall
-        the run, as would a render worker the labelers wait on: refuse up front, naming
-        the missing resource."""
+        the run, as would a render worker the labelers wait on or a learner waiting for a
+        GPU: refuse up front, naming the missing resource."""
         resources = self._ray.cluster_resources()
         total = resources.get("CPU", 0.0)
         gpus = resources.get("GPU", 0.0)
@@ -272,6 +382,20 @@ class RayPlacement:
                 f"{render_workers * render_gpus:g} GPUs but the Ray cluster has {gpus:g}: add a "
                 "GPU node, or draw clips on CPUs (--set render_gpus=0), or use fewer render "
                 "workers (--set render_workers=N)"
+            )
+        asks = [(f"{workers} env workers x {self.worker_gpus:g}", workers * self.worker_gpus)]
+        asks += [(f"the {role} model" if role == "reward" else "the learner", self.role_gpus)
+                 for role in self.devices.gpu_roles]
+        asks += [(f"{render_workers} render workers x {render_gpus:g}",
+                  render_workers * render_gpus)]
+        asks = [(what, amount) for what, amount in asks if amount]
+        need_gpus = sum(amount for _, amount in asks)
+        if asks and need_gpus > gpus + 1e-9:
+            raise NotEnoughCapacity(
+                f"{' + '.join(what for what, _ in asks)} GPU need {need_gpus:g} GPUs but the "
+                f"Ray cluster has {gpus:g}: add a GPU node, or ask for less (--set "
+                "learner_device=cpu, reward_device=cpu, worker_gpus=0, render_gpus=0, or a "
+                "smaller role_gpus)"
             )
         largest = max((float(n.get("Resources", {}).get("CPU", 0.0))
                        for n in self._ray.nodes() if n.get("Alive")), default=0.0)

@@ -43,7 +43,7 @@ from prefdist.runtime.builder import (
 from prefdist.runtime.checkpoint import FORMAT, global_rng_state, set_global_rng_state
 from prefdist.runtime.config import RESUME_SETTINGS, RunConfig, override, upgrade_settings
 from prefdist.runtime.metrics import RATE_WINDOW_STEPS, MetricsLog, run_summary, update_row
-from prefdist.runtime.placement import Placement
+from prefdist.runtime.placement import Devices, Placement
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
@@ -76,6 +76,7 @@ class Run:
         self.task = resolve_task(config.task, **config.task_overrides)
         self.rl = learner_preset(config, self.task)
         self.roles: Roles | None = None
+        self.devices: Devices | None = None  # where the roles compute, once placed
         # The checkpoint this run continues from (see :meth:`resume`), or None.
         self.resume_from: dict[str, Any] | None = None
         self.labels_after_checkpoint = 0  # stored labels a resume found beyond its checkpoint
@@ -128,6 +129,11 @@ class Run:
         torch.set_num_threads(1)
         placement = make_placement(cfg)  # before touching disk: an unreachable cluster fails
         try:
+            # So does a device setting this machine (or cluster) cannot meet.
+            self.devices = placement.place_devices(
+                cfg.learner_device,
+                cfg.reward_device if cfg.feedback != "true-reward" else None,
+                cfg.worker_device)
             placement.check_capacity(cfg.workers, render_workers(cfg), cfg.render_gpus)
             # The services listen in the reward model's process, on this (the driver's) node;
             # through Ray Client the driver is elsewhere and serving itself will say.
