@@ -21,6 +21,9 @@ value (:func:`~prefdist.rl.buffers.compute_gae` does all three).
 RMSProp is TensorFlow's, as in the paper's code (:class:`TFRMSprop`), not torch's: with
 torch's, the first update alone takes a fresh CNN policy's entropy from log 6 ≈ 1.79 to
 0.8-1.1 (``tf_rmsprop=False`` selects it, for comparison).
+
+The update computes where the policy is (``policy.to(device)`` first); ``amp`` ("bf16",
+"fp16") runs its forward pass in mixed precision there when that is CUDA.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from prefdist.core.devices import MixedPrecision, to_device
 from prefdist.rl.buffers import (
     RolloutBatch,
     check_return_settings,
@@ -134,10 +138,11 @@ class A2C:
     entropy and value); the paper pairs it with :class:`~prefdist.rl.policies.CategoricalCnnPolicy`.
     """
 
-    def __init__(self, policy: Policy, config: A2CConfig | None = None):
+    def __init__(self, policy: Policy, config: A2CConfig | None = None, amp: str = "off"):
         self.policy = policy
         self.config = config or A2CConfig()
         cfg = self.config
+        self.precision = MixedPrecision(amp, policy.device)  # off on the CPU
         rmsprop = TFRMSprop if cfg.tf_rmsprop else torch.optim.RMSprop
         self.optimizer: torch.optim.Optimizer = rmsprop(
             policy.parameters(), lr=cfg.learning_rate, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps
@@ -183,24 +188,29 @@ class A2C:
         #    policy has not changed since (A2C is on-policy and synchronous), so they are
         #    the current critic's, and need no gradient.
         advantages, returns = self.compute_targets(batch)
-        obs = torch.from_numpy(flatten_steps(batch.obs))  # uint8 frames stay uint8 here
-        actions = torch.from_numpy(flatten_steps(batch.actions))
-        adv = torch.from_numpy(flatten_steps(advantages))
-        ret = torch.from_numpy(flatten_steps(returns))
+        device = policy.device
+        obs = to_device(flatten_steps(batch.obs), device)  # uint8 frames stay uint8 here
+        actions = to_device(flatten_steps(batch.actions), device)
+        adv = to_device(flatten_steps(advantages), device)
+        ret = to_device(flatten_steps(returns), device)
         if cfg.normalize_advantage and len(adv) > 1:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
 
-        # 3. One forward pass and one step over all n_steps x n_envs samples.
-        log_probs, entropy, values = policy.evaluate(obs, actions)
+        # 3. One forward pass and one step over all n_steps x n_envs samples (the forward
+        #    in mixed precision where that is on; the losses in float32 always).
+        with self.precision.autocast():
+            log_probs, entropy, values = policy.evaluate(obs, actions)
+        log_probs, entropy, values = log_probs.float(), entropy.float(), values.float()
         policy_loss = -(adv * log_probs).mean()
         value_loss = F.mse_loss(values, ret)
         entropy_mean = entropy.mean()
         loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy_mean
         self.optimizer.zero_grad()
-        loss.backward()
+        self.precision.backward(loss)
+        self.precision.unscale(self.optimizer)
         # The norm before clipping: how hard the clip bites is the diagnostic.
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
-        self.optimizer.step()
+        self.precision.step(self.optimizer)
 
         # 4. Bookkeeping. The normaliser (MLP policies) moves only after the step, so the
         #    step used exactly the normalisation the batch was collected with.
@@ -233,6 +243,7 @@ class A2C:
             "return_scaler": self.return_scaler.state_dict(),
             "num_updates": self.num_updates,
             "env_steps": self.env_steps,
+            "grad_scaler": self.precision.state_dict(),  # {} unless fp16 on CUDA
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -242,3 +253,4 @@ class A2C:
         self.return_scaler.load_state_dict(state["return_scaler"])
         self.num_updates = int(state["num_updates"])
         self.env_steps = int(state["env_steps"])
+        self.precision.load_state_dict(state.get("grad_scaler"))

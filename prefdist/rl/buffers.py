@@ -11,6 +11,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from prefdist.core.devices import to_device
 from prefdist.rl.normalization import REWARD_SCALES, ReturnScaler
 
 
@@ -94,21 +95,24 @@ def flatten_steps(x: np.ndarray) -> np.ndarray:
 
 
 def prepare_batch(
-    batch: RolloutBatch, gamma: float, gae_lambda: float, scaler: ReturnScaler | None
+    batch: RolloutBatch, gamma: float, gae_lambda: float, scaler: ReturnScaler | None,
+    device: torch.device | None = None,
 ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
     """What every policy-gradient update starts from: GAE advantages and value targets
     ``(T, N)`` (on rewards divided by the running return std when ``scaler`` is given), and
-    the flattened observations, actions and old log-probabilities as tensors (discrete
-    actions stay int64 indices, continuous ones are float32)."""
+    the flattened observations, actions and old log-probabilities as tensors on ``device``
+    (default the CPU; discrete actions stay int64 indices, continuous ones are float32)."""
     rewards = batch.rewards if scaler is None else scaler.scale(batch.rewards, batch.dones)
     advantages, returns = compute_gae(
         rewards, batch.values, batch.dones, batch.truncation_values, batch.last_values,
         gamma, gae_lambda,
     )  # fmt: skip
-    obs = torch.from_numpy(flatten_steps(batch.obs)).float()
+    device = device or torch.device("cpu")
+    obs = to_device(flatten_steps(batch.obs), device, torch.float32)
     actions = torch.from_numpy(flatten_steps(batch.actions))
-    actions = actions.long() if not actions.is_floating_point() else actions.float()
-    old_log_probs = torch.from_numpy(flatten_steps(batch.log_probs)).float()
+    actions = to_device(actions, device,
+                        torch.int64 if not actions.is_floating_point() else torch.float32)
+    old_log_probs = to_device(flatten_steps(batch.log_probs), device, torch.float32)
     return advantages, returns, obs, actions, old_log_probs
 
 

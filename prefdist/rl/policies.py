@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
+from prefdist.core.devices import to_device
 from prefdist.core.stats import RunningMeanStd
 
 __all__ = [
@@ -75,10 +76,11 @@ def _check_batch(obs: torch.Tensor, obs_shape: tuple[int, ...]) -> None:
         )
 
 
-def _as_tensor(obs: np.ndarray) -> torch.Tensor:
-    """Observations as a tensor of their own dtype: uint8 frames are converted to float only
-    inside the network, after batching, which keeps them 4x smaller until then."""
-    return torch.as_tensor(np.asarray(obs))
+def _as_tensor(obs: np.ndarray, device: torch.device) -> torch.Tensor:
+    """Observations as a tensor of their own dtype on ``device``: uint8 frames are converted
+    to float only inside the network, after batching, which keeps them 4x smaller until
+    then (across to a GPU too)."""
+    return to_device(obs, device)
 
 
 class _WeightBroadcast(nn.Module):
@@ -90,6 +92,13 @@ class _WeightBroadcast(nn.Module):
 
     version: int
 
+    @property
+    def device(self) -> torch.device:
+        """Where this policy computes (``policy.to(device)`` moves it). ``act`` and
+        ``predict_values`` take and return numpy whatever it is; learners move their batches
+        here."""
+        return next(self.parameters()).device
+
     def get_weights(self) -> Weights:
         """All weights (networks and any normaliser statistics) as numpy, with version."""
         return {
@@ -99,7 +108,8 @@ class _WeightBroadcast(nn.Module):
 
     def set_weights(self, weights: Mapping[str, Any]) -> bool:
         """Load a broadcast from :meth:`get_weights`; returns False (and changes nothing) if
-        its version is older than the one held, since broadcasts may arrive out of order."""
+        its version is older than the one held, since broadcasts may arrive out of order.
+        The numpy arrays are copied to wherever this policy's tensors are."""
         version = int(weights["version"])
         if version < self.version:
             return False
@@ -200,22 +210,24 @@ class GaussianMlpPolicy(_WeightBroadcast):
         draws from ``generator`` when given, so each collector owns its randomness and a
         seeded run does not depend on who else touched torch's global RNG.
         """
-        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+        obs_t = to_device(np.asarray(obs), self.device, torch.float32)
         _check_batch(obs_t, self.obs_shape)
         dist = self.distribution(obs_t)
         if deterministic:
             actions = dist.mean
         else:
+            # Drawn on the CPU from the collector's generator whatever the device, so a
+            # seeded rollout samples the same noise on every device.
             noise = torch.randn(dist.mean.shape, generator=generator)
-            actions = dist.mean + dist.stddev * noise
+            actions = dist.mean + dist.stddev * noise.to(obs_t.device)
         log_probs = dist.log_prob(actions).sum(-1)
         values = self.value(obs_t)
-        return actions.numpy(), log_probs.numpy(), values.numpy()
+        return actions.cpu().numpy(), log_probs.cpu().numpy(), values.cpu().numpy()
 
     @torch.no_grad()
     def predict_values(self, obs: np.ndarray) -> np.ndarray:
         """V(obs) as numpy, for bootstrapping from final observations."""
-        return self.value(torch.as_tensor(np.asarray(obs), dtype=torch.float32)).numpy()
+        return self.value(to_device(np.asarray(obs), self.device, torch.float32)).cpu().numpy()
 
     def clip_actions(self, actions: np.ndarray) -> np.ndarray:
         """Actions as the env should receive them: clipped to the bounds, in the space's shape."""
@@ -276,7 +288,7 @@ class _CategoricalPolicy(_WeightBroadcast):
         """Batched actions for ``obs`` of shape ``(n, *obs_shape)``: int64 ``actions``
         ``(n,)``, their ``log_probs`` ``(n,)`` and ``values`` ``(n,)``. ``deterministic``
         takes the most likely action; sampling draws from ``generator`` when given."""
-        obs_t = _as_tensor(obs)
+        obs_t = _as_tensor(obs, self.device)
         _check_batch(obs_t, self.obs_shape)
         logits, values = self(obs_t)
         dist = Categorical(logits=logits)
@@ -284,14 +296,17 @@ class _CategoricalPolicy(_WeightBroadcast):
             actions = logits.argmax(-1)
         else:
             # Categorical.sample() cannot take a generator; multinomial on the same
-            # probabilities draws the same distribution from the collector's own RNG.
-            actions = torch.multinomial(dist.probs, 1, generator=generator).squeeze(-1)
-        return actions.numpy(), dist.log_prob(actions).numpy(), values.numpy()
+            # probabilities draws the same distribution from the collector's own RNG (on
+            # the CPU, where that generator is, whatever the device).
+            actions = torch.multinomial(dist.probs.cpu(), 1, generator=generator).squeeze(-1)
+            actions = actions.to(obs_t.device)
+        return (actions.cpu().numpy(), dist.log_prob(actions).cpu().numpy(),
+                values.cpu().numpy())
 
     @torch.no_grad()
     def predict_values(self, obs: np.ndarray) -> np.ndarray:
         """V(obs) as numpy, for bootstrapping from final observations."""
-        return self.value(_as_tensor(obs)).numpy()
+        return self.value(_as_tensor(obs, self.device)).cpu().numpy()
 
     def clip_actions(self, actions: np.ndarray) -> np.ndarray:
         """Discrete actions need no clipping: the indices as int64, shape ``(n,)``."""

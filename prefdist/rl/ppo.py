@@ -3,6 +3,9 @@
 Read top to bottom: :class:`PPOConfig` holds every hyperparameter, :meth:`PPO.update`
 turns one :class:`~prefdist.rl.buffers.RolloutBatch` into several epochs of minibatch Adam
 steps on ``clipped policy loss + vf_coef * value loss - ent_coef * entropy``.
+
+The update computes where the policy is (``policy.to(device)`` first); ``amp`` ("bf16",
+"fp16") runs its forward passes in mixed precision there when that is CUDA.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from prefdist.core.devices import MixedPrecision, to_device
 from prefdist.rl.buffers import (
     RolloutBatch,
     check_return_settings,
@@ -69,9 +73,11 @@ def _gaussian_kl(
 class PPO:
     """Learner that owns ``policy`` and updates it in place from rollout batches."""
 
-    def __init__(self, policy: GaussianMlpPolicy, config: PPOConfig | None = None):
+    def __init__(self, policy: GaussianMlpPolicy, config: PPOConfig | None = None,
+                 amp: str = "off"):
         self.policy = policy
         self.config = config or PPOConfig()
+        self.precision = MixedPrecision(amp, policy.device)  # off on the CPU
         self.optimizer = torch.optim.Adam(
             policy.parameters(), lr=self.config.learning_rate, eps=self.config.adam_eps
         )
@@ -86,12 +92,13 @@ class PPO:
         cfg = self.config
         policy = self.policy
         scaler = self.return_scaler if cfg.reward_scale == "return_std" else None
+        device = policy.device
         advantages, returns, obs, actions, old_log_probs = prepare_batch(
-            batch, cfg.gamma, cfg.gae_lambda, scaler
+            batch, cfg.gamma, cfg.gae_lambda, scaler, device
         )
-        old_values = torch.from_numpy(flatten_steps(batch.values)).float()
-        adv = torch.from_numpy(flatten_steps(advantages))
-        ret = torch.from_numpy(flatten_steps(returns))
+        old_values = to_device(flatten_steps(batch.values), device, torch.float32)
+        adv = to_device(flatten_steps(advantages), device)
+        ret = to_device(flatten_steps(returns), device)
         with torch.no_grad():
             old_dist = policy.distribution(obs)
             old_mean, old_std = old_dist.mean.clone(), old_dist.stddev.clone()
@@ -103,10 +110,13 @@ class PPO:
         epochs_run = 0
         stop = False
         for _epoch in range(cfg.n_epochs):
-            perm = torch.randperm(n, generator=self.generator)
+            # Drawn on the CPU (the generator's device), so every device shuffles alike.
+            perm = torch.randperm(n, generator=self.generator).to(device)
             for start in range(0, n, cfg.minibatch_size):
                 idx = perm[start : start + cfg.minibatch_size]
-                log_probs, entropy, values = policy.evaluate(obs[idx], actions[idx])
+                with self.precision.autocast():
+                    log_probs, entropy, values = policy.evaluate(obs[idx], actions[idx])
+                log_probs, entropy, values = log_probs.float(), entropy.float(), values.float()
                 log_ratio = log_probs - old_log_probs[idx]
                 ratio = log_ratio.exp()
                 with torch.no_grad():
@@ -134,9 +144,10 @@ class PPO:
 
                 loss = policy_loss - cfg.ent_coef * entropy.mean() + cfg.vf_coef * value_loss
                 self.optimizer.zero_grad()
-                loss.backward()
+                self.precision.backward(loss)
+                self.precision.unscale(self.optimizer)
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
-                self.optimizer.step()
+                self.precision.step(self.optimizer)
 
                 sums["policy_loss"] += policy_loss.item()
                 sums["value_loss"] += value_loss.item()
@@ -183,6 +194,7 @@ class PPO:
             "return_scaler": self.return_scaler.state_dict(),
             "generator": self.generator.get_state(),
             "num_updates": self.num_updates,
+            "grad_scaler": self.precision.state_dict(),  # {} unless fp16 on CUDA
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -192,3 +204,4 @@ class PPO:
         self.return_scaler.load_state_dict(state["return_scaler"])
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])
+        self.precision.load_state_dict(state.get("grad_scaler"))

@@ -117,10 +117,12 @@ def default_preset(env_id: str, algo: str) -> RLPreset:
     raise ValueError(f"unknown algo {algo!r}; expected one of {ALGOS}")
 
 
-def make_learner(policy: Policy, config: LearnerConfig) -> Learner:
-    """The learner ``config`` is for, owning ``policy``."""
+def make_learner(policy: Policy, config: LearnerConfig, amp: str = "off") -> Learner:
+    """The learner ``config`` is for, owning ``policy`` and computing where it is (move it
+    first). ``amp``: mixed precision on CUDA for A2C and PPO ("off", "bf16", "fp16"); TRPO
+    computes in float32."""
     if isinstance(config, A2CConfig):
-        return A2C(policy, config)
+        return A2C(policy, config, amp=amp)
     if isinstance(config, PPOConfig | TRPOConfig):
         if not isinstance(policy, GaussianMlpPolicy):
             # Their KL terms are written for Gaussians; A2C takes any policy.
@@ -128,5 +130,6 @@ def make_learner(policy: Policy, config: LearnerConfig) -> Learner:
                 f"{type(config).__name__} needs a GaussianMlpPolicy (Box actions), got "
                 f"{type(policy).__name__}; use A2C for discrete actions"
             )
-        return PPO(policy, config) if isinstance(config, PPOConfig) else TRPO(policy, config)
+        return (PPO(policy, config, amp=amp) if isinstance(config, PPOConfig)
+                else TRPO(policy, config))
     raise TypeError(f"expected PPOConfig, TRPOConfig or A2CConfig, got {type(config).__name__}")

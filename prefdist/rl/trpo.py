@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch.nn.utils import parameters_to_vector
 
+from prefdist.core.devices import to_device
 from prefdist.rl.buffers import (
     RolloutBatch,
     check_return_settings,
@@ -123,11 +124,14 @@ class TRPO:
         cfg = self.config
         policy = self.policy
         scaler = self.return_scaler if cfg.reward_scale == "return_std" else None
+        # Computes where the policy is, always in float32: conjugate gradients on
+        # Hessian-vector products have no precision to spare.
+        device = policy.device
         advantages, returns, obs, actions, old_log_probs = prepare_batch(
-            batch, cfg.gamma, cfg.gae_lambda, scaler
+            batch, cfg.gamma, cfg.gae_lambda, scaler, device
         )
-        adv = torch.from_numpy(flatten_steps(advantages))
-        ret = torch.from_numpy(flatten_steps(returns))
+        adv = to_device(flatten_steps(advantages), device)
+        ret = to_device(flatten_steps(returns), device)
         if cfg.normalize_advantage and len(adv) > 1:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
 
@@ -217,7 +221,7 @@ class TRPO:
         n = obs.shape[0]
         last_epoch_loss = 0.0
         for _epoch in range(cfg.vf_epochs):
-            perm = torch.randperm(n, generator=self.generator)
+            perm = torch.randperm(n, generator=self.generator).to(obs.device)
             total, count = 0.0, 0
             for start in range(0, n, cfg.vf_minibatch_size):
                 idx = perm[start : start + cfg.vf_minibatch_size]
