@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from prefdist.core.devices import MixedPrecision, to_device
 from prefdist.core.types import validate_mu
 from prefdist.reward.model import RewardModel
 
@@ -323,12 +324,15 @@ class ComparisonDataset:
 
 
 class RewardFitter:
-    """Trains a :class:`RewardModel`'s members on a growing :class:`ComparisonDataset`."""
+    """Trains a :class:`RewardModel`'s members on a growing :class:`ComparisonDataset`, on
+    the model's device (each batch crosses there; ``amp`` "bf16" / "fp16": mixed precision
+    where that is CUDA)."""
 
     def __init__(self, model: RewardModel, config: FitConfig | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, amp: str = "off") -> None:
         self.model = model
         self.config = config or FitConfig()
+        self.precision = MixedPrecision(amp, model.device)  # off on the CPU
         self.data = ComparisonDataset(
             model.members, self.config.bootstrap, self.config.holdout_fraction,
             np.random.default_rng(seed),
@@ -366,12 +370,13 @@ class RewardFitter:
         ``comp`` is ``(members, b)`` indices when ``per_member``, else ``(b,)`` shared."""
         comp_np = np.asarray(comp)
         obs, acts, true_ret = self.data.pair_arrays(comp_np)
+        device = self.model.device
         ret = self.model.nets(
-            torch.as_tensor(obs), torch.as_tensor(acts), per_member=per_member
+            to_device(obs, device), to_device(acts, device), per_member=per_member
         ).sum(dim=-1)  # (members, b, 2)
-        mu = torch.as_tensor(self.data.mu[comp_np])  # (members, b, 2) or (b, 2)
+        mu = to_device(self.data.mu[comp_np], device)  # (members, b, 2) or (b, 2)
         if self.config.objective == "target":
-            target = torch.as_tensor(true_ret, dtype=torch.float32)
+            target = to_device(true_ret, device, torch.float32)
             if torch.isnan(target).any():
                 raise ValueError(
                     "the 'target' objective needs true segment returns, which only oracle "
@@ -405,15 +410,16 @@ class RewardFitter:
         weights[empty] = 1.0  # a member whose sample is empty trains on all (tiny data only)
         bs = self.config.batch_size
         steps = max(1, math.ceil(epochs * len(active) / bs))
-        l2 = torch.as_tensor(self.l2, dtype=torch.float32)
+        l2 = to_device(torch.as_tensor(self.l2, dtype=torch.float32), self.model.device)
         self.model.nets.train()
         for _ in range(steps):
             pick = torch.multinomial(weights, bs, replacement=True, generator=self.generator)
-            loss, _ = self._per_comparison_loss(active[pick.numpy()], per_member=True)
-            total = loss.mean(dim=1).sum() + (l2 * self.model.nets.l2_penalty()).sum()
+            with self.precision.autocast():
+                loss, _ = self._per_comparison_loss(active[pick.numpy()], per_member=True)
+                total = loss.mean(dim=1).sum() + (l2 * self.model.nets.l2_penalty()).sum()
             self.optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            self.optimizer.step()
+            self.precision.backward(total)
+            self.precision.step(self.optimizer)
         self.model.nets.eval()
         stats = self._evaluate_members(active)
         stats.steps, stats.seconds = steps, time.perf_counter() - start
@@ -435,8 +441,8 @@ class RewardFitter:
             sample = rng.choice(active, 2 * self.config.eval_max, replace=False)
         parts = [self._per_comparison_loss(sample[i:i + 256], per_member=False)
                  for i in range(0, len(sample), 256)]
-        loss = torch.cat([p[0] for p in parts], dim=1)  # (members, s)
-        correct = torch.cat([p[1] for p in parts], dim=1)
+        loss = torch.cat([p[0] for p in parts], dim=1).cpu()  # (members, s)
+        correct = torch.cat([p[1] for p in parts], dim=1).cpu()
         in_train = torch.as_tensor(self.data.weights[sample].T > 0)  # (members, s)
         for m in range(self.model.members):
             train_loss = _masked_mean(loss[m], in_train[m])
@@ -468,6 +474,7 @@ class RewardFitter:
             # nets' input statistics (always the most recently added ones).
             "pending_input_stats": len(self.data.new_obs),
             "data": self.data.state(),
+            "grad_scaler": self.precision.state_dict(),  # {} unless fp16 on CUDA
         }
 
     def load_state_dict(self, state: Mapping[str, Any],
@@ -499,7 +506,8 @@ class RewardFitter:
         self.data.new_obs = self.data.new_obs[len(seg_ids) - pending:]
         self.data.rng.bit_generator.state = state["rng"]
         self.l2 = np.asarray(state["l2"], dtype=np.float64).copy()
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(state["optimizer"])  # onto the model's device
+        self.precision.load_state_dict(state.get("grad_scaler"))
         self.generator.set_state(state["generator"])
         self.rounds = int(state["rounds"])
         self.skipped_incomparable = int(state.get("skipped_incomparable", 0))

@@ -3,6 +3,9 @@
 This is what env workers evaluate on every step and what the reward-model service publishes.
 It holds no training state (that is :class:`prefdist.reward.fitting.RewardFitter`'s), so a
 worker replica is just this object with weights loaded from a broadcast.
+
+The nets compute on ``device``; everything in and out is numpy (weights too), so a snapshot
+taken on a GPU loads into a replica on a CPU and the reverse.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from prefdist.core.devices import resolve_device, to_device
 from prefdist.reward.nets import RewardEnsembleNet, build_reward_nets
 
 
@@ -36,18 +40,24 @@ class RewardNetSpec:
 
 
 class RewardModel:
-    """r̂(o, a) = mean over members of ``target_std * (raw_m - mean_m) / std_m``."""
+    """r̂(o, a) = mean over members of ``target_std * (raw_m - mean_m) / std_m``, computed
+    on ``device`` (a device setting such as "cuda", or a ``torch.device``)."""
 
-    def __init__(self, spec: RewardNetSpec, seed: int | None = None) -> None:
+    def __init__(self, spec: RewardNetSpec, seed: int | None = None,
+                 device: str | torch.device = "cpu") -> None:
         if spec.target_std <= 0:
             raise ValueError(f"target_std must be positive, got {spec.target_std}")
         self.spec = spec
+        self.device = resolve_device(device, "reward_device")
         if seed is not None:
             torch.manual_seed(seed)
+        # Initialised on the CPU from the seed, then moved: the same nets on every device.
         self.nets: RewardEnsembleNet = build_reward_nets(
             spec.obs_space, spec.act_space, spec.kind, spec.members, spec.dropout,
             spec.use_actions,
         )
+        if self.device.type != "cpu":
+            self.nets.to(self.device)
         self.nets.eval()
         self.norm_mean = np.zeros(spec.members)
         self.norm_var = np.ones(spec.members)
@@ -62,13 +72,16 @@ class RewardModel:
     # -- evaluation ---------------------------------------------------------------------------
     @torch.no_grad()
     def raw_rewards(self, obs: np.ndarray, acts: np.ndarray, chunk: int = 65_536) -> np.ndarray:
-        """Un-normalised per-member rewards ``(members, *lead)`` in eval mode."""
+        """Un-normalised per-member rewards ``(members, *lead)`` in eval mode (numpy, on the
+        CPU, wherever the nets compute: chunks of the inputs cross to the device in turn)."""
         obs_t, acts_t = torch.as_tensor(np.asarray(obs)), torch.as_tensor(np.asarray(acts))
         lead = self.nets.inputs.lead_shape(obs_t, acts_t)
         flat_obs = obs_t.reshape(-1, *obs_t.shape[len(lead) :])
         flat_acts = acts_t.reshape(-1, *acts_t.shape[len(lead) :])
+        device = self.device
         outs = [
-            self.nets(flat_obs[i : i + chunk], flat_acts[i : i + chunk])
+            self.nets(to_device(flat_obs[i : i + chunk], device),
+                      to_device(flat_acts[i : i + chunk], device)).cpu()
             for i in range(0, len(flat_obs), chunk)
         ]
         return torch.cat(outs, dim=1).reshape(self.members, *lead).numpy()
@@ -129,7 +142,8 @@ class RewardModel:
         }
 
     def set_weights(self, weights: Mapping[str, Any]) -> bool:
-        """Load a snapshot unless it is older than what we have; returns whether it loaded."""
+        """Load a snapshot unless it is older than what we have; returns whether it loaded.
+        Its numpy arrays are copied to this model's device."""
         if int(weights["version"]) < self.version:
             return False
         state = {k: torch.as_tensor(v) for k, v in weights["nets"].items()}

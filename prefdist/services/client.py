@@ -27,6 +27,7 @@ import grpc
 import gymnasium as gym
 import numpy as np
 
+from prefdist.core.devices import resolve_device
 from prefdist.reward.model import RewardModel, RewardNetSpec
 from prefdist.services.auth import metadata
 from prefdist.services.convert import numpy_to_tensor, space_from_proto, tensor_to_numpy
@@ -116,16 +117,19 @@ class RewardModelClient:
 
     ``timeout`` bounds each unary call; the weight stream has none. ``backoff`` is the first
     and the largest wait between reconnection attempts of :meth:`follow`, which doubles
-    after each failure and starts again after a snapshot arrives."""
+    after each failure and starts again after a snapshot arrives. ``device`` is where the
+    local replica computes (a device setting: "cpu", "auto", "cuda", "cuda:N")."""
 
     def __init__(self, target: str, token: str, tls_ca: str | None = None,
-                 timeout: float = 10.0, *, backoff: tuple[float, float] = (0.5, 10.0)) -> None:
+                 timeout: float = 10.0, *, backoff: tuple[float, float] = (0.5, 10.0),
+                 device: str = "cpu") -> None:
         if not 0 < backoff[0] <= backoff[1]:
             raise ValueError(f"backoff must be (first, largest) with 0 < first <= largest, "
                              f"got {backoff}")
         self.target = target
         self.timeout = timeout
         self.backoff = backoff
+        self.device = resolve_device(device, "device")  # fails here, not on the stream
         self._channel = open_channel(target, tls_ca)
         self._stub = pb_grpc.RewardModelServiceStub(self._channel)
         self._metadata = metadata(token)
@@ -324,7 +328,7 @@ class RewardModelClient:
     def _load(self, weights: dict[str, Any]) -> None:
         spec = self._spec_for(weights)
         self._spec = spec
-        model = build_replica(spec, weights)
+        model = build_replica(spec, weights, self.device)
         with self._changed:
             if model.version > self.version:
                 self._replica = model

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from prefdist.core.devices import resolve_device
 from prefdist.reward.model import RewardModel, RewardNetSpec
 from prefdist.reward.nets import MlpRewardEnsemble
 from prefdist.services.auth import TokenTable, requires
@@ -105,8 +106,10 @@ def deserialise_weights(data: bytes) -> dict[str, Any]:
     return loaded
 
 
-def build_replica(spec: RewardNetSpec, weights: Mapping[str, Any]) -> RewardModel:
-    """A new RewardModel holding ``weights``.
+def build_replica(spec: RewardNetSpec, weights: Mapping[str, Any],
+                  device: str | torch.device = "cpu") -> RewardModel:
+    """A new RewardModel holding ``weights``, computing on ``device`` (a device setting;
+    the service's replicas answer PredictRewards on the CPU).
 
     The nets are built on the meta device and then given storage: random initialisation
     would draw from torch's global generator, and a replica built on a service or client
@@ -115,7 +118,8 @@ def build_replica(spec: RewardNetSpec, weights: Mapping[str, Any]) -> RewardMode
     """
     with torch.device("meta"):
         model = RewardModel(spec)
-    model.nets.to_empty(device="cpu")
+    model.device = resolve_device(device, "device")
+    model.nets.to_empty(device=model.device)
     try:
         model.set_weights(weights)
     except (RuntimeError, KeyError, TypeError) as e:
