@@ -23,7 +23,7 @@ from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.registry import RLPreset
 from prefdist.runtime.config import RunConfig, rl_preset_for
-from prefdist.runtime.placement import Kind, LocalPlacement, Placement, RayPlacement
+from prefdist.runtime.placement import Devices, Kind, LocalPlacement, Placement, RayPlacement
 from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
@@ -84,7 +84,10 @@ class Roles:
 
 def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Placement,
                 run_dir: RunDir, resumed: dict[str, Any] | None,
-                notice: Callable[[str], None]) -> Roles:
+                notice: Callable[[str], None], devices: Devices | None = None) -> Roles:
+    """Every role of the run, on ``devices`` (the placement's :meth:`Placement.place_devices`;
+    None: all on the CPU)."""
+    devices = devices or Devices()
     probe = make_env(task)
     obs_space, act_space = probe.observation_space, probe.action_space
     probe.close()
@@ -94,9 +97,11 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     # Resumed workers get fresh env and action-noise streams rather than replaying the ones
     # the run started with (still a function of the seed and the checkpoint).
     worker_seed = config.seed if resumed is None else config.seed + 7919 * int(resumed["update"])
-    workers = [placement.spawn(Kind.WORKER, EnvWorker, task, rl, spec, worker_seed, i)
+    workers = [placement.spawn(Kind.WORKER, EnvWorker, task, rl, spec, worker_seed, i,
+                               devices.worker)
                for i in range(config.workers)]
-    learner = placement.spawn(Kind.LEARNER, LearnerRole, obs_space, act_space, rl, config.seed)
+    learner = placement.spawn(Kind.LEARNER, LearnerRole, obs_space, act_space, rl, config.seed,
+                              devices.learner, config.amp)
     reward, schedule = None, None
     if spec is not None:
         schedule = label_schedule(config, task)
@@ -104,7 +109,7 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
             fit=FitConfig(max_labels=task.label_window),
             buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
             selection=config.selection, lease_seconds=config.lease_seconds,
-            labels_per_query=config.labels_per_query)
+            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp)
         oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
         reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
                                  str(run_dir.labels), config.seed, oracle)

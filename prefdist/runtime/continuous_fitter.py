@@ -42,9 +42,9 @@ class ContinuousFitter:
     """Fits ``model`` on the labels in ``store`` as they arrive (see the module docstring)."""
 
     def __init__(self, model: RewardModel, config: FitConfig, store: LabelStore, seed: int,
-                 recent_steps: RecentSteps, norm_steps: int) -> None:
+                 recent_steps: RecentSteps, norm_steps: int, amp: str = "off") -> None:
         self.model = model
-        self.fitter = RewardFitter(model, config, seed=seed)
+        self.fitter = RewardFitter(model, config, seed=seed, amp=amp)
         self.store = store
         self.recent_steps = recent_steps
         self.norm_steps = norm_steps

@@ -178,4 +178,7 @@ def run_summary(config: RunConfig, task: str, placement: str, workers: WorkerGro
         # Where the learner and reward model ran: the driver's node (the head).
         "role_nodes": {"driver": current_node(), **{
             name: who["node"] for name, who in identities.items()}},
+        # And the devices they, and the env workers, computed on.
+        "role_devices": {name: who.get("device", "cpu") for name, who in identities.items()},
+        "worker_devices": sorted({str(w.get("device", "cpu")) for w in workers.identities}),
     }

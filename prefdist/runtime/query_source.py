@@ -41,6 +41,10 @@ class RewardRoleConfig:
     # (more than 1 for agreement statistics).
     lease_seconds: float = 60.0
     labels_per_query: int = 1
+    # Where the ensemble fits, selects and predicts (a device setting, resolved in the
+    # role's process), and mixed precision for the fit there ("off", "bf16", "fp16").
+    device: str = "cpu"
+    amp: str = "off"
 
 
 class QuerySource:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from prefdist.core.calls import Handle
+from prefdist.core.devices import to_cpu
 from prefdist.core.types import Segment
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import LabelStore
@@ -40,7 +41,8 @@ __all__ = ["OracleLabeler", "RewardModelRole", "RewardRoleConfig"]
 
 class RewardModelRole(RoleIdentity):
     """Fits the ensemble on labels as they arrive, selects queries, publishes r̂; with an
-    ``oracle``, also the run's in-process label source."""
+    ``oracle``, also the run's in-process label source. The ensemble computes on
+    ``config.device``; its published weights and checkpointed state are device-free."""
 
     def __init__(self, spec: RewardNetSpec, config: RewardRoleConfig, schedule: LabelSchedule,
                  store_path: str, seed: int, oracle: SyntheticOracle | None = None) -> None:
@@ -49,10 +51,11 @@ class RewardModelRole(RoleIdentity):
         torch.set_num_threads(1)
         self.spec = spec
         self.store = LabelStore(store_path)
-        model = RewardModel(spec, seed=seed)
+        model = RewardModel(spec, seed=seed, device=config.device)
+        self.device = model.device
         self.fitting = ContinuousFitter(model, config.fit, self.store, seed,
                                         recent_steps=self._recent_steps,
-                                        norm_steps=config.norm_steps)
+                                        norm_steps=config.norm_steps, amp=config.amp)
         self.queries = QuerySource(config, schedule, self.store, seed,
                                    on_label=self.fitting.on_label)
         self.oracle = OracleLabeler(self.queries.queue, oracle, self.store) if oracle else None
@@ -165,8 +168,9 @@ class RewardModelRole(RoleIdentity):
     def state_dict(self) -> dict[str, Any]:
         """For a checkpoint: the fitter's state (model, fitter, label seqs, last fit), the
         query source's (offered, pending, asked, selection RNG) and the oracle's RNG.
-        Segments are not copied: every labeled or offered segment is durable in the store."""
-        fitting = self.fitting.state_dict()
+        Segments are not copied: every labeled or offered segment is durable in the store.
+        Tensors are on the CPU whatever the device, so the state loads anywhere."""
+        fitting = to_cpu(self.fitting.state_dict())
         queries = self.queries.state_dict()
         return {"model": fitting["model"], "fitter": fitting["fitter"],
                 "label_seqs": fitting["label_seqs"], "offered": queries["offered"],

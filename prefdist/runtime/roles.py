@@ -5,6 +5,11 @@ Each role is a plain class with one job. Placement (one process here; Ray actors
 mode) is decided where the roles are wired together, never inside them. What crosses between
 roles is numpy data and weight snapshots carrying a version, so the same objects can be
 shipped by Ray unchanged; receivers ignore snapshots older than what they hold.
+
+Each role computes on the device it is given (a device setting, resolved in its own
+process: :func:`prefdist.core.devices.resolve_device`); what it hands out is device-free
+(numpy, or CPU tensors in a state dict), so a snapshot from a learner on a GPU loads into a
+worker on a CPU and the reverse.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from prefdist.core.devices import resolve_device, to_cpu
 from prefdist.core.types import Segment
 from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import TaskSpec, make_env
@@ -56,15 +62,17 @@ class Rollout:
 
 
 class EnvWorker:
-    """Vectorised envs, a policy replica and (unless on the true reward) an r̂ replica."""
+    """Vectorised envs, a policy replica and (unless on the true reward) an r̂ replica, both
+    computing on ``device`` (the run's ``worker_device``; the CPU by default)."""
 
     def __init__(self, task: TaskSpec, rl: RLPreset, reward_spec: RewardNetSpec | None,
-                 seed: int, worker_index: int = 0) -> None:
+                 seed: int, worker_index: int = 0, device: str = "cpu") -> None:
         import os
 
         import torch
 
         torch.set_num_threads(1)
+        self.device = resolve_device(device, "worker_device")
         self.worker_index = worker_index
         self.node = current_node()
         self.host = os.uname().nodename
@@ -73,8 +81,9 @@ class EnvWorker:
         self.envs = [make_env(task, seed=base + i) for i in range(rl.n_envs)]
         space_env = self.envs[0]
         self.policy = make_policy(space_env.observation_space, space_env.action_space,
-                                  rl.hidden_sizes, rl.log_std_init, seed=seed)
-        self.reward = RewardModel(reward_spec, seed=seed) if reward_spec is not None else None
+                                  rl.hidden_sizes, rl.log_std_init, seed=seed).to(self.device)
+        self.reward = (RewardModel(reward_spec, seed=seed, device=self.device)
+                       if reward_spec is not None else None)
         self._reward_seconds = 0.0  # r̂ inference time of the current rollout
         source: RewardSource = (
             TrueReward() if self.reward is None else ModelReward(self._timed_predict)
@@ -110,7 +119,7 @@ class EnvWorker:
     def identity(self) -> dict[str, Any]:
         """Where this worker runs (for placement checks and logs)."""
         return {"worker": self.worker_index, "node": self.node, "host": self.host,
-                "pid": self.pid}
+                "pid": self.pid, "device": str(self.device)}
 
     def sync_and_rollout(self, policy_weights: Mapping[str, Any],
                          reward_weights: Mapping[str, Any] | None) -> Rollout:
@@ -146,32 +155,43 @@ class EnvWorker:
 
 
 class RoleIdentity:
+    device: Any = "cpu"
+
     def identity(self) -> dict[str, Any]:
-        """Where this role runs: node (Ray node id, or the host name in one process), pid."""
-        return {"node": current_node(), "pid": os.getpid()}
+        """Where this role runs: node (Ray node id, or the host name in one process), pid,
+        and the device it computes on."""
+        return {"node": current_node(), "pid": os.getpid(), "device": str(self.device)}
 
 
 class LearnerRole(RoleIdentity):
-    """Owns the policy and its optimiser; every update bumps the weights' version."""
+    """Owns the policy and its optimiser, on ``device`` (the run's ``learner_device``, with
+    mixed precision ``amp`` where that is CUDA); every update bumps the weights' version."""
 
     def __init__(self, observation_space: Any, action_space: Any, rl: RLPreset,
-                 seed: int) -> None:
+                 seed: int, device: str = "cpu", amp: str = "off") -> None:
         from dataclasses import replace
 
+        self.device = resolve_device(device, "learner_device")
+        # Built on the CPU from the seed, then moved: the same initial weights everywhere.
         self.policy = make_policy(observation_space, action_space, rl.hidden_sizes,
-                                  rl.log_std_init, seed=seed)
-        self.learner: Learner = make_learner(self.policy, replace(rl.learner, seed=seed))
+                                  rl.log_std_init, seed=seed).to(self.device)
+        self.learner: Learner = make_learner(self.policy, replace(rl.learner, seed=seed),
+                                             amp=amp)
 
     def update(self, batch: RolloutBatch) -> dict[str, float]:
         return self.learner.update(batch)
 
     def weights(self) -> dict[str, Any]:
+        """The policy's weights as numpy, with their version (device-free)."""
         return self.policy.get_weights()
 
     def state_dict(self) -> dict[str, Any]:
         """For a checkpoint: policy (with its observation normaliser and version), optimiser,
-        return scaler, minibatch RNG and update count. A copy, so later updates leave it be."""
-        return copy.deepcopy(self.learner.state_dict())
+        return scaler, minibatch RNG and update count, as CPU tensors whatever the device. A
+        copy, so later updates leave it be."""
+        return copy.deepcopy(to_cpu(self.learner.state_dict()))
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`, from a checkpoint written on any device: the policy
+        and the optimiser's state move to this role's device."""
         self.learner.load_state_dict(dict(state))

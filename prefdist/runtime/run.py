@@ -158,7 +158,7 @@ class Run:
     def _run(self, placement: Placement) -> dict[str, Any]:
         cfg, resumed = self.config, self.resume_from
         roles = self.roles = build_roles(cfg, self.task, self.rl, placement, self.dir, resumed,
-                                         self.notice)
+                                         self.notice, self.devices)
         learner, reward = roles.learner, roles.reward
         # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
         # prepare_resume did for metrics.jsonl.
