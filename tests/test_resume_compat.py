@@ -28,8 +28,11 @@ EXPECTED = {"env_steps": 6144, "labels": 30, "true_return_final": -1183.03014417
 def test_run_dir_from_before_the_redesign_resumes_with_the_same_figures(
         tmp_path: Path) -> None:
     run_dir = shutil.copytree(FIXTURE, tmp_path / "run")
+    # The figures are the CPU's: on a machine with a GPU, "auto" (the devices' default, which
+    # the old run's settings get) would compute elsewhere, within float tolerance only.
     assert main(["train", "--resume", str(run_dir), "--set", "steps=6144",
-                 "--set", "labels=30"]) == 0
+                 "--set", "labels=30", "--set", "learner_device=cpu",
+                 "--set", "reward_device=cpu"]) == 0
     summary = json.loads((run_dir / "summary.json").read_text())
     for key, value in EXPECTED.items():
         assert summary[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
@@ -37,4 +40,5 @@ def test_run_dir_from_before_the_redesign_resumes_with_the_same_figures(
     assert [r["update"] for r in rows] == [1, 2, 3, 4, 5, 6]
     # The labels the old run stored are all still there, and 10 more were added.
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["resumes"][-1]["changes"] == {"steps": 6144, "labels": 30}
+    assert config["resumes"][-1]["changes"] == {"steps": 6144, "labels": 30,
+                                                "learner_device": "cpu", "reward_device": "cpu"}

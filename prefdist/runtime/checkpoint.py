@@ -25,6 +25,10 @@ the checkpoint, so no acknowledged label is lost whenever the run died.
 
 Loading uses ``torch.load(weights_only=True)`` with numpy arrays allowed, so opening a
 checkpoint never runs code from the file.
+
+A checkpoint carries no device: every tensor is written from the CPU and read onto the CPU,
+and each role moves what it loads to its own device (``load_state_dict``), so a run started
+on a GPU resumes on a CPU-only machine and the reverse.
 """
 
 from __future__ import annotations
@@ -40,6 +44,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from prefdist.core.devices import to_cpu
 
 FORMAT = 1
 _TMP_SUFFIX = ".tmp"
@@ -85,10 +91,12 @@ def atomic_write_bytes(path: Path, write: Any) -> None:
 
 
 def save_checkpoint(path: Path, state: Mapping[str, Any]) -> None:
-    """Write ``state`` (a dict of the layout above) atomically to ``path``."""
+    """Write ``state`` (a dict of the layout above) atomically to ``path``, every tensor in
+    it on the CPU."""
     if state.get("format") != FORMAT:
         raise ValueError(f"checkpoint state must carry format {FORMAT}")
-    atomic_write_bytes(Path(path), lambda f: torch.save(dict(state), f))
+    cpu_state = to_cpu(dict(state))
+    atomic_write_bytes(Path(path), lambda f: torch.save(cpu_state, f))
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
