@@ -5,6 +5,7 @@ disk; good input trains (here with three env workers in one process)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -105,6 +106,17 @@ def test_more_workers_than_the_cluster_has_cpus_is_refused(tmp_path: Path) -> No
                       "--set", "workers=64", cwd=tmp_path)
     assert_refused(result, "64 env workers x 1 CPU need 64 CPUs but the Ray cluster has",
                    "--set workers=N")
+    assert not run_dir.exists()
+
+
+@pytest.mark.skipif(bool(shutil.which("nvidia-smi")), reason="Ray would find this machine's GPUs")
+def test_cuda_on_a_ray_cluster_without_gpus_is_refused(tmp_path: Path) -> None:
+    # A private Ray with this machine's resources: no GPU.
+    run_dir = tmp_path / "run"
+    result = prefdist("train", "pendulum", "--run-dir", str(run_dir), "--set", "placement=ray",
+                      "--set", "learner_device=cuda", cwd=tmp_path)
+    assert_refused(result, "learner_device=cuda needs 0.5 GPU on a node of the Ray cluster, "
+                   "but it has 0: add a GPU node", "or set learner_device=cpu")
     assert not run_dir.exists()
 
 

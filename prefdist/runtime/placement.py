@@ -258,9 +258,14 @@ class RayPlacement:
     Render workers are spread too; with a GPU share they land on GPU nodes. The learner and
     the reward model (which holds the label store and serves the gRPC services) are pinned
     to the driver's node, where the run directory is: with ``ray job submit`` or a driver
-    started on the head, the head node. ``address`` is None (start a local Ray), "auto",
-    HOST:PORT or ray://...; where Ray is already initialised in this process, the placement
-    joins that session whatever ``address`` says, and leaves it up at :meth:`shutdown`."""
+    started on the head, the head node. Computing on CUDA (:meth:`place_devices`), each asks
+    for ``role_gpus`` of a GPU: the reward model's must be on the driver's node, the learner
+    prefers the driver's node and otherwise goes to a GPU node. Env workers ask for
+    ``worker_gpus`` each (none by default: Ray then hides the GPUs from them).
+
+    ``address`` is None (start a local Ray), "auto", HOST:PORT or ray://...; where Ray is
+    already initialised in this process, the placement joins that session whatever
+    ``address`` says, and leaves it up at :meth:`shutdown`."""
 
     name = "ray"
 
