@@ -99,14 +99,16 @@ def seeded_batch(obs_space: gym.Space, act_space: gym.Space, n_envs: int, n_step
         last_values=rng.normal(size=n_envs).astype(np.float32))
 
 
-def learner_updates(algo: str, device: str, updates: int = 2
+def learner_updates(algo: str, device: str, updates: int = 2, amp: str = "off"
                     ) -> tuple[list[dict[str, float]], dict[str, Any]]:
     obs_space, act_space, config, n_envs, n_steps = LEARNERS[algo]
     batch = seeded_batch(obs_space, act_space, n_envs, n_steps)
     policy = make_policy(obs_space, act_space, seed=0).to(device)
-    learner = make_learner(policy, config)
+    learner = make_learner(policy, config, amp=amp)
     stats = [learner.update(batch) for _ in range(updates)]
-    return stats, policy.get_weights()
+    weights = policy.get_weights()
+    weights["grad_scaler"] = learner.state_dict().get("grad_scaler", {})
+    return stats, weights
 
 
 @pytest.mark.parametrize("algo", sorted(LEARNERS))
@@ -151,11 +153,11 @@ def segments(spec: RewardNetSpec, n: int = 6, steps: int = 5) -> list[tuple[np.n
     return out
 
 
-def fit_and_predict(kind: str, device: str) -> tuple[dict[str, Any], np.ndarray,
-                                                     dict[str, Any]]:
+def fit_and_predict(kind: str, device: str, amp: str = "off"
+                    ) -> tuple[dict[str, Any], np.ndarray, dict[str, Any]]:
     spec = REWARD_SPECS[kind]
     model = RewardModel(spec, seed=3, device=device)
-    fitter = RewardFitter(model, FitConfig(batch_size=8), seed=3)
+    fitter = RewardFitter(model, FitConfig(batch_size=8), seed=3, amp=amp)
     segs = segments(spec)
     for i, (obs, acts) in enumerate(segs):
         fitter.add_segment(f"s{i}", obs, acts)
@@ -182,6 +184,36 @@ def test_a_reward_fit_round_and_predict_on_each_device_agree_with_the_cpu(
     assert_close(predicted, cpu_predicted, devices, "r̂", rtol=1e-3, atol=1e-4)
     for name, value in cpu_weights["nets"].items():
         assert_close(weights["nets"][name], value, devices, name, atol=1e-4)
+
+
+# -- mixed precision --------------------------------------------------------------------------
+@pytest.mark.parametrize("amp", ["bf16", "fp16"])
+@pytest.mark.parametrize("algo", ["a2c-cnn", "ppo"])
+def test_mixed_precision_updates_are_float32_on_the_cpu_and_close_on_cuda(
+        devices: str, algo: str, amp: str) -> None:
+    stats, weights = learner_updates(algo, devices, amp=amp)
+    full_stats, full = learner_updates(algo, devices)  # amp off, same device
+    if devices == "cpu":  # a no-op: exactly the float32 update
+        assert weights["grad_scaler"] == {}
+    else:
+        assert bool(weights["grad_scaler"]) == (amp == "fp16")  # fp16's loss scale is kept
+    tolerance = {"rtol": 5e-2, "atol": 5e-3} if devices != "cpu" else {}
+    for name, value in full["state"].items():
+        assert_close(weights["state"][name], value, devices, f"{amp} {name}", **tolerance)
+    for mine, theirs in zip(stats, full_stats, strict=True):
+        for key in ("policy_loss", "value_loss", "entropy"):
+            assert np.isfinite(mine[key])
+            assert_close(mine[key], theirs[key], devices, f"{amp} {key}", rtol=5e-2, atol=5e-2)
+
+
+@pytest.mark.parametrize("amp", ["bf16", "fp16"])
+def test_a_mixed_precision_reward_fit_is_float32_on_the_cpu_and_close_on_cuda(
+        devices: str, amp: str) -> None:
+    figures, predicted, _ = fit_and_predict("cnn", devices, amp=amp)
+    full_figures, full_predicted, _ = fit_and_predict("cnn", devices)
+    for key, value in full_figures.items():
+        assert_close(figures[key], value, devices, key, rtol=5e-2, atol=5e-3)
+    assert_close(predicted, full_predicted, devices, "r̂", rtol=5e-2, atol=5e-3)
 
 
 # -- weights from one device to a worker on another ------------------------------------------

@@ -57,12 +57,10 @@ def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
                          initial_fraction=config.initial_fraction)
 
 
-def fit_duty_cycle(task: TaskSpec) -> float:
+def fit_duty_cycle(task: TaskSpec, reward_device: str = "cpu") -> float:
     """The share of wall time the continuous fitter may fit: the task's, or half where a
-    GPU does the fitting's work."""
-    import torch
-
-    return 0.5 if torch.cuda.is_available() else task.fit_duty_cycle
+    GPU does the fitting's work (``reward_device``, as the placement put it)."""
+    return 0.5 if reward_device.startswith("cuda") else task.fit_duty_cycle
 
 
 @dataclass

@@ -193,7 +193,8 @@ class Run:
                 self._pretrain(roles, policy)
                 checkpoint(policy)
             elif reward is not None and cfg.fit_rounds_per_update == 0:
-                reward.ask(RewardModelRole.start_fitting, fit_duty_cycle(self.task))
+                reward.ask(RewardModelRole.start_fitting,
+                           fit_duty_cycle(self.task, self._reward_device))
             first_steps, saved_update = steps, update
             rl_start = time.perf_counter()
             rates: deque[float] = deque(maxlen=max(1, int(RATE_WINDOW_STEPS // max(
@@ -246,6 +247,10 @@ class Run:
         finally:
             metrics.close()
             roles.close()
+
+    @property
+    def _reward_device(self) -> str:
+        return self.devices.reward if self.devices is not None else "cpu"
 
     def _linger(self, seconds: float) -> None:
         """Keep serving the finished run ``seconds`` (-1: until SIGTERM or Ctrl-C)."""
@@ -308,7 +313,8 @@ class Run:
                 time.sleep(0.5)
             reward.ask(RewardModelRole.ingest, [], 0, epochs, cfg.fit_epochs_per_round)
         if cfg.fit_rounds_per_update == 0:
-            reward.ask(RewardModelRole.start_fitting, fit_duty_cycle(self.task))
+            reward.ask(RewardModelRole.start_fitting,
+                       fit_duty_cycle(self.task, self._reward_device))
 
     def _restore(self, roles: Roles) -> None:
         """Load the checkpoint into the freshly built roles. After building them: building
