@@ -3,14 +3,17 @@
 #
 #   docker build -f deploy/Dockerfile -t prefdist:0.1.0 .
 #
-# torch comes from PyPI by default (its Linux x86-64 wheel is the CUDA build, which also runs
+# torch comes from PyPI by default (its Linux x86-64 wheel is a CUDA build, which also runs
 # on CPU-only nodes). For another build, name one of PyTorch's own indexes:
 #
 #   docker build -f deploy/Dockerfile --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cpu -t prefdist:0.1.0 .
 #   docker build -f deploy/Dockerfile --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu126 -t prefdist:0.1.0 .
 #
-# (the first is CPU only and much smaller; for the second, pick a CUDA version that torch
-# 2.13.0 is built for and that the nodes' NVIDIA driver supports).
+# The first is CPU only and much smaller, for clusters without GPUs. The second is the CUDA
+# image for GPU nodes (the learner and the reward model compute on CUDA where a node has a
+# GPU, see deploy/README.md): pick a CUDA version that torch 2.13.0 is built for and that
+# the nodes' NVIDIA driver supports. deploy/check_torch.py fails the build if torch is not
+# the build the index is for (a CUDA index that gave a CPU-only torch, or the reverse).
 #
 # The versions here are checked by tests/test_deploy.py: Python within pyproject.toml's
 # requires-python, torch as in the README, Ray as installed where the tests run (the
@@ -50,9 +53,12 @@ ENV NVIDIA_VISIBLE_DEVICES=all \
 # otherwise. With MUJOCO_GL=osmesa (e.g. `docker run -e MUJOCO_GL=osmesa`), OSMesa is used.
 ENV MUJOCO_GL=egl
 
-# torch first, from the chosen index, so that installing prefdist finds it satisfied.
+# torch first, from the chosen index, so that installing prefdist finds it satisfied; then
+# the check that it is the CPU or CUDA build asked for (it prints which).
 ARG TORCH_INDEX=
-RUN pip install ${TORCH_INDEX:+--index-url "$TORCH_INDEX"} torch==2.13.0
+COPY deploy/check_torch.py /tmp/check_torch.py
+RUN pip install ${TORCH_INDEX:+--index-url "$TORCH_INDEX"} torch==2.13.0 \
+    && python /tmp/check_torch.py 2.13.0
 
 # prefdist's dependencies (read from pyproject.toml) in a layer of their own, so that a code
 # change rebuilds only the layers below; Ray with the "default" extra for the dashboard and

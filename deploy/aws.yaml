@@ -5,8 +5,10 @@
 #
 # The head node runs the run's driver (`ray job submit` puts it there) and what is pinned to
 # it: the learner, the reward model with the label store, the run directory and the gRPC
-# labeling services. It has a GPU, where render workers draw clips (EGL) by default. CPU
-# workers step the envs; GPU workers come up only for render workers the head cannot hold.
+# labeling services. It has a GPU, which the learner and the reward model compute on (half
+# each, their default learner_device/reward_device "auto" and role_gpus 0.5). CPU workers
+# step the envs; GPU workers are for what asks for a GPU beyond the head's: render workers
+# (render_gpus), env workers with worker_gpus, a learner when the head's GPU is taken.
 cluster_name: prefdist
 
 # Worker nodes at most, of all types together.
@@ -45,11 +47,12 @@ auth:
 
 available_node_types:
   head:
-    # g5.2xlarge: 8 vCPUs, 32 GiB, one NVIDIA A10G. Ray finds the GPU and the CPUs from the
-    # instance type; of the CPUs, it offers Ray tasks 4, so that env and render workers
+    # g5.2xlarge: 8 vCPUs, 32 GiB, one NVIDIA A10G (24 GB), which the learner and the reward
+    # model share. Of the CPUs, Ray offers its tasks 4, so that env and render workers
     # placed here leave the rest to the driver, the learner and the reward model (which take
-    # no Ray CPUs of their own).
-    resources: {"CPU": 4}
+    # no Ray CPUs of their own). Ray would find the GPU from the instance type; it is named
+    # here so that a run can count on it (a run refuses CUDA roles the cluster cannot hold).
+    resources: {"CPU": 4, "GPU": 1}
     node_config:
       InstanceType: g5.2xlarge
       # No ImageId: Ray's default Deep Learning AMI (Ubuntu, with Docker and the NVIDIA
@@ -79,11 +82,15 @@ available_node_types:
       #   MarketType: spot
 
   gpu_worker:
-    # Render workers that ask for a GPU share (--set render_gpus=...) beyond the head's GPU.
+    # What asks for a GPU beyond the head's: render workers (--set render_gpus=0.25), env
+    # workers computing their rollouts on a GPU (--set worker_gpus=0.25 --set
+    # worker_device=cuda), or a learner. A run counts only the GPUs of nodes that are up
+    # when it starts: raise min_workers (and `ray up` again) before such a run.
     min_workers: 0
     max_workers: 2
-    # g5.xlarge: 4 vCPUs, 16 GiB, one NVIDIA A10G; found from the instance type.
-    resources: {}
+    # g5.xlarge: 4 vCPUs, 16 GiB, one NVIDIA A10G; CPUs and memory found from the instance
+    # type. (g4dn.xlarge, one T4, is cheaper; it has no bfloat16: use amp=fp16 there.)
+    resources: {"GPU": 1}
     node_config:
       InstanceType: g5.xlarge
       BlockDeviceMappings:

@@ -8,8 +8,9 @@
 # run `ray` from; tests/test_deploy.py checks this file against that Ray's schema.
 #
 # The head runs the run's driver and what is pinned to it (learner, reward model, label
-# store, run directory, gRPC labeling services): make it the machine with the GPU, where
-# render workers draw clips. Each worker machine joins with all its CPUs and GPUs.
+# store, run directory, gRPC labeling services): make it the machine with the GPU, which
+# the learner and the reward model compute on (learner_device/reward_device "auto") and
+# where render workers draw clips. Each worker machine joins with all its CPUs and GPUs.
 cluster_name: prefdist-local
 
 provider:

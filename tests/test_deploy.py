@@ -256,6 +256,70 @@ def test_image_has_what_ray_up_needs() -> None:
     assert {".git", ".venv", "runs"} <= ignored
 
 
+def check_torch() -> Any:
+    """deploy/check_torch.py, the image build's check of the torch it installed."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_torch", DEPLOY / "check_torch.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_cuda_image_is_documented_and_its_build_checks_torch() -> None:
+    """The CUDA variant is a build argument the README gives in full; the build runs
+    check_torch.py on what it installed, which refuses a CPU-only torch from a CUDA index
+    (or the reverse) and a torch other than the pinned one."""
+    text = DOCKERFILE.read_text()
+    torch_pin = re.findall(r"torch==(\d+\.\d+\.\d+)", text)[0]
+    assert "COPY deploy/check_torch.py /tmp/check_torch.py" in text
+    assert f"python /tmp/check_torch.py {torch_pin}" in text
+    assert text.index("COPY deploy/check_torch.py") < text.index("torch==")
+    builds = {m[1]: m[0] for m in re.finditer(
+        r"docker build -f deploy/Dockerfile --build-arg TORCH_INDEX=(\S+) -t \S+ \.",
+        README.read_text())}
+    check = check_torch()
+    cuda = [index for index in builds if check.expected_cuda(index) not in (None, "cpu")]
+    cpu = [index for index in builds if check.expected_cuda(index) == "cpu"]
+    assert cuda and cpu, f"deploy/README.md should show a CUDA and a CPU build: {builds}"
+    for index in cuda:
+        assert index.startswith("https://download.pytorch.org/whl/cu"), index
+        version = check.expected_cuda(index)
+        tag = version.replace(".", "")
+        assert "CUDA" in check.check(index, f"{torch_pin}+cu{tag}", version, torch_pin)
+        with pytest.raises(ValueError, match="a CPU-only build"):
+            check.check(index, f"{torch_pin}+cpu", None, torch_pin)
+    for index in cpu:
+        assert "CPU-only" in check.check(index, f"{torch_pin}+cpu", None, torch_pin)
+        with pytest.raises(ValueError, match="should give a CPU-only torch"):
+            check.check(index, f"{torch_pin}+cu126", "12.6", torch_pin)
+    assert "CUDA" in check.check("", torch_pin, "12.6", torch_pin)  # PyPI's: either build
+    with pytest.raises(ValueError, match="the image pins"):
+        check.check("", "2.4.0", None, torch_pin)
+
+
+def test_gpu_node_types_hold_the_roles_that_ask_for_gpus() -> None:
+    """The head (where the reward model must be) has a GPU for the learner and the reward
+    model at their default shares; a worker type with a GPU is there for the rest."""
+    from prefdist.runtime.config import RunConfig
+
+    defaults = RunConfig()
+    assert (defaults.learner_device, defaults.reward_device) == ("auto", "auto")
+    for path in CONFIGS:
+        if load(path)["provider"]["type"] != "aws":
+            continue
+        types = load(path)["available_node_types"]
+        head = types[load(path)["head_node_type"]]
+        assert head["resources"].get("GPU", 0) >= 2 * defaults.role_gpus, path.name
+        gpu_workers = [t for name, t in types.items() if t is not head
+                       and t["resources"].get("GPU", 0) >= 1]
+        assert gpu_workers, f"{path.name} has no GPU worker type"
+        for node_type in [head, *gpu_workers]:
+            # An instance type with NVIDIA GPUs (g4dn, g5, g6, p3, p4d, ...).
+            assert re.match(r"(g\d|p\d)", node_type["node_config"]["InstanceType"]), node_type
+
+
 # -- the README ----------------------------------------------------------------------------------
 
 
