@@ -224,6 +224,13 @@ def test_ray_placement_counts_every_gpu_ask_against_the_cluster(
     busy.place_devices("cpu", "cpu", "cuda")
     with pytest.raises(NotEnoughCapacity, match=r"^8 env workers x 0.25 GPU need 2 GPUs"):
         busy.check_capacity(workers=8)
+    # auto takes only what the workers leave: here half a GPU, for the reward model.
+    shared = fake_placement([("head", 8, 1.0)], monkeypatch)
+    devices = shared.place_devices("auto", "auto", "cpu", other_gpus=0.5)
+    assert (devices.learner, devices.reward) == ("cpu", "cuda")
+    shared.check_capacity(workers=4, render_workers=1, render_gpus=0.5)
+    assert shared.place_devices("auto", "auto", "cpu", other_gpus=1.0).gpu_roles == []
+    assert shared.place_devices("cuda", "auto", "cpu", other_gpus=1.0).gpu_roles == ["learner"]
     none = fake_placement([("head", 8, 0.0)], monkeypatch)
     assert none.place_devices("auto", "auto", "cpu").gpu_roles == []
     none.check_capacity(workers=4)

@@ -9,6 +9,7 @@ same loop serve both placements (invariant 2 of DESIGN.md).
 from __future__ import annotations
 
 import enum
+import math
 import os
 import socket
 import sys
@@ -65,7 +66,8 @@ class Placement(Protocol):
 
     def share(self, value: T) -> T: ...
 
-    def place_devices(self, learner: str, reward: str | None, worker: str) -> Devices: ...
+    def place_devices(self, learner: str, reward: str | None, worker: str,
+                      other_gpus: float = 0.0) -> Devices: ...
 
     def check_capacity(self, workers: int, render_workers: int = 0,
                        render_gpus: float = 0.0) -> None: ...
@@ -90,14 +92,17 @@ def local_devices(learner: str, reward: str | None, worker: str) -> Devices:
                    worker=str(resolve_device(worker, "worker_device")))
 
 
-def _ray_role_device(setting: str, value: str, gpus: float, need: float, where: str) -> str:
+def _ray_role_device(setting: str, value: str, gpus: float, need: float, where: str,
+                     spare: float = math.inf) -> str:
     value = parse_device(value, setting)
     if value == "cpu":
         return "cpu"
     if value not in ("auto", "cuda", "cuda:0"):
         raise DeviceUnavailable(f"{setting}={value}: under Ray each role sees only the GPU "
                                 f"Ray gives it; set {setting}=cuda (or auto)")
-    if gpus + 1e-9 >= need:
+    # auto takes a GPU only if one is left over; an explicit cuda is counted against the
+    # cluster's GPUs in check_capacity.
+    if gpus + 1e-9 >= need and (value != "auto" or spare + 1e-9 >= need):
         return "cuda"
     if value == "auto":
         return "cpu"
@@ -108,20 +113,26 @@ def _ray_role_device(setting: str, value: str, gpus: float, need: float, where: 
 
 def cluster_devices(learner: str, reward: str | None, worker: str, *,
                     node_gpus: Sequence[float], driver_gpus: float, role_gpus: float,
-                    worker_gpus: float) -> Devices:
+                    worker_gpus: float, other_gpus: float = 0.0) -> Devices:
     """Where the roles compute on a Ray cluster whose live nodes have ``node_gpus`` GPUs
     (``driver_gpus`` of them on the driver's node). ``auto`` means CUDA where a role can
-    have one: the learner on any node with ``role_gpus`` free in total, the reward model on
-    the driver's node (where the run directory is), env workers only with a
-    ``worker_gpus`` share (without one Ray hides the GPUs from their processes)."""
+    have its ``role_gpus`` share: the reward model on the driver's node (where the run
+    directory is), the learner on any node, each only while the cluster's GPUs less
+    ``other_gpus`` (what the env and render workers ask for) and the reward model's share
+    leave it one; env workers only with a ``worker_gpus`` share (without one Ray hides the
+    GPUs from their processes)."""
     largest = max(node_gpus, default=0.0)
+    spare = sum(node_gpus) - other_gpus
+    reward_device = "cpu"
+    if reward:
+        reward_device = _ray_role_device(
+            "reward_device", reward, driver_gpus, role_gpus,
+            "the driver's node (which holds the run directory)", spare)
+        spare -= role_gpus if reward_device != "cpu" else 0.0
     devices = Devices(
         learner=_ray_role_device("learner_device", learner, largest, role_gpus,
-                                 "a node of the Ray cluster"),
-        reward=_ray_role_device("reward_device", reward, driver_gpus, role_gpus,
-                                "the driver's node (which holds the run directory)")
-        if reward else "cpu",
-        worker="cpu")
+                                 "a node of the Ray cluster", spare),
+        reward=reward_device, worker="cpu")
     worker = parse_device(worker, "worker_device")
     if worker != "cpu":
         if not worker_gpus:
@@ -206,8 +217,10 @@ class LocalPlacement:
     def share(self, value: T) -> T:
         return value
 
-    def place_devices(self, learner: str, reward: str | None, worker: str) -> Devices:
-        """Each setting resolved in this process (:func:`local_devices`)."""
+    def place_devices(self, learner: str, reward: str | None, worker: str,
+                      other_gpus: float = 0.0) -> Devices:
+        """Each setting resolved in this process (:func:`local_devices`); ``other_gpus``
+        (Ray's GPU asks of workers) means nothing here."""
         return local_devices(learner, reward, worker)
 
     def check_capacity(self, workers: int, render_workers: int = 0,
@@ -360,9 +373,11 @@ class RayPlacement:
         hands the value itself to the role it is passed to."""
         return self._ray.put(value)  # type: ignore[no-any-return]
 
-    def place_devices(self, learner: str, reward: str | None, worker: str) -> Devices:
-        """Where the roles compute on this cluster (:func:`cluster_devices`), remembered
-        for :meth:`spawn` (GPU shares) and :meth:`check_capacity` (GPUs in all)."""
+    def place_devices(self, learner: str, reward: str | None, worker: str,
+                      other_gpus: float = 0.0) -> Devices:
+        """Where the roles compute on this cluster (:func:`cluster_devices`; ``other_gpus``:
+        what the env and render workers ask for), remembered for :meth:`spawn` (GPU shares)
+        and :meth:`check_capacity` (GPUs in all)."""
         nodes = [n for n in self._ray.nodes() if n.get("Alive")]
         here = current_node()
         self.devices = cluster_devices(
@@ -370,7 +385,7 @@ class RayPlacement:
             node_gpus=[float(n.get("Resources", {}).get("GPU", 0.0)) for n in nodes],
             driver_gpus=sum(float(n.get("Resources", {}).get("GPU", 0.0)) for n in nodes
                             if n.get("NodeID") == here),
-            role_gpus=self.role_gpus, worker_gpus=self.worker_gpus)
+            role_gpus=self.role_gpus, worker_gpus=self.worker_gpus, other_gpus=other_gpus)
         return self.devices
 
     def check_capacity(self, workers: int, render_workers: int = 0,

@@ -133,7 +133,8 @@ class Run:
             self.devices = placement.place_devices(
                 cfg.learner_device,
                 cfg.reward_device if cfg.feedback != "true-reward" else None,
-                cfg.worker_device)
+                cfg.worker_device,
+                other_gpus=cfg.workers * cfg.worker_gpus + render_workers(cfg) * cfg.render_gpus)
             placement.check_capacity(cfg.workers, render_workers(cfg), cfg.render_gpus)
             # The services listen in the reward model's process, on this (the driver's) node;
             # through Ray Client the driver is elsewhere and serving itself will say.
