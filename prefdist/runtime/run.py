@@ -136,6 +136,9 @@ class Run:
                 cfg.worker_device,
                 other_gpus=cfg.workers * cfg.worker_gpus + render_workers(cfg) * cfg.render_gpus)
             placement.check_capacity(cfg.workers, render_workers(cfg), cfg.render_gpus)
+            if cfg.amp != "off" and not self.devices.gpu_roles:
+                self.notice(f"amp={cfg.amp} has no effect here: the learner and the reward "
+                            "model compute on the CPU, in float32")
             # The services listen in the reward model's process, on this (the driver's) node;
             # through Ray Client the driver is elsewhere and serving itself will say.
             if cfg.serves and not cfg.address.startswith("ray://"):
