@@ -197,7 +197,10 @@ def test_mixed_precision_updates_are_float32_on_the_cpu_and_close_on_cuda(
         assert weights["grad_scaler"] == {}
     else:
         assert bool(weights["grad_scaler"]) == (amp == "fp16")  # fp16's loss scale is kept
-    tolerance = {"rtol": 5e-2, "atol": 5e-3} if devices != "cpu" else {}
+    # Half-precision gradients differ by ~1%; Adam's normalised steps (PPO: 16 of lr 3e-4
+    # here) can move a weight whose gradient is near 0 the other way each time.
+    tolerance = ({"rtol": 5e-2, "atol": 5e-3 if algo == "a2c-cnn" else 1e-2}
+                 if devices != "cpu" else {})
     for name, value in full["state"].items():
         assert_close(weights["state"][name], value, devices, f"{amp} {name}", **tolerance)
     for mine, theirs in zip(stats, full_stats, strict=True):
