@@ -23,7 +23,7 @@ from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.registry import RLPreset
 from prefdist.runtime.config import RunConfig, rl_preset_for
-from prefdist.runtime.placement import Kind, LocalPlacement, Placement, RayPlacement
+from prefdist.runtime.placement import Devices, Kind, LocalPlacement, Placement, RayPlacement
 from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
@@ -35,7 +35,8 @@ def make_placement(config: RunConfig) -> Placement:
     """One process, or Ray (a local one, or the cluster at ``address``)."""
     if config.placement == "ray" or config.address:
         return RayPlacement(config.address or None, worker_cpus=config.worker_cpus,
-                            render_gpus=config.render_gpus)
+                            render_gpus=config.render_gpus, role_gpus=config.role_gpus,
+                            worker_gpus=config.worker_gpus)
     return LocalPlacement()
 
 
@@ -60,12 +61,10 @@ def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
     return schedule
 
 
-def fit_duty_cycle(task: TaskSpec) -> float:
+def fit_duty_cycle(task: TaskSpec, reward_device: str = "cpu") -> float:
     """The share of wall time the continuous fitter may fit: the task's, or half where a
-    GPU does the fitting's work."""
-    import torch
-
-    return 0.5 if torch.cuda.is_available() else task.fit_duty_cycle
+    GPU does the fitting's work (``reward_device``, as the placement put it)."""
+    return 0.5 if reward_device.startswith("cuda") else task.fit_duty_cycle
 
 
 @dataclass
@@ -87,7 +86,10 @@ class Roles:
 
 def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Placement,
                 run_dir: RunDir, resumed: dict[str, Any] | None,
-                notice: Callable[[str], None]) -> Roles:
+                notice: Callable[[str], None], devices: Devices | None = None) -> Roles:
+    """Every role of the run, on ``devices`` (the placement's :meth:`Placement.place_devices`;
+    None: all on the CPU)."""
+    devices = devices or Devices()
     probe = make_env(task)
     obs_space, act_space = probe.observation_space, probe.action_space
     probe.close()
@@ -97,9 +99,11 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     # Resumed workers get fresh env and action-noise streams rather than replaying the ones
     # the run started with (still a function of the seed and the checkpoint).
     worker_seed = config.seed if resumed is None else config.seed + 7919 * int(resumed["update"])
-    workers = [placement.spawn(Kind.WORKER, EnvWorker, task, rl, spec, worker_seed, i)
+    workers = [placement.spawn(Kind.WORKER, EnvWorker, task, rl, spec, worker_seed, i,
+                               devices.worker)
                for i in range(config.workers)]
-    learner = placement.spawn(Kind.ROLE, LearnerRole, obs_space, act_space, rl, config.seed)
+    learner = placement.spawn(Kind.LEARNER, LearnerRole, obs_space, act_space, rl, config.seed,
+                              devices.learner, config.amp)
     reward, schedule = None, None
     if spec is not None:
         schedule = label_schedule(config, task)
@@ -107,9 +111,9 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
             fit=FitConfig(max_labels=task.label_window),
             buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
             selection=config.selection, lease_seconds=config.lease_seconds,
-            labels_per_query=config.labels_per_query)
+            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp)
         oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
-        reward = placement.spawn(Kind.ROLE, RewardModelRole, spec, role_config, schedule,
+        reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
                                  str(run_dir.labels), config.seed, oracle)
     group = WorkerGroup(workers, placement.share,
                         restarts=int(resumed.get("worker_restarts", 0)) if resumed else 0,

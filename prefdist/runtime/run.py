@@ -43,7 +43,7 @@ from prefdist.runtime.builder import (
 from prefdist.runtime.checkpoint import FORMAT, global_rng_state, set_global_rng_state
 from prefdist.runtime.config import RESUME_SETTINGS, RunConfig, override, upgrade_settings
 from prefdist.runtime.metrics import RATE_WINDOW_STEPS, MetricsLog, run_summary, update_row
-from prefdist.runtime.placement import Placement
+from prefdist.runtime.placement import Devices, Placement
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
@@ -76,6 +76,7 @@ class Run:
         self.task = resolve_task(config.task, **config.task_overrides)
         self.rl = learner_preset(config, self.task)
         self.roles: Roles | None = None
+        self.devices: Devices | None = None  # where the roles compute, once placed
         # The checkpoint this run continues from (see :meth:`resume`), or None.
         self.resume_from: dict[str, Any] | None = None
         self.labels_after_checkpoint = 0  # stored labels a resume found beyond its checkpoint
@@ -128,7 +129,16 @@ class Run:
         torch.set_num_threads(1)
         placement = make_placement(cfg)  # before touching disk: an unreachable cluster fails
         try:
+            # So does a device setting this machine (or cluster) cannot meet.
+            self.devices = placement.place_devices(
+                cfg.learner_device,
+                cfg.reward_device if cfg.feedback != "true-reward" else None,
+                cfg.worker_device,
+                other_gpus=cfg.workers * cfg.worker_gpus + render_workers(cfg) * cfg.render_gpus)
             placement.check_capacity(cfg.workers, render_workers(cfg), cfg.render_gpus)
+            if cfg.amp != "off" and not self.devices.gpu_roles:
+                self.notice(f"amp={cfg.amp} has no effect here: the learner and the reward "
+                            "model compute on the CPU, in float32")
             # The services listen in the reward model's process, on this (the driver's) node;
             # through Ray Client the driver is elsewhere and serving itself will say.
             if cfg.serves and not cfg.address.startswith("ray://"):
@@ -152,7 +162,7 @@ class Run:
     def _run(self, placement: Placement) -> dict[str, Any]:
         cfg, resumed = self.config, self.resume_from
         roles = self.roles = build_roles(cfg, self.task, self.rl, placement, self.dir, resumed,
-                                         self.notice)
+                                         self.notice, self.devices)
         learner, reward = roles.learner, roles.reward
         # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
         # prepare_resume did for metrics.jsonl.
@@ -187,7 +197,8 @@ class Run:
                 self._pretrain(roles, policy)
                 checkpoint(policy)
             elif reward is not None and cfg.fit_rounds_per_update == 0:
-                reward.ask(RewardModelRole.start_fitting, fit_duty_cycle(self.task))
+                reward.ask(RewardModelRole.start_fitting,
+                           fit_duty_cycle(self.task, self._reward_device))
             first_steps, saved_update = steps, update
             rl_start = time.perf_counter()
             rates: deque[float] = deque(maxlen=max(1, int(RATE_WINDOW_STEPS // max(
@@ -240,6 +251,10 @@ class Run:
         finally:
             metrics.close()
             roles.close()
+
+    @property
+    def _reward_device(self) -> str:
+        return self.devices.reward if self.devices is not None else "cpu"
 
     def _linger(self, seconds: float) -> None:
         """Keep serving the finished run ``seconds`` (-1: until SIGTERM or Ctrl-C)."""
@@ -302,7 +317,8 @@ class Run:
                 time.sleep(0.5)
             reward.ask(RewardModelRole.ingest, [], 0, epochs, cfg.fit_epochs_per_round)
         if cfg.fit_rounds_per_update == 0:
-            reward.ask(RewardModelRole.start_fitting, fit_duty_cycle(self.task))
+            reward.ask(RewardModelRole.start_fitting,
+                       fit_duty_cycle(self.task, self._reward_device))
 
     def _restore(self, roles: Roles) -> None:
         """Load the checkpoint into the freshly built roles. After building them: building
