@@ -300,7 +300,7 @@ class CnnRewardEnsemble(nn.Module):
     input's 1/255 is folded into the first convolution. In eval mode (predictions, the fit's
     evaluation pass) batch norms are folded into their convolutions, the members' first
     convolutions run as one on the shared input, and batches go through in chunks of
-    ``EVAL_CHUNK`` stacks, whose activations stay in cache (per stack, 2,000 at once ran at
+    ``EVAL_CHUNK`` stacks on a CPU, whose activations stay in cache (per stack, 2,000 at once ran at
     half the speed of 64).
     """
 
@@ -366,9 +366,11 @@ class CnnRewardEnsemble(nn.Module):
             x = self._images(obs)
             return torch.stack([net(x) for net in self.nets]).reshape(self.members, *lead)
         flat = obs.reshape(-1, *self.inputs.obs_shape)
+        # Chunks keep a CPU's caches warm; a GPU wants the whole batch.
+        chunk = self.EVAL_CHUNK if flat.device.type == "cpu" else max(1, len(flat))
         outs = []
-        for i in range(0, len(flat), self.EVAL_CHUNK):
-            x = self._images(flat[i : i + self.EVAL_CHUNK])
+        for i in range(0, len(flat), chunk):
+            x = self._images(flat[i : i + chunk])
             firsts = self._shared_first(x)
             outs.append(torch.stack([net(x, first)
                                      for net, first in zip(self.nets, firsts, strict=True)]))
