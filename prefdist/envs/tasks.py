@@ -95,6 +95,9 @@ class TaskSpec:
     # labels before RL starts, and how many of the latest labels are trained on (None: all).
     pretrain_epochs: int = 50
     label_window: int | None = None
+    # Comparisons per minibatch step of the reward fit (the paper gives none). On a CPU the
+    # reward CNN's step costs seconds; smaller batches buy more steps for the same time.
+    fit_batch_size: int = 64
     # The reward-model role's per-domain constants: segments kept for query selection, steps
     # r̂'s normalisation is refreshed on after each fit round, the label schedule of Appendix
     # A ("mujoco": a fraction up front, then ∝ 2e6/(T+2e6); "atari": 500 up front, then
@@ -142,6 +145,8 @@ class TaskSpec:
         if self.label_schedule not in ("mujoco", "atari"):
             problems.append(f"label_schedule must be 'mujoco' or 'atari', got "
                             f"{self.label_schedule!r}")
+        if self.fit_batch_size < 1:
+            problems.append(f"fit_batch_size must be >= 1, got {self.fit_batch_size}")
         if self.buffer_capacity < 2:
             problems.append(f"buffer_capacity must be >= 2, got {self.buffer_capacity}")
         if self.norm_steps < 1:

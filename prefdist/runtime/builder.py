@@ -108,7 +108,7 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     if spec is not None:
         schedule = label_schedule(config, task)
         role_config = RewardRoleConfig(
-            fit=FitConfig(max_labels=task.label_window),
+            fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
             buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
             selection=config.selection, lease_seconds=config.lease_seconds,
             labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp)
