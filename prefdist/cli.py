@@ -171,10 +171,15 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from prefdist.runtime.report import write_report
+    from prefdist.runtime.report import write_comparison, write_report
 
     try:
         paths = write_report(args.run_dir, args.out)
+        if args.compare or args.random_steps:
+            out = args.out if args.out is not None else args.run_dir / "report"
+            paths.append(write_comparison([args.run_dir, *args.compare], out,
+                                          window_steps=args.window_steps,
+                                          random_steps=args.random_steps))
     except (FileNotFoundError, ValueError) as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
@@ -308,6 +313,14 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="plot a run's metrics as PNGs")
     report.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
     report.add_argument("--out", type=Path, help="where the PNGs go (default RUN_DIR/report)")
+    report.add_argument("--compare", type=Path, nargs="+", default=[], metavar="RUN_DIR",
+                        help="other runs of the same task: comparison.png draws every run's "
+                        "true reward per step")
+    report.add_argument("--random-steps", type=int, default=0, metavar="N",
+                        help="also draw the random policy's true reward per step, measured "
+                        "over N steps of the task's envs")
+    report.add_argument("--window-steps", type=float, default=40_000,
+                        help="env steps each point of comparison.png averages (40000)")
     report.set_defaults(func=_report)
     return parser
 

@@ -286,3 +286,43 @@ def test_noisy_per_update_figures_are_drawn_as_their_running_mean() -> None:
     ax = Figure().add_subplot()  # too few rows to average: drawn as they are
     _draw(ax, Panel("true_reward_per_step", "t", "r", smooth_rows=500), xs[:900], ys[:900])
     assert len(ax.lines[0].get_ydata()) == 900
+
+
+def _fake_run(path: Path, task: str, feedback: str, rate: float) -> Path:
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"run": {"task": task, "feedback": feedback,
+                                                          "labels": 10}}))
+    with MetricsLog(path, tensorboard=False) as log:
+        for i in range(1, 201):
+            log.write({"update": i, "env_steps": 100 * i, "true_reward_per_step": rate})
+    return path
+
+
+def test_comparison_draws_runs_of_one_task_with_the_random_policy(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pref = _fake_run(tmp_path / "pref", "pendulum", "oracle", -1.0)
+    base = _fake_run(tmp_path / "base", "pendulum", "true-reward", -0.5)
+    code, out, err = cli(["report", str(pref), "--compare", str(base), "--random-steps", "64",
+                          "--window-steps", "1000", "--out", str(tmp_path / "out")], capsys)
+    assert code == 0, err
+    comparison = tmp_path / "out" / "comparison.png"
+    assert str(comparison) in out.splitlines()
+    assert comparison.read_bytes()[:8] == PNG_MAGIC
+    other = _fake_run(tmp_path / "other", "swimmer", "oracle", 0.0)
+    code, _, err = cli(["report", str(pref), "--compare", str(other)], capsys)
+    assert_one_line_error(code, err, "must share a task", "pendulum", "swimmer")
+
+
+def test_moving_mean_averages_a_window_of_env_steps() -> None:
+    from prefdist.runtime.report import moving_mean
+
+    xs, ys = moving_mean([100, 200, 300, 400, 500], [0, 1, 2, 3, 4], window=200)
+    assert xs == [300, 400, 500]  # from the first full window on
+    assert ys == [1.5, 2.5, 3.5]  # the steps in (100, 300], (200, 400], (300, 500]
+
+
+def test_random_policy_reward_per_step_on_atari_counts_the_oracles_reward() -> None:
+    from prefdist.runtime.evaluate import random_policy_reward_per_step
+
+    rate = random_policy_reward_per_step(resolve_task("breakout"), 400, envs=2)
+    assert -1.0 < rate < 0.0  # random Breakout loses lives (-3 each) faster than it scores

@@ -207,6 +207,32 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
                       video_frames=video_frames)
 
 
+def random_policy_reward_per_step(task: TaskSpec, steps: int, seed: int = 12345,
+                                  envs: int = 16) -> float:
+    """The oracle's reward per env step of uniformly random actions in ``envs`` training
+    envs (seeded as a worker seeds them; for Atari one endless game each, life losses
+    penalised), ``steps`` steps in all: the floor of a run's true reward per step."""
+    if steps < 1 or envs < 1:
+        raise ValueError(f"steps and envs must be positive, got {steps} and {envs}")
+    made = [make_env(task, seed=seed + i) for i in range(envs)]
+    total, taken = 0.0, 0
+    try:
+        for i, env in enumerate(made):
+            env.reset()
+            env.action_space.seed(seed + i)
+        while taken < steps:
+            for env in made:
+                _, _, terminated, truncated, info = env.step(env.action_space.sample())
+                total += float(info[TRUE_REWARD_KEY])
+                taken += 1
+                if terminated or truncated:
+                    env.reset()
+    finally:
+        for env in made:
+            env.close()
+    return total / taken
+
+
 def random_policy_return(task: TaskSpec, episodes: int = 10, seed: int = 12345) -> float:
     """Mean true return of uniformly random actions: the floor every learning figure is
     compared with."""

@@ -4,6 +4,10 @@ One PNG per measured quantity plus ``overview.png`` with all of them on one page
 whose metric the run never logged (a true-reward run has no labels, no reward model and so
 no accuracy, correlation or L2) are left out; NaN points (not measured yet at that update)
 are skipped, not drawn as zeros.
+
+With other runs to compare (``--compare``), ``comparison.png`` draws every run's true reward
+per env step on one set of axes, each a moving mean over the same window of env steps, and
+(``--random-steps``) the uniformly random policy's on the same task and envs as a line.
 """
 
 from __future__ import annotations
@@ -92,6 +96,81 @@ def _draw(ax: Any, panel: Panel, xs: list[float], ys: list[float]) -> None:
     ax.set_ylabel(panel.ylabel)
     ax.grid(True, alpha=0.3)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 5))
+
+
+def _label(run_dir: Path) -> str:
+    try:
+        run = RunDir(run_dir).read_config().get("run", {})
+        feedback = run.get("feedback", "?")
+        labels = f", {run.get('labels')} labels" if feedback != "true-reward" else ""
+        return f"{run_dir.name} ({feedback}{labels})"
+    except (OSError, ValueError, AttributeError):
+        return run_dir.name
+
+
+def _run_task(run_dir: Path) -> str:
+    run = RunDir(run_dir).read_config().get("run", {})
+    if not isinstance(run, dict) or "task" not in run:
+        raise ValueError(f"{run_dir} has no run config naming its task")
+    return str(run["task"])
+
+
+def moving_mean(xs: Sequence[float], ys: Sequence[float], window: float
+                ) -> tuple[list[float], list[float]]:
+    """At each x from ``window`` on, the mean of the ys whose x lies in ``(x - window, x]``."""
+    import numpy as np
+
+    x, y = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    sums = np.concatenate([[0.0], np.cumsum(y)])
+    lo = np.searchsorted(x, x - window, side="right")
+    keep = x >= (x[0] if len(x) else 0) + window
+    hi = np.arange(1, len(x) + 1)
+    means = (sums[hi] - sums[lo]) / np.maximum(hi - lo, 1)
+    return x[keep].tolist(), means[keep].tolist()
+
+
+def write_comparison(run_dirs: Sequence[Path | str], out: Path | str,
+                     window_steps: float = 40_000, random_steps: int = 0,
+                     seed: int = 12345) -> Path:
+    """``comparison.png`` in ``out``: the true reward per env step of each run (a moving mean
+    over ``window_steps``), and with ``random_steps`` the random policy's over that many
+    steps of the first run's task. The runs must share a task."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dirs = [Path(d) for d in run_dirs]
+    tasks = {d: _run_task(d) for d in dirs}
+    if len(set(tasks.values())) > 1:
+        raise ValueError("runs to compare must share a task, got "
+                         + ", ".join(f"{d.name}: {t}" for d, t in tasks.items()))
+    fig = Figure(figsize=(7.5, 4.5), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for d in dirs:
+        xs, ys = series(read_metrics(d), "true_reward_per_step")
+        if not xs:
+            raise ValueError(f"{d / 'metrics.jsonl'} has no true reward per step to plot")
+        mx, my = moving_mean(xs, ys, window_steps)
+        ax.plot(mx, my, lw=2.0, label=_label(d))
+    if random_steps > 0:
+        from prefdist.envs.tasks import resolve_task
+        from prefdist.runtime.evaluate import random_policy_reward_per_step
+
+        rate = random_policy_reward_per_step(resolve_task(tasks[dirs[0]]), random_steps, seed)
+        ax.axhline(rate, color="0.4", lw=1.2, ls="--",
+                   label=f"random policy ({random_steps:,} steps): {rate:.4f}")
+    ax.set_title(f"{tasks[dirs[0]]}: true reward per env step "
+                 f"(moving mean over {window_steps:,.0f} steps)", fontsize=10)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("reward / step")
+    ax.grid(True, alpha=0.3)
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 5))
+    ax.legend(fontsize=8)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "comparison.png"
+    fig.savefig(path)
+    return path
 
 
 def write_report(run_dir: Path | str, out_dir: Path | str | None = None) -> list[Path]:
