@@ -23,6 +23,7 @@ import numpy as np
 
 from prefdist.core.calls import Handle
 from prefdist.core.devices import to_cpu
+from prefdist.core.memory import reuse_freed_memory
 from prefdist.core.types import Segment
 from prefdist.labels.oracle import SyntheticOracle
 from prefdist.labels.store import LabelStore
@@ -49,6 +50,7 @@ class RewardModelRole(RoleIdentity):
         import torch
 
         torch.set_num_threads(1)
+        reuse_freed_memory()
         self.spec = spec
         self.store = LabelStore(store_path)
         model = RewardModel(spec, seed=seed, device=config.device)

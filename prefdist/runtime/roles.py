@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from prefdist.core.devices import resolve_device, to_cpu
+from prefdist.core.memory import reuse_freed_memory
 from prefdist.core.types import Segment
 from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import TaskSpec, make_env
@@ -72,6 +73,7 @@ class EnvWorker:
         import torch
 
         torch.set_num_threads(1)
+        reuse_freed_memory()
         self.device = resolve_device(device, "worker_device")
         self.worker_index = worker_index
         self.node = current_node()
@@ -173,6 +175,7 @@ class LearnerRole(RoleIdentity):
                  seed: int, device: str = "cpu", amp: str = "off") -> None:
         from dataclasses import replace
 
+        reuse_freed_memory()
         self.device = resolve_device(device, "learner_device")
         # Built on the CPU from the seed, then moved: the same initial weights everywhere.
         self.policy = make_policy(observation_space, action_space, rl.hidden_sizes,

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 
 from prefdist.core.calls import WorkerLost
+from prefdist.core.memory import reuse_freed_memory
 from prefdist.envs.tasks import resolve_task
 from prefdist.rl.buffers import concat_batches
 from prefdist.runtime.builder import (
@@ -127,6 +128,7 @@ class Run:
     def run(self) -> dict[str, Any]:
         cfg = self.config
         torch.set_num_threads(1)
+        reuse_freed_memory()
         placement = make_placement(cfg)  # before touching disk: an unreachable cluster fails
         try:
             # So does a device setting this machine (or cluster) cannot meet.

@@ -12,9 +12,10 @@ directory), alternating ``--rounds`` times so that machine load hits both alike:
   and ``infer_big_fps`` on 2,000 stacks (normalisation refreshes, query selection).
 
 The segments are real Pong frames (random play, seed 0), ``--labels`` random pairs of them
-labeled by the synthetic oracle.
-``torch`` runs on ``--threads`` threads (1: what a run's reward model and workers use). The
-last line is ``key=value`` pairs, ratios ``this / other``. Example::
+labeled by the synthetic oracle. ``torch`` runs on ``--threads`` threads (1: what a run's
+reward model and workers use), and each side sets up malloc as its runs do (this tree:
+``prefdist.core.memory.reuse_freed_memory``). The last line is ``key=value`` pairs, ratios
+``this / other``. Example::
 
     python tools/bench/reward_cnn.py --against c125c49 --rounds 3
 """
@@ -47,6 +48,12 @@ def measure(threads: int, labels: int, fit_steps: int, seed: int) -> dict[str, f
     from prefdist.reward.model import RewardModel, RewardNetSpec
 
     torch.set_num_threads(threads)
+    try:  # as a run's reward model and workers do (absent before issue 15)
+        from prefdist.core.memory import reuse_freed_memory
+    except ImportError:
+        pass
+    else:
+        reuse_freed_memory()
     task = resolve_task("pong")
     segments = random_policy_segments(task, max(80, labels // 2), seed)  # 2,000+ stacks
     env = make_env(task)
@@ -114,8 +121,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                    help=f"the commit to compare with (default {DEFAULT_AGAINST})")
     p.add_argument("--rounds", type=int, default=3, help="alternations of the two sides")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--labels", type=int, default=200, help="comparisons in the dataset")
-    p.add_argument("--fit-steps", type=int, default=4, help="minibatch steps timed per round")
+    p.add_argument("--labels", type=int, default=100, help="comparisons in the dataset")
+    p.add_argument("--fit-steps", type=int, default=3, help="minibatch steps timed per round")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="prefdist-against-") as tmp:
