@@ -177,7 +177,10 @@ def test_ctrl_c_stops_cleanly_and_the_run_resumes(tmp_path: Path) -> None:
         [sys.executable, "-m", "prefdist", "train", "pendulum", "--steps", "1000000",
          "--labels", "10", "--quiet", "--run-dir", str(run_dir), "--set", "pretrain_epochs=2",
          "--set", "checkpoint_every=1"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # As from a terminal, whatever started the tests: a shell's background job (`cmd &`
+        # in a script, nohup) ignores SIGINT, and an ignored signal stays ignored in children.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + TIMEOUT
         while not (run_dir / "checkpoint.pt").exists():
