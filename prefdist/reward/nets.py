@@ -266,9 +266,12 @@ class CnnRewardNet(nn.Module):
         # The input's layout: a weight in another one costs oneDNN a reorder per call.
         return weight.contiguous(memory_format=MEMORY_FORMAT), bias
 
-    def forward(self, x: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, first: torch.Tensor | None = None,
+                folds: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> torch.Tensor:
         """``x``: (n, C, H, W) float, unscaled. ``first``: the first convolution's output
-        (batch norm included, eval mode), when the caller computed it (shared inputs)."""
+        (batch norm included, eval mode), when the caller computed it (shared inputs).
+        ``folds``: every convolution's :meth:`folded` weights (eval mode), when the caller
+        already made them for a batch it feeds in chunks."""
         blocks = self.blocks()
         if self.training:
             for i, (conv, bn, rest) in enumerate(blocks):
@@ -283,7 +286,7 @@ class CnnRewardNet(nn.Module):
                 if i == 0 and first is not None:
                     x = first
                 else:
-                    weight, bias = self.folded(i)
+                    weight, bias = folds[i] if folds is not None else self.folded(i)
                     x = nn.functional.conv2d(x, weight, bias, conv.stride)
                 for layer in rest:  # eval: leaky ReLUs (in place), dropout is the identity
                     if isinstance(layer, nn.LeakyReLU):
@@ -342,15 +345,14 @@ class CnnRewardEnsemble(nn.Module):
         # Converting first and then reordering is twice as fast as both in one call.
         return x.to(torch.float32).contiguous(memory_format=MEMORY_FORMAT)
 
-    def _shared_first(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def _shared_first(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+                      ) -> list[torch.Tensor]:
         """Eval mode, one input for all members: every member's first convolution (its batch
-        norm folded in) as one convolution with all their filters, split back per member.
-        One pass over the input instead of one per member (the first layer is two thirds
-        of the net's arithmetic)."""
-        folded = [net.folded(0) for net in self.nets]  # type: ignore[operator]
-        weight = torch.cat([w for w, _ in folded]).contiguous(memory_format=MEMORY_FORMAT)
+        norm folded in; ``weight``/``bias`` all members' concatenated) as one convolution
+        with all their filters, split back per member. One pass over the input instead of
+        one per member (the first layer is two thirds of the net's arithmetic)."""
         conv = self.nets[0].conv[0]  # type: ignore[index]
-        out = nn.functional.conv2d(x, weight, torch.cat([b for _, b in folded]), conv.stride)
+        out = nn.functional.conv2d(x, weight, bias, conv.stride)
         return [part.contiguous(memory_format=MEMORY_FORMAT)
                 for part in out.split(weight.shape[0] // self.members, dim=1)]
 
@@ -368,12 +370,17 @@ class CnnRewardEnsemble(nn.Module):
         flat = obs.reshape(-1, *self.inputs.obs_shape)
         # Chunks keep a CPU's caches warm; a GPU wants the whole batch.
         chunk = self.EVAL_CHUNK if flat.device.type == "cpu" else max(1, len(flat))
+        # Batch norms folded into their convolutions once for the whole batch.
+        folds = [[net.folded(i) for i in range(len(net.blocks()))]  # type: ignore[operator]
+                 for net in self.nets]
+        first_weight = torch.cat([f[0][0] for f in folds]).contiguous(memory_format=MEMORY_FORMAT)
+        first_bias = torch.cat([f[0][1] for f in folds])
         outs = []
         for i in range(0, len(flat), chunk):
             x = self._images(flat[i : i + chunk])
-            firsts = self._shared_first(x)
-            outs.append(torch.stack([net(x, first)
-                                     for net, first in zip(self.nets, firsts, strict=True)]))
+            firsts = self._shared_first(x, first_weight, first_bias)
+            outs.append(torch.stack([net(x, first, f) for net, first, f
+                                     in zip(self.nets, firsts, folds, strict=True)]))
         if not outs:
             return torch.zeros((self.members, *lead))
         return torch.cat(outs, dim=1).reshape(self.members, *lead)
