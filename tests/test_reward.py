@@ -178,6 +178,51 @@ def test_l2_rises_when_overfitting_and_falls_when_underfitting() -> None:
     assert adapt_l2(cfg.l2_limits[1], 0.1, 1.0, cfg) == cfg.l2_limits[1]  # bounded
 
 
+def test_l2_moves_per_epoch_of_training_not_per_round() -> None:
+    cfg = FitConfig()
+    quarter = adapt_l2(1e-3, 0.2, 0.2 * 1.6, cfg, fraction=0.25)
+    assert quarter == pytest.approx(1e-3 * cfg.l2_step ** 0.25)  # four such rounds: one step
+    assert adapt_l2(1e-3, 0.2, 0.2 * 1.6, cfg, fraction=3.0) == pytest.approx(1e-3 * cfg.l2_step)
+
+
+def test_a_round_evaluates_no_more_comparisons_than_it_trained_on(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    fitter, _ = fitter_with_labels(200, FitConfig(batch_size=8))
+    sizes: list[int] = []
+    evaluate = fitter._per_comparison_loss
+
+    def counting(idx: np.ndarray, per_member: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        if not per_member:  # the evaluation pass (training batches are per member)
+            sizes.append(len(idx))
+        return evaluate(idx, per_member)
+
+    monkeypatch.setattr(fitter, "_per_comparison_loss", counting)
+    fitter.train(epochs=16 / 200)  # two minibatches of 8
+    assert sum(sizes) == 16
+    sizes.clear()
+    fitter.train(epochs=1.0)  # a whole epoch: every comparison, as before
+    assert sum(sizes) == 200
+
+
+def test_partial_evaluations_add_up_to_the_full_figures() -> None:
+    """Small rounds' samples, summed with decay, estimate what a full pass measures, and a
+    full pass replaces whatever the sums held."""
+    fitter, _ = fitter_with_labels(300, FitConfig(adaptive_l2=False))
+    fitter.train(epochs=2.0)
+    active = fitter.data.active(None)
+    full = fitter._evaluate_members(active, trained=len(active))
+    for _ in range(60):  # the model held still: 60 samples of 30 comparisons
+        fitter.rounds += 1
+        partial = fitter._evaluate_members(active, trained=30)
+    for m in range(3):
+        assert partial.val_loss[m] == pytest.approx(full.val_loss[m], rel=0.15)
+        assert partial.train_loss[m] == pytest.approx(full.train_loss[m], rel=0.15)
+        assert partial.val_accuracy[m] == pytest.approx(full.val_accuracy[m], abs=0.08)
+    again = fitter._evaluate_members(active, trained=len(active))
+    assert again.val_loss == pytest.approx(full.val_loss)
+    assert again.val_accuracy == pytest.approx(full.val_accuracy)
+
+
 def test_fitting_adapts_l2_per_member_from_its_own_losses() -> None:
     fitter, _ = fitter_with_labels(60)
     stats = fitter.train(epochs=30)

@@ -99,23 +99,24 @@ def preference_probability(returns: torch.Tensor, random_response: float) -> tor
     return (1.0 - random_response) * torch.softmax(returns, dim=-1) + random_response / 2.0
 
 
-def adapt_l2(l2: float, train_loss: float, val_loss: float, config: FitConfig) -> float:
+def adapt_l2(l2: float, train_loss: float, val_loss: float, config: FitConfig,
+             fraction: float = 1.0) -> float:
     """One step of the paper's rule: keep validation loss within ``l2_bounds`` times the
     training loss by raising the coefficient when the model overfits and lowering it when
-    it underfits. Undefined losses (an empty validation set) leave it unchanged."""
+    it underfits. Undefined losses (an empty validation set) leave it unchanged.
+    ``fraction``: the share of an epoch the round trained, which scales the step
+    (``l2_step ** fraction``), so the coefficient moves per epoch of training, not per
+    round, however small the rounds."""
     if not (train_loss > 0 and math.isfinite(val_loss)):
         return l2
     lo, hi = config.l2_bounds
     ratio = val_loss / train_loss
+    step = config.l2_step ** float(np.clip(fraction, 0.0, 1.0))
     if ratio > hi:
-        l2 *= config.l2_step
+        l2 *= step
     elif ratio < lo:
-        l2 /= config.l2_step
+        l2 /= step
     return float(np.clip(l2, *config.l2_limits))
-
-
-def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> float:
-    return values[mask].mean().item() if bool(mask.any()) else math.nan
 
 
 class _Growable:
@@ -342,6 +343,9 @@ class RewardFitter:
         self.generator = torch.Generator().manual_seed(seed)
         self.rounds = 0
         self.skipped_incomparable = 0
+        # Per member, running sums over the evaluation passes: (training loss, training
+        # count, validation loss, validation count, validation correct, decided count).
+        self.eval_sums = np.zeros((model.members, 6))
 
     # -- data ---------------------------------------------------------------------------------
     def add_segment(self, segment_id: str, obs: np.ndarray, acts: np.ndarray,
@@ -421,38 +425,53 @@ class RewardFitter:
             self.precision.backward(total)
             self.precision.step(self.optimizer)
         self.model.nets.eval()
-        stats = self._evaluate_members(active)
+        stats = self._evaluate_members(active, trained=steps * bs)
         stats.steps, stats.seconds = steps, time.perf_counter() - start
         self.rounds += 1
         return stats
 
     @torch.no_grad()
-    def _evaluate_members(self, active: np.ndarray) -> FitStats:
+    def _evaluate_members(self, active: np.ndarray, trained: int) -> FitStats:
         """Training and validation loss per member (no penalty, eval mode) and L2 update.
 
-        Every member is evaluated on one shared sample (all of the data up to ``2 *
-        eval_max`` comparisons) in one pass, in chunks to bound memory, and each member's
-        figures are then read off its own training (count > 0) and validation (count 0)
-        comparisons."""
+        The data evaluated on is all of it up to ``2 * eval_max`` comparisons, but a round
+        that trained on fewer comparisons (``trained``) than that evaluates a random sample
+        of as many: evaluating costs about a third of training per comparison, so it never
+        takes most of a round (the Atari CNN's rounds train a minibatch or two). Such
+        partial passes add into running sums that decay by the share of the data each
+        sampled, so the figures and the L2 rule always rest on about one pass's worth of
+        comparisons; a full pass replaces the sums. Every member is evaluated on the same
+        sample in one pass, in chunks to bound memory, and each member's figures are read
+        off its own training (count > 0) and validation (count 0) comparisons."""
         stats = FitStats(comparisons=len(active), steps=0, seconds=0.0)
+        pool = min(len(active), 2 * self.config.eval_max)
+        size = min(pool, max(trained, 1))
         sample = active
-        if len(active) > 2 * self.config.eval_max:
+        if size < len(active):
             rng = np.random.default_rng(self.rounds)
-            sample = rng.choice(active, 2 * self.config.eval_max, replace=False)
+            sample = rng.choice(active, size, replace=False)
         parts = [self._per_comparison_loss(sample[i:i + 256], per_member=False)
                  for i in range(0, len(sample), 256)]
-        loss = torch.cat([p[0] for p in parts], dim=1).cpu()  # (members, s)
-        correct = torch.cat([p[1] for p in parts], dim=1).cpu()
+        loss = torch.cat([p[0] for p in parts], dim=1).cpu().double()  # (members, s)
+        correct = torch.cat([p[1] for p in parts], dim=1).cpu().double()
         in_train = torch.as_tensor(self.data.weights[sample].T > 0)  # (members, s)
+        decided = ~torch.isnan(correct)
+        new = torch.stack([
+            (loss * in_train).sum(1), in_train.sum(1),
+            (loss * ~in_train).sum(1), (~in_train).sum(1),
+            torch.where(decided & ~in_train, correct, 0.0).sum(1), (decided & ~in_train).sum(1),
+        ], dim=1).numpy()
+        self.eval_sums = (1.0 - size / pool) * self.eval_sums + new
+        fraction = trained / len(active)
         for m in range(self.model.members):
-            train_loss = _masked_mean(loss[m], in_train[m])
-            val_loss = _masked_mean(loss[m], ~in_train[m])
-            val_correct = correct[m][~in_train[m]]
+            t_sum, t_n, v_sum, v_n, c_sum, c_n = self.eval_sums[m]
+            train_loss = t_sum / t_n if t_n > 0 else math.nan
+            val_loss = v_sum / v_n if v_n > 0 else math.nan
             stats.train_loss.append(train_loss)
             stats.val_loss.append(val_loss)
-            stats.val_accuracy.append(_masked_mean(val_correct, ~torch.isnan(val_correct)))
+            stats.val_accuracy.append(c_sum / c_n if c_n > 0 else math.nan)
             if self.config.adaptive_l2:
-                self.l2[m] = adapt_l2(self.l2[m], train_loss, val_loss, self.config)
+                self.l2[m] = adapt_l2(self.l2[m], train_loss, val_loss, self.config, fraction)
         stats.l2 = self.l2.tolist()
         return stats
 
@@ -475,6 +494,7 @@ class RewardFitter:
             "pending_input_stats": len(self.data.new_obs),
             "data": self.data.state(),
             "grad_scaler": self.precision.state_dict(),  # {} unless fp16 on CUDA
+            "eval_sums": self.eval_sums.copy(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any],
@@ -511,6 +531,8 @@ class RewardFitter:
         self.generator.set_state(state["generator"])
         self.rounds = int(state["rounds"])
         self.skipped_incomparable = int(state.get("skipped_incomparable", 0))
+        if "eval_sums" in state:  # absent from checkpoints before the sized evaluation
+            self.eval_sums = np.asarray(state["eval_sums"], dtype=np.float64).copy()
 
 
 @torch.no_grad()

@@ -14,9 +14,11 @@ state. A label reaches the fitter by the queue's ``on_label`` callback, once it 
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -38,6 +40,20 @@ from prefdist.runtime.roles import RoleIdentity
 from prefdist.runtime.serving import ServeSettings, Serving
 
 __all__ = ["OracleLabeler", "RewardModelRole", "RewardRoleConfig"]
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to ``threads`` (None: unchanged) for the block."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class RewardModelRole(RoleIdentity):
@@ -123,11 +139,13 @@ class RewardModelRole(RoleIdentity):
 
     def ingest(self, segments: list[Segment], env_steps: int, fit_rounds: int = 0,
                epochs: float = 1.0, run_status: Mapping[str, Any] | None = None,
-               await_labels: bool = False) -> dict[str, Any]:
+               await_labels: bool = False, all_cores: bool = False) -> dict[str, Any]:
         """After a rollout, in order: take the driver's run status (for TrainerService),
         keep the rollout's segments, offer the queries now owed, let the in-process oracle
         answer them, optionally fit; returns :meth:`status`. One call, so a remote reward
-        model sees the steps in this order (actor calls may interleave)."""
+        model sees the steps in this order (actor calls may interleave). ``all_cores``:
+        the fit rounds use every core this process may run on, not the one thread a role
+        keeps while RL runs beside it (pretraining, which RL waits for)."""
         if run_status is not None:
             self.report(run_status)
         self.add_segments(segments)
@@ -136,8 +154,9 @@ class RewardModelRole(RoleIdentity):
             self.oracle.drain()
         while await_labels and self.queue.pending():  # answered by labelers elsewhere
             time.sleep(0.01)
-        for _ in range(fit_rounds):
-            self.fitting.fit_round(epochs)
+        with _torch_threads(len(os.sched_getaffinity(0)) if all_cores else None):
+            for _ in range(fit_rounds):
+                self.fitting.fit_round(epochs)
         return self.status()
 
     def weights(self) -> dict[str, Any]:

@@ -307,7 +307,7 @@ class Run:
         human = cfg.feedback == "human"
         epochs = cfg.pretrain_epochs or self.task.pretrain_epochs
         reward.ask(RewardModelRole.ingest, [], 0, 0 if human else epochs,
-                   cfg.fit_epochs_per_round)
+                   cfg.fit_epochs_per_round, all_cores=True)
         if human and cfg.wait_for_initial_labels:
             said = -1
             while (status := reward.ask(RewardModelRole.status))["queries_pending"]:
@@ -317,7 +317,8 @@ class Run:
                     self.notice(f"waiting for the initial labels: {said} of "
                                 f"{status['queries_offered']} answered")
                 time.sleep(0.5)
-            reward.ask(RewardModelRole.ingest, [], 0, epochs, cfg.fit_epochs_per_round)
+            reward.ask(RewardModelRole.ingest, [], 0, epochs, cfg.fit_epochs_per_round,
+                       all_cores=True)
         if cfg.fit_rounds_per_update == 0:
             reward.ask(RewardModelRole.start_fitting,
                        fit_duty_cycle(self.task, self._reward_device))
