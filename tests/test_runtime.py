@@ -88,3 +88,31 @@ def test_same_seed_gives_identical_updates_in_process(tmp_path: Path) -> None:
         runs.append([{k: v for k, v in row.items() if not any(t in k for t in timing)}
                      for row in rows])
     assert len(runs[0]) == 3 and runs[0] == runs[1]
+
+
+def test_pretraining_fits_on_every_core_and_rl_keeps_one_thread(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """RL waits for pretraining, so its fit rounds may use every core; after them (and in
+    the rounds that run beside RL) the role is back to its one thread."""
+    import os
+
+    import gymnasium as gym
+    import torch
+
+    from prefdist.queries.schedule import LabelSchedule
+    from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
+
+    spec = RewardNetSpec(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-2, 2, (1,)), members=3)
+    role = RewardModelRole(spec, RewardRoleConfig(), LabelSchedule(budget=4, total_steps=100),
+                           str(tmp_path / "l.sqlite"), seed=0)
+    threads: list[int] = []
+    monkeypatch.setattr(role.fitting, "fit_round",
+                        lambda epochs: threads.append(torch.get_num_threads()))
+    try:
+        role.ingest([], 0, 2, 1.0, all_cores=True)
+        assert threads == [len(os.sched_getaffinity(0))] * 2
+        assert torch.get_num_threads() == 1
+        role.ingest([], 0, 1, 1.0)
+        assert threads[-1] == 1
+    finally:
+        role.close()
