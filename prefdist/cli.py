@@ -66,11 +66,15 @@ def _start(run: Run) -> dict[str, Any] | None:
         DeviceUnavailable,
         NotEnoughCapacity,
     )
-    from prefdist.runtime.run import RunStopped
+    from prefdist.runtime.run import RunInterrupted, RunStopped
     from prefdist.services.server import PortInUse
 
     try:
-        return run.run()
+        with run.signals:  # the first SIGTERM or SIGINT stops at the next safe point
+            return run.run()
+    except RunInterrupted as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        raise SystemExit(e.status) from None
     except (ClusterUnreachable, DeviceUnavailable, NotEnoughCapacity, PortInUse) as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return None
@@ -225,11 +229,17 @@ def _oracle(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
+    from prefdist.runtime.signals import GracefulStop
+
     log = (lambda line: None) if args.quiet else _notice
     started = time.monotonic()
+    # The first SIGTERM or SIGINT: finish the pair in hand (leased, then answered) and stop.
+    stop = GracefulStop(lambda signum: log("stopping after the pair in hand"))
     try:
-        report = run_oracle(channel, token, oracle, max_labels=args.max_labels,
-                            gone_after_s=args.gone_after, log=log)
+        with stop:
+            report = run_oracle(channel, token, oracle, max_labels=args.max_labels,
+                                gone_after_s=args.gone_after, log=log,
+                                stop=lambda: stop.requested)
     except OracleClientError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2

@@ -34,7 +34,7 @@ from prefdist.runtime.placement import (
     split_address,
 )
 from prefdist.runtime.roles import EnvWorker
-from prefdist.runtime.run import Run, RunConfig, RunStopped
+from prefdist.runtime.run import Run, RunConfig, RunInterrupted, RunStopped
 
 ray = pytest.importorskip("ray")
 
@@ -135,6 +135,26 @@ def test_ray_run_spreads_workers_over_processes(ray_session: Any, tmp_path: Path
     # The run ended its actors (they held 0.5 CPU each) but not the caller's session.
     assert ray.is_initialized()
     assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
+
+
+@pytest.mark.slow
+def test_a_stop_asked_for_mid_run_checkpoints_and_ends_the_actors(ray_session: Any,
+                                                                   tmp_path: Path) -> None:
+    """What the first SIGTERM or SIGINT does to a Ray-placed run (the CLI's handlers call
+    request_stop): the update in hand finishes, a checkpoint holds it, the actors end."""
+    from prefdist.runtime.checkpoint import load_checkpoint
+
+    run_dir = tmp_path / "run"
+    run = Run(tiny(1_000_000), run_dir,
+              progress=lambda row: run.request_stop() if row["update"] >= 2 else None)
+    with pytest.raises(RunInterrupted, match="continue with prefdist train --resume") as e:
+        run.run()
+    assert e.value.status == 143
+    rows = metrics_rows(run_dir)
+    assert len(rows) == 2
+    assert load_checkpoint(run_dir / "checkpoint.pt")["env_steps"] == rows[-1]["env_steps"]
+    assert ray.is_initialized() and wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
+    Run.resume(run_dir)
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import signal
 import time
 from collections import deque
 from collections.abc import Callable
@@ -48,7 +49,7 @@ from prefdist.runtime.placement import Devices, Placement
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
-from prefdist.runtime.signals import sigterm_interrupts
+from prefdist.runtime.signals import GracefulStop, exit_status
 from prefdist.services.auth import TokenTable
 
 __all__ = ["Run", "RunConfig", "RunStopped", "override"]
@@ -59,8 +60,21 @@ class RunStopped(RuntimeError):
     directory holds what a ``--resume`` needs."""
 
 
+class RunInterrupted(RuntimeError):
+    """The run stopped when asked to (:meth:`Run.request_stop`, or the first SIGTERM or
+    SIGINT under :class:`GracefulStop`): after the update in progress it wrote a
+    checkpoint, closed its roles, services and stores, and can be resumed.
+    ``status``: the exit status a command reports for it (128 + the signal)."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
+
+
 class Run:
-    """One training run. ``run()`` returns the summary it writes to ``summary.json``."""
+    """One training run. ``run()`` returns the summary it writes to ``summary.json``;
+    :meth:`request_stop` (from any thread) makes it stop at its next safe point, with a
+    checkpoint, and raise :class:`RunInterrupted`."""
 
     def __init__(self, config: RunConfig, run_dir: Path | str,
                  progress: Callable[[dict[str, Any]], None] | None = None,
@@ -81,6 +95,23 @@ class Run:
         # The checkpoint this run continues from (see :meth:`resume`), or None.
         self.resume_from: dict[str, Any] | None = None
         self.labels_after_checkpoint = 0  # stored labels a resume found beyond its checkpoint
+        # How a stop is asked for; the CLI enters it, so SIGTERM and SIGINT ask (see
+        # prefdist.runtime.signals). Not entered, only request_stop() asks.
+        self.signals = GracefulStop(self._stop_asked)
+
+    def request_stop(self) -> None:
+        """Stop at the next safe point: after the update in progress (a checkpoint is
+        written), between pretraining's fit rounds, or at once while serving a finished
+        run. Safe to call from any thread or a signal handler."""
+        self.signals.request()
+
+    @property
+    def stopping(self) -> bool:
+        return self.signals.requested
+
+    def _stop_asked(self, signum: int) -> None:
+        self.notice(f"{signal.Signals(signum).name}: stopping after the current update, with "
+                    "a checkpoint (send it again to stop at once)")
 
     @property
     def worker_identities(self) -> list[dict[str, Any]]:
@@ -130,6 +161,7 @@ class Run:
         torch.set_num_threads(1)
         reuse_freed_memory()
         placement = make_placement(cfg)  # before touching disk: an unreachable cluster fails
+        self.signals.reassert()  # Ray's start-up may have replaced the handlers
         try:
             # So does a device setting this machine (or cluster) cannot meet.
             self.devices = placement.place_devices(
@@ -165,6 +197,7 @@ class Run:
         cfg, resumed = self.config, self.resume_from
         roles = self.roles = build_roles(cfg, self.task, self.rl, placement, self.dir, resumed,
                                          self.notice, self.devices)
+        self.signals.reassert()  # so may the roles' libraries (SDL, renderers)
         learner, reward = roles.learner, roles.reward
         # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
         # prepare_resume did for metrics.jsonl.
@@ -197,6 +230,8 @@ class Run:
                     # for the rest.
                     checkpoint(policy, pretraining=True)
                 self._pretrain(roles, policy)
+                if self.stopping:  # its checkpoint redoes pretraining on the stored labels
+                    self._interrupted("pretraining")
                 checkpoint(policy)
             elif reward is not None and cfg.fit_rounds_per_update == 0:
                 reward.ask(RewardModelRole.start_fitting,
@@ -205,7 +240,7 @@ class Run:
             rl_start = time.perf_counter()
             rates: deque[float] = deque(maxlen=max(1, int(RATE_WINDOW_STEPS // max(
                 1, cfg.workers * self.rl.n_envs * self.rl.n_steps))))
-            while steps < cfg.steps:
+            while steps < cfg.steps and not self.stopping:
                 # 1. RL: roll out with the newest weights; the learner sees r̂ only.
                 reward_weights = reward.ask(RewardModelRole.weights) if reward else None
                 gather_started = time.perf_counter()
@@ -238,8 +273,12 @@ class Run:
                 if cfg.checkpoint_every and update % cfg.checkpoint_every == 0:
                     checkpoint(policy)
                     saved_update = update
+            if self.stopping and reward is not None:
+                reward.ask(RewardModelRole.finish)  # no more fitting or leases
             if update != saved_update:  # always one at the end
                 checkpoint(policy)
+            if self.stopping:
+                self._interrupted(f"{steps} of {cfg.steps} steps")
             summary = run_summary(cfg, self.task.name, placement.name, roles.workers,
                                   roles.identities, row, returns, rates,
                                   time.perf_counter() - start)
@@ -253,6 +292,8 @@ class Run:
         finally:
             metrics.close()
             roles.close()
+            if self.services is not None:
+                self.dir.clear_services()
 
     @property
     def _reward_device(self) -> str:
@@ -264,9 +305,20 @@ class Run:
         self.notice(f"finished; serving status, clips and labels on {where} " + (
             "until SIGTERM or Ctrl-C" if seconds < 0 else f"for {seconds:g} s more"))
         end = math.inf if seconds < 0 else time.monotonic() + seconds
-        with contextlib.suppress(KeyboardInterrupt), sigterm_interrupts():
-            while (left := end - time.monotonic()) > 0:
-                time.sleep(min(left, 60.0))
+        with contextlib.suppress(KeyboardInterrupt):
+            while (left := end - time.monotonic()) > 0 and not self.stopping:
+                self.signals.event.wait(min(left, 60.0))
+
+    def _interrupted(self, where: str) -> None:
+        """Raise :class:`RunInterrupted` for a stop that was asked for, at ``where``."""
+        signum = self.signals.signum or signal.SIGTERM
+        name = signal.Signals(signum).name
+        has = self.dir.checkpoint.exists()
+        raise RunInterrupted(
+            f"stopped on {name} at {where}; {self.run_dir} keeps every stored label"
+            + (f" and a checkpoint: continue with prefdist train --resume {self.run_dir}"
+               if has else " (no checkpoint yet: start the run again)"),
+            exit_status(signum))
 
     def _status(self, row: dict[str, Any], phase: str) -> dict[str, Any]:
         """TrainerService's view of the run, from a metrics row."""
@@ -300,25 +352,31 @@ class Run:
         cfg, reward = self.config, roles.reward
         assert reward is not None and roles.schedule is not None
         need, have = 2 * roles.schedule.initial() + 2, 0
-        while have < need:
+        while have < need and not self.stopping:
             segments = [s for r in roles.workers.rollout(policy, None) for s in r.segments]
             reward.ask(RewardModelRole.add_segments, segments)
             have += len(segments)
         human = cfg.feedback == "human"
         epochs = cfg.pretrain_epochs or self.task.pretrain_epochs
-        reward.ask(RewardModelRole.ingest, [], 0, 0 if human else epochs,
-                   cfg.fit_epochs_per_round, all_cores=True)
+        reward.ask(RewardModelRole.ingest, [], 0, 0)  # offers the initial queries
         if human and cfg.wait_for_initial_labels:
             said = -1
             while (status := reward.ask(RewardModelRole.status))["queries_pending"]:
+                if self.stopping:
+                    return
                 answered = status["queries_offered"] - status["queries_pending"]
                 if answered != said:
                     said = answered
                     self.notice(f"waiting for the initial labels: {said} of "
                                 f"{status['queries_offered']} answered")
-                time.sleep(0.5)
-            reward.ask(RewardModelRole.ingest, [], 0, epochs, cfg.fit_epochs_per_round,
-                       all_cores=True)
+                self.signals.event.wait(0.5)
+        if not human or cfg.wait_for_initial_labels:
+            # Round by round, so that a stop asked for meanwhile waits one round at most.
+            for _ in range(epochs):
+                if self.stopping:
+                    return
+                reward.ask(RewardModelRole.ingest, [], 0, 1, cfg.fit_epochs_per_round,
+                           all_cores=True)
         if cfg.fit_rounds_per_update == 0:
             reward.ask(RewardModelRole.start_fitting,
                        fit_duty_cycle(self.task, self._reward_device))

@@ -154,6 +154,7 @@ class RunDir:
         truncate_metrics(self.metrics, int(state["update"]))
         remove_stale_temp(self.checkpoint)
         self.summary.unlink(missing_ok=True)  # the run is not finished
+        self.clear_services()  # a killed run's address: clients wait for the new one
         resolved = json.loads(self.config.read_text())
         before = upgrade_settings(resolved["run"])
         resolved["run"] = settings
@@ -172,4 +173,9 @@ class RunDir:
         self.summary.write_text(json.dumps(summary, indent=2))
 
     def write_services(self, services: dict[str, Any]) -> None:
+        """``services.json``: where the run serves, written once its services listen and
+        removed when they close, so that it exists only while someone answers there."""
         _write_json(self.services, services)
+
+    def clear_services(self) -> None:
+        self.services.unlink(missing_ok=True)
