@@ -77,17 +77,28 @@ def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
         Run(config, tmp_path / "run").run()
 
 
-def test_same_seed_gives_identical_updates_in_process(tmp_path: Path) -> None:
+def test_same_seed_gives_identical_updates_in_process(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Also: pretraining says how far it got (here after every round, the notices' pace
+    turned to 0 s; they change nothing the runs compute)."""
+    import prefdist.runtime.run as run_module
+
     config = RunConfig(task="pendulum", steps=3072, labels=20, pretrain_epochs=3,
                        fit_rounds_per_update=1)
     runs = []
+    notices: list[str] = []
     for name in ("a", "b"):
-        Run(config, tmp_path / name).run()
+        monkeypatch.setattr(run_module, "PRETRAIN_NOTICE_SECONDS", 0.0 if name == "a" else 1e9)
+        Run(config, tmp_path / name, notice=notices.append).run()
         rows = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").open()]
         timing = ("second", "time/")  # wall-clock figures differ between any two runs
         runs.append([{k: v for k, v in row.items() if not any(t in k for t in timing)}
                      for row in rows])
     assert len(runs[0]) == 3 and runs[0] == runs[1]
+    said = [n for n in notices if n.startswith("pretraining:")]
+    assert [n.split(" on ")[0] for n in said] == ["pretraining: 1 of 3 rounds",
+                                                  "pretraining: 2 of 3 rounds"]
+    assert "held-out accuracy" in said[0]
 
 
 def test_pretraining_fits_on_every_core_and_rl_keeps_one_thread(

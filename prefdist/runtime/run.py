@@ -60,6 +60,10 @@ class RunStopped(RuntimeError):
     directory holds what a ``--resume`` needs."""
 
 
+# A line at most this often while pretraining fits (see Run._pretrain).
+PRETRAIN_NOTICE_SECONDS = 30.0
+
+
 class RunInterrupted(RuntimeError):
     """The run stopped when asked to (:meth:`Run.request_stop`, or the first SIGTERM or
     SIGINT under :class:`GracefulStop`): after the update in progress it wrote a
@@ -371,12 +375,19 @@ class Run:
                                 f"{status['queries_offered']} answered")
                 self.signals.event.wait(0.5)
         if not human or cfg.wait_for_initial_labels:
-            # Round by round, so that a stop asked for meanwhile waits one round at most.
-            for _ in range(epochs):
+            # Round by round, so that a stop asked for meanwhile waits one round at most,
+            # with a line now and then (the Atari CNN's pretraining takes many minutes).
+            said = time.monotonic()
+            for done in range(1, epochs + 1):
                 if self.stopping:
                     return
-                reward.ask(RewardModelRole.ingest, [], 0, 1, cfg.fit_epochs_per_round,
-                           all_cores=True)
+                status = reward.ask(RewardModelRole.ingest, [], 0, 1, cfg.fit_epochs_per_round,
+                                    all_cores=True)
+                if time.monotonic() - said >= PRETRAIN_NOTICE_SECONDS and done < epochs:
+                    said = time.monotonic()
+                    self.notice(f"pretraining: {done} of {epochs} rounds on "
+                                f"{status['labels']} labels, held-out accuracy "
+                                f"{status['heldout_accuracy']:.2f}")
         if cfg.fit_rounds_per_update == 0:
             reward.ask(RewardModelRole.start_fitting,
                        fit_duty_cycle(self.task, self._reward_device))
