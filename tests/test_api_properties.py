@@ -1,0 +1,325 @@
+"""Property-based tests of the labeling API (hypothesis), over real gRPC on loopback and a
+real SQLite store, against a simple model of the query queue.
+
+Random sequences of lease, submit (valid, invalid, duplicate, for unknown or stale queries),
+release, lease expiry (a controlled clock) and server restarts keep three invariants:
+
+* every acknowledged label is stored exactly once, as acknowledged (ListLabels, after every
+  step), and a resubmitted request id returns it unchanged, across restarts;
+* every status code is one the proto documents for that RPC, and the one the model expects;
+* no call crashes the server (it answers the next call).
+
+CI runs a bounded number of examples; ``HYPOTHESIS_PROFILE=long`` runs many more (see
+tests/README.md or docs, "Property-based tests").
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import grpc
+import pytest
+
+hypothesis = pytest.importorskip("hypothesis")
+
+from hypothesis import HealthCheck, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.stateful import (  # noqa: E402
+    RuleBasedStateMachine,
+    initialize,
+    invariant,
+    precondition,
+    rule,
+    run_state_machine_as_test,
+)
+
+from prefdist.labels.store import LabelStore  # noqa: E402
+from prefdist.queries.queue import QueryQueue  # noqa: E402
+from prefdist.services.auth import Identity, Role, TokenTable, metadata  # noqa: E402
+from prefdist.services.labeling import LabelingServicer  # noqa: E402
+from prefdist.services.server import ServerConfig, ServiceHost  # noqa: E402
+from prefdist.services.standalone import TASK, SyntheticQueries  # noqa: E402
+from prefdist.v1 import labeling_pb2 as pb  # noqa: E402
+from prefdist.v1 import labeling_pb2_grpc as pb_grpc  # noqa: E402
+
+settings.register_profile(
+    "ci", max_examples=int(os.environ.get("PREFDIST_HYPOTHESIS_EXAMPLES", "25")),
+    stateful_step_count=30, deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+settings.register_profile(
+    "long", max_examples=2000, stateful_step_count=80, deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "ci")
+
+LEASE_SECONDS = 60.0
+LABELERS = ("ann", "ben")
+CALL_TIMEOUT = 10.0
+# Codes each RPC may answer (the proto's file comment for every RPC, plus its own list).
+COMMON = {grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED,
+          grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.DEADLINE_EXCEEDED,
+          grpc.StatusCode.UNAVAILABLE}
+DOCUMENTED = {
+    "LeaseQuery": COMMON | {grpc.StatusCode.INVALID_ARGUMENT,
+                            grpc.StatusCode.FAILED_PRECONDITION},
+    "SubmitLabel": COMMON | {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
+                             grpc.StatusCode.ALREADY_EXISTS,
+                             grpc.StatusCode.FAILED_PRECONDITION},
+    "ReleaseLease": COMMON | {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
+                              grpc.StatusCode.FAILED_PRECONDITION},
+    "ListLabels": COMMON | {grpc.StatusCode.INVALID_ARGUMENT},
+}
+CHOICES = (pb.CHOICE_LEFT, pb.CHOICE_RIGHT, pb.CHOICE_TIE, pb.CHOICE_INCOMPARABLE)
+
+
+class Clock:
+    """The queue's clock, moved by the test: leases run out when the test says."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@dataclass
+class Acked:
+    labeler: str
+    query_id: str
+    choice: int
+    seq: int
+
+
+@dataclass
+class Model:
+    """What the server should hold and answer, by the proto's rules."""
+
+    acked: dict[str, Acked] = field(default_factory=dict)  # request id -> label
+    done: set[str] = field(default_factory=set)  # queries with their label
+    leases: dict[str, tuple[str, float]] = field(default_factory=dict)  # query -> holder, end
+    offered: set[str] = field(default_factory=set)  # by this server process
+    before_restart: set[str] = field(default_factory=set)  # offered by an earlier process
+
+    def holder(self, query_id: str, now: float) -> str | None:
+        held = self.leases.get(query_id)
+        return held[0] if held is not None and held[1] > now else None
+
+
+class Server:
+    """A LabelingService as a run has it (queue, store, servicer, host), in this process."""
+
+    def __init__(self, store_path: Path, tokens: TokenTable, clock: Clock) -> None:
+        self.store = LabelStore(store_path)
+        self.queue = QueryQueue(self.store, lease_seconds=LEASE_SECONDS, clock=clock)
+        self.producer = SyntheticQueries(self.queue, depth=3, steps=2, obs_shape=(2,),
+                                         act_shape=(1,), pool=8, seed=0)
+        self.producer.fill()  # and again after every step (not on its thread: deterministic)
+        config = ServerConfig(grace_seconds=0.5)
+        self.host = ServiceHost([LabelingServicer(self.queue, tokens, TASK,
+                                                  server_config=config)], config)
+        self.channel = grpc.insecure_channel(self.host.address)
+        self.stub = pb_grpc.LabelingServiceStub(self.channel)
+
+    def close(self) -> None:
+        self.channel.close()
+        self.host.stop()
+        self.queue.close()
+        self.store.close()
+
+
+class LabelingMachine(RuleBasedStateMachine):
+    store_dir: Path  # set by the test
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.clock = Clock()
+        self.tokens = {name: secrets.token_hex(16) for name in (*LABELERS, "admin")}
+        self.table = TokenTable({
+            **{self.tokens[n]: Identity(n, Role.ORACLE) for n in LABELERS},
+            self.tokens["admin"]: Identity("admin", Role.ADMIN)})
+        self.path = self.store_dir / f"{uuid.uuid4().hex}.sqlite"
+        self.model = Model()
+        self.server: Server | None = None
+
+    @initialize()
+    def start(self) -> None:
+        self.server = Server(self.path, self.table, self.clock)
+
+    def teardown(self) -> None:
+        if self.server is not None:
+            self.server.close()
+
+    # -- calls --------------------------------------------------------------------------
+    def call(self, rpc: str, request: object, who: str) -> tuple[object | None,
+                                                                  grpc.StatusCode]:
+        assert self.server is not None
+        try:
+            reply = getattr(self.server.stub, rpc)(request, metadata=metadata(self.tokens[who]),
+                                                   timeout=CALL_TIMEOUT)
+        except grpc.RpcError as e:
+            code = e.code()
+            assert code in DOCUMENTED[rpc], f"{rpc} answered {code}: {e.details()}"
+            return None, code
+        return reply, grpc.StatusCode.OK
+
+    def pick(self, pool: set[str], index: int) -> str | None:
+        items = sorted(pool)
+        return items[index % len(items)] if items else None
+
+    # -- rules --------------------------------------------------------------------------
+    @rule(who=st.sampled_from(LABELERS))
+    def lease(self, who: str) -> None:
+        reply, code = self.call("LeaseQuery", pb.LeaseQueryRequest(), who)
+        assert code == grpc.StatusCode.OK
+        assert isinstance(reply, pb.LeaseQueryResponse)
+        if not reply.HasField("query"):
+            return
+        qid, now = reply.query.query_id, self.clock.now
+        assert qid not in self.model.done, "leased a query that has its label"
+        assert self.model.holder(qid, now) in (None, who), "leased a query someone holds"
+        self.model.offered.add(qid)
+        self.model.leases[qid] = (who, now + LEASE_SECONDS)
+
+    @rule(who=st.sampled_from(LABELERS), which=st.sampled_from(
+              ["offered", "offered", "offered", "done", "stale", "unknown"]),
+          index=st.integers(0, 1000), choice=st.sampled_from(CHOICES))
+    def submit(self, who: str, which: str, index: int, choice: int) -> None:
+        m, now = self.model, self.clock.now
+        pools = {"offered": m.offered - m.done, "done": m.done,
+                 "stale": m.before_restart - m.done}
+        qid = (self.pick(pools[which], index) if which != "unknown"
+               else f"q-{index}-{uuid.uuid4().hex}")
+        if qid is None:
+            return
+        rid = uuid.uuid4().hex
+        reply, code = self.call("SubmitLabel", pb.SubmitLabelRequest(
+            query_id=qid, choice=choice, request_id=rid), who)
+        if which == "unknown":
+            assert code == grpc.StatusCode.NOT_FOUND
+            return
+        if qid in m.done:
+            assert code == grpc.StatusCode.ALREADY_EXISTS
+            return
+        if which == "stale":  # a query offered before a restart, never answered
+            assert code in (grpc.StatusCode.OK, grpc.StatusCode.NOT_FOUND)
+        elif m.holder(qid, now) not in (None, who):
+            assert code == grpc.StatusCode.FAILED_PRECONDITION
+            return
+        else:
+            assert code == grpc.StatusCode.OK
+        if code == grpc.StatusCode.OK:
+            assert isinstance(reply, pb.SubmitLabelResponse) and not reply.duplicate
+            label = reply.label
+            assert (label.query_id, label.choice, label.request_id, label.labeler_id) == (
+                qid, choice, rid, who)
+            m.acked[rid] = Acked(who, qid, choice, label.seq)
+            m.done.add(qid)
+            m.leases.pop(qid, None)
+
+    @precondition(lambda self: bool(self.model.acked))
+    @rule(index=st.integers(0, 1000), same_labeler=st.booleans(),
+          choice=st.sampled_from(CHOICES))
+    def resubmit(self, index: int, same_labeler: bool, choice: int) -> None:
+        """A retried request id: the stored label, whatever the other fields say; another
+        labeler's use of it is ALREADY_EXISTS. Nothing is stored either way."""
+        rid = sorted(self.model.acked)[index % len(self.model.acked)]
+        acked = self.model.acked[rid]
+        who = acked.labeler if same_labeler else next(n for n in LABELERS if n != acked.labeler)
+        reply, code = self.call("SubmitLabel", pb.SubmitLabelRequest(
+            query_id=acked.query_id, choice=choice, request_id=rid), who)
+        if not same_labeler:
+            assert code == grpc.StatusCode.ALREADY_EXISTS
+            return
+        assert code == grpc.StatusCode.OK and isinstance(reply, pb.SubmitLabelResponse)
+        assert reply.duplicate
+        assert (reply.label.seq, reply.label.choice, reply.label.query_id) == (
+            acked.seq, acked.choice, acked.query_id)
+
+    @rule(who=st.sampled_from(LABELERS),
+          request=st.sampled_from(["empty query", "empty request id", "long request id",
+                                   "unspecified choice", "unknown choice"]))
+    def submit_invalid(self, who: str, request: str) -> None:
+        qid = self.pick(self.model.offered - self.model.done, 0) or "q"
+        fields = {"query_id": qid, "choice": pb.CHOICE_LEFT, "request_id": uuid.uuid4().hex}
+        if request == "empty query":
+            fields["query_id"] = ""
+        elif request == "empty request id":
+            fields["request_id"] = ""
+        elif request == "long request id":
+            fields["request_id"] = "r" * 129
+        elif request == "unspecified choice":
+            fields["choice"] = pb.CHOICE_UNSPECIFIED
+        else:
+            fields["choice"] = 99
+        _, code = self.call("SubmitLabel", pb.SubmitLabelRequest(**fields), who)
+        assert code == grpc.StatusCode.INVALID_ARGUMENT
+
+    @rule(who=st.sampled_from(LABELERS), which=st.sampled_from(["offered", "done", "unknown"]),
+          index=st.integers(0, 1000))
+    def release(self, who: str, which: str, index: int) -> None:
+        m, now = self.model, self.clock.now
+        pools = {"offered": m.offered - m.done, "done": m.done}
+        qid = (self.pick(pools[which], index) if which != "unknown"
+               else f"q-{uuid.uuid4().hex}")
+        if qid is None:
+            return
+        reply, code = self.call("ReleaseLease", pb.ReleaseLeaseRequest(query_id=qid), who)
+        holder = m.holder(qid, now)
+        if which in ("unknown", "done"):
+            assert code == grpc.StatusCode.NOT_FOUND
+        elif holder not in (None, who):
+            assert code == grpc.StatusCode.FAILED_PRECONDITION
+        else:
+            assert code == grpc.StatusCode.OK and isinstance(reply, pb.ReleaseLeaseResponse)
+            assert reply.released == (holder == who)
+            m.leases.pop(qid, None)
+
+    @rule()
+    def leases_run_out(self) -> None:
+        self.clock.now += LEASE_SECONDS + 1.0
+
+    @rule()
+    def restart(self) -> None:
+        """The server stops and starts again over the same store: leases are gone, labels
+        and request ids are kept."""
+        assert self.server is not None
+        self.server.close()
+        self.server = None
+        m = self.model
+        m.before_restart |= m.offered - m.done
+        m.offered.clear()
+        m.leases.clear()
+        self.server = Server(self.path, self.table, self.clock)
+
+    # -- invariants ---------------------------------------------------------------------
+    @invariant()
+    def every_acknowledged_label_is_stored_once(self) -> None:
+        if self.server is None:
+            return
+        self.server.producer.fill()  # the queue full again for the next step
+        labels: list[pb.Label] = []
+        token = ""
+        while True:
+            reply, code = self.call("ListLabels", pb.ListLabelsRequest(
+                page_size=1000, page_token=token), "admin")
+            assert code == grpc.StatusCode.OK and isinstance(reply, pb.ListLabelsResponse)
+            labels += reply.labels
+            token = reply.next_page_token
+            if not token:
+                break
+        by_request = {label.request_id: label for label in labels}
+        assert len(by_request) == len(labels), "a request id is stored twice"
+        assert set(by_request) == set(self.model.acked), "stored and acknowledged differ"
+        for rid, acked in self.model.acked.items():
+            label = by_request[rid]
+            assert (label.seq, label.labeler_id, label.query_id, label.choice) == (
+                acked.seq, acked.labeler, acked.query_id, acked.choice)
+
+
+@pytest.mark.slow
+def test_random_call_sequences_keep_every_acknowledged_label(tmp_path: Path) -> None:
+    LabelingMachine.store_dir = tmp_path
+    run_state_machine_as_test(LabelingMachine, settings=settings.get_profile(PROFILE))
