@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from prefdist.core.types import Choice, Segment, SegmentTruth
-from prefdist.labels.store import ComparisonRecord, LabelStore
+from prefdist.labels import store as store_module
+from prefdist.labels.store import SCHEMA_VERSION, ComparisonRecord, LabelStore, QueryRecord
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -421,6 +422,103 @@ def test_newer_schema_is_refused(tmp_path: Path) -> None:
     conn.close()
     with pytest.raises(ValueError, match=r"future\.db.*version 99.*newer"):
         LabelStore(path)
+
+
+# --------------------------------------------------------------------------------- queries
+
+V1_STORE = REPO_ROOT / "tests" / "fixtures" / "run-cbb4a74" / "labels.sqlite"
+
+
+def query(qid: str, left: str = "seg-0", right: str = "seg-1", **overrides: Any) -> QueryRecord:
+    fields: dict[str, Any] = {"id": qid, "left_id": left, "right_id": right,
+                              "created_at": 1.5, "disagreement": 0.25, "left_return": 1.0,
+                              "right_return": -2.0, "steps": 4}
+    fields.update(overrides)
+    return QueryRecord(**fields)
+
+
+def test_queries_are_stored_with_their_segments_in_one_transaction(tmp_path: Path) -> None:
+    with LabelStore(tmp_path / "labels.db") as s:
+        segs = [make_segment(i) for i in range(10, 14)]
+        stored = s.add_queries([query("q1", "seg-10", "seg-11"),
+                                query("q2", "seg-12", "seg-13", disagreement=float("nan"),
+                                      left_return=None)], segs)
+        assert [q.seq for q in stored] == [1, 2] and s.segment_count() == 4
+        assert s.queries() == stored and s.queries(since_seq=1) == stored[1:]
+        assert np.isnan(s.queries()[1].disagreement) and s.queries()[1].left_return is None
+        assert s.last_query_seq() == 2
+        assert_same_segment(s.get_segment("seg-12"), segs[2])
+        # The same query again changes nothing; other content under its id is refused.
+        assert s.add_queries([query("q1", "seg-10", "seg-11")]) == stored[:1]
+        with pytest.raises(ValueError, match=r"'q1' is already stored with different content"):
+            s.add_queries([query("q1", "seg-10", "seg-12")])
+        assert s.last_query_seq() == 2
+
+
+def test_a_bad_query_stores_nothing_and_says_which(tmp_path: Path) -> None:
+    with LabelStore(tmp_path / "labels.db") as s:
+        fresh = make_segment(20)
+        with pytest.raises(KeyError, match=r"query #1 \('q2'\): right_id: segment 'nope'"):
+            s.add_queries([query("q1", "seg-20", "seg-21"), query("q2", "seg-20", "nope")],
+                          [fresh, make_segment(21)])
+        assert s.queries() == [] and s.segment_count() == 0  # all or nothing
+        for bad, match in [(query("q", "seg-20", "seg-20"), "same segment"),
+                           (query("", "seg-20", "seg-21"), "id must be a non-empty string"),
+                           (query("q", steps=-1), "steps must be an integer >= 0"),
+                           (query("q", created_at=float("inf")), "created_at must be finite"),
+                           (query("q", left_return="1"), "left_return must be a number")]:
+            with pytest.raises(ValueError, match=match):
+                s.add_queries([bad], [fresh])
+        assert s.segment_count() == 0
+
+
+def test_open_queries_are_those_short_of_labels_with_the_labels_they_have(
+        store: LabelStore) -> None:
+    store.add_queries([query("q1", "seg-0", "seg-1"), query("q2", "seg-1", "seg-2"),
+                       query("q3", "seg-2", "seg-3")])
+    store.add_comparison(**label(request_id="r1", query_id="q1"))
+    store.add_comparison(**label(request_id="r2", query_id="q2", labeler="bob"))
+    store.add_comparison(**label(request_id="r3", query_id="q2", labeler="carol"))
+    assert [o.query.id for o in store.open_queries(1)] == ["q3"]
+    two = store.open_queries(2)
+    assert [(o.query.id, [r.request_id for r in o.labels]) for o in two] == [
+        ("q1", ["r1"]), ("q3", [])]
+    assert [o.query.id for o in store.open_queries(3)] == ["q1", "q2", "q3"]
+    with pytest.raises(ValueError, match="labels_per_query"):
+        store.open_queries(0)
+
+
+def test_a_store_of_schema_1_is_migrated_atomically_and_keeps_its_rows(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "old.sqlite"
+    path.write_bytes(V1_STORE.read_bytes())
+    before = path.read_bytes()
+    # A check that must change nothing opens it as it is (and reads only what v1 has).
+    with LabelStore(path, migrate=False) as s:
+        assert s.schema_version == 1 and s.comparison_count() == 20
+        with pytest.raises(ValueError, match="without migrating"):
+            s.queries()
+    assert path.read_bytes() == before
+    # A migration that fails part-way leaves the store as it was.
+    monkeypatch.setitem(store_module._MIGRATIONS, 1,
+                        store_module._QUERIES_TABLE + "; CREATE TABLE segments (x)")
+    with pytest.raises(sqlite3.OperationalError, match="already exists"):
+        LabelStore(path)
+    monkeypatch.undo()
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert conn.execute("SELECT count(*) FROM sqlite_master WHERE name = 'queries'"
+                        ).fetchone()[0] == 0
+    conn.close()
+    with LabelStore(path) as s:
+        assert s.schema_version == 2 and s.comparison_count() == 20 and s.queries() == []
+        first = s.comparisons()[0]
+        s.add_queries([query("q", first.left_id, first.right_id)])
+    with LabelStore(path) as s:  # and opens as version 2 from then on
+        assert [q.id for q in s.queries()] == ["q"]
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    conn.close()
 
 
 # ----------------------------------------------------------------------------------- crash

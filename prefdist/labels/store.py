@@ -6,7 +6,11 @@ disk and survive a crash of this process (or a power cut) — that is what lets 
 handler acknowledge a label only after :meth:`LabelStore.add_comparison` returns. A request
 id makes a submission idempotent, so a client that retries after a lost reply cannot add a
 label twice. Segments are stored alongside, because a label without the clips it compares is
-useless to the reward model once the segment buffer has evicted them.
+useless to the reward model once the segment buffer has evicted them. Every query offered
+for labeling is stored too, with its segments, before anyone can lease it: a restarted
+process offers again what is unanswered, under the same ids, so an answer to anything ever
+offered is still accepted (DESIGN.md, invariant 4). Nothing stored is ever deleted, so a
+query's segments are there for as long as it can be answered.
 
 One connection serves all threads under a lock: gRPC handlers and the reward model share a
 store, and SQLite allows one writer at a time anyway. Several *processes* may open the same
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import sqlite3
 import threading
@@ -26,7 +31,7 @@ import zipfile
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import TracebackType
 from typing import Any
 
@@ -36,13 +41,34 @@ from prefdist.core.types import Choice, Segment, SegmentTruth, validate_mu
 
 # Written into the SQLite header so that a foreign database is recognised before we touch it.
 APPLICATION_ID = int.from_bytes(b"pfds", "big")
-# Bump on any schema change and add a migration from the previous version in _open_schema.
-SCHEMA_VERSION = 1
+# Bump on any schema change and add a migration from the previous version to _MIGRATIONS.
+SCHEMA_VERSION = 2
 # Level 6 (zlib's default) gets Atari frames to a few percent of their raw size; higher
 # levels cost several times the CPU for a little more.
 _ZLIB_LEVEL = 6
 # Another process holding the write lock (a second tool on the same file) makes us wait, not fail.
 _BUSY_TIMEOUT_S = 30.0
+
+# Queries offered for labeling (schema version 2). ``seq`` orders them by offer; a NaN
+# disagreement (the query was not selected by disagreement) is stored as NULL.
+_QUERIES_TABLE = """
+CREATE TABLE queries (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT UNIQUE NOT NULL,
+    left_id TEXT NOT NULL REFERENCES segments(id),
+    right_id TEXT NOT NULL REFERENCES segments(id),
+    disagreement REAL,
+    left_return REAL,
+    right_return REAL,
+    steps INTEGER NOT NULL CHECK (steps >= 0),
+    created_at REAL NOT NULL,
+    CHECK (left_id <> right_id)
+);
+"""
+
+# Each migration takes a store from the version it is keyed by to the next. It runs in one
+# transaction with the version bump, so a crash leaves the old schema or the new one.
+_MIGRATIONS = {1: _QUERIES_TABLE}
 
 # The column of the labeler's id keeps the British spelling the first stores were written
 # with (renaming it would make every existing store need a migration).
@@ -77,7 +103,7 @@ CREATE TABLE meta (
     key TEXT PRIMARY KEY,
     value TEXT NOT NULL
 );
-"""
+""" + _QUERIES_TABLE
 
 _COMPARISON_COLUMNS = (
     "id, request_id, query_id, left_id, right_id, choice, mu_left, mu_right, labeller, source,"
@@ -86,6 +112,9 @@ _COMPARISON_COLUMNS = (
 _INCOMPARABLE = int(Choice.INCOMPARABLE)
 _REQUIRED_FIELDS = frozenset({"left_id", "right_id", "choice", "labeler", "source", "request_id"})
 _OPTIONAL_FIELDS = frozenset({"query_id", "mu"})
+_QUERY_FIELDS = ("id, left_id, right_id, disagreement, left_return, right_return, steps,"
+                 " created_at")
+_QUERY_COLUMNS = "seq, " + _QUERY_FIELDS
 # Rows per multi-row INSERT: 10 parameters each, under the 999 of older SQLite builds.
 _INSERT_CHUNK = 99
 
@@ -109,6 +138,32 @@ class ComparisonRecord:
     labeler: str
     source: str
     created_at: float
+
+
+@dataclass(frozen=True)
+class QueryRecord:
+    """A query offered for labeling, as stored: two segments (already in the store) and what
+    the labelers are shown of them. ``seq`` is the store's offer order (0 for one not yet
+    stored); ``disagreement`` is NaN when the query was not chosen by disagreement, and the
+    true returns are for oracle-role labelers only."""
+
+    id: str
+    left_id: str
+    right_id: str
+    created_at: float
+    disagreement: float = float("nan")
+    left_return: float | None = None
+    right_return: float | None = None
+    steps: int = 0
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class OpenQuery:
+    """A stored query with fewer labels than it takes, and the labels it has (oldest first)."""
+
+    query: QueryRecord
+    labels: list[ComparisonRecord]
 
 
 @dataclass(frozen=True)
@@ -142,8 +197,13 @@ class LabelStore:
     :meth:`close`. All methods are safe to call from any thread.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, migrate: bool = True) -> None:
+        """``migrate=False`` opens a store of an older schema version as it is, for a check
+        that must change nothing on disk: only what every version has (segments,
+        comparisons, meta) may then be read, and nothing written."""
         self.path = os.fspath(path)
+        self._migrate = migrate
+        self.schema_version = SCHEMA_VERSION
         self._lock = threading.RLock()
         self._closed = False
         try:
@@ -194,11 +254,29 @@ class LabelStore:
                     conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
                 else:
                     self._check_version(app_id, version)
+        elif version < SCHEMA_VERSION and not self._migrate:
+            self.schema_version = version
         else:
+            if version < SCHEMA_VERSION:
+                self._upgrade()
             # Stores written before the query index existed get it (same schema version:
             # an index changes no row and no query's answer).
             conn.execute(
                 "CREATE INDEX IF NOT EXISTS comparisons_query_id ON comparisons(query_id)")
+
+    def _upgrade(self) -> None:
+        """Migrate an older store to this schema, in one transaction: all of it or none.
+        Under the write lock the version is read again, since another process opening the
+        same file may have migrated it meanwhile."""
+        conn = self._conn
+        with self._transaction():
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            while version < SCHEMA_VERSION:
+                for statement in _MIGRATIONS[version].split(";"):
+                    if statement.strip():
+                        conn.execute(statement)
+                version += 1
+                conn.execute(f"PRAGMA user_version={version}")
 
     def _check_version(self, app_id: int, version: int) -> None:
         if app_id != APPLICATION_ID:
@@ -211,7 +289,8 @@ class LabelStore:
                 f"label store {self.path!r} has schema version {version}, newer than the"
                 f" {SCHEMA_VERSION} this prefdist understands; upgrade prefdist to open it"
             )
-        if version < SCHEMA_VERSION:
+        if version < SCHEMA_VERSION and any(v not in _MIGRATIONS
+                                            for v in range(version, SCHEMA_VERSION)):
             raise ValueError(
                 f"label store {self.path!r} has schema version {version}, which this prefdist"
                 f" (version {SCHEMA_VERSION}) cannot migrate"
@@ -283,35 +362,33 @@ class LabelStore:
         rows = [(seg, _encode_segment(seg)) for seg in segments]
         if not rows:
             return 0
-        now = time.time()
-        new = 0
         with self._transaction() as conn:
-            for seg, row in rows:
-                stored = conn.execute(
-                    "SELECT obs, acts, true_rewards, render_state, info FROM segments WHERE id = ?",
-                    (row.id,),
-                ).fetchone()
-                if stored is not None:
-                    if not _same_segment(stored, seg, row.info):
-                        raise ValueError(
-                            f"segment {row.id!r} is already stored with different content;"
-                            " segment ids must be unique"
-                        )
-                    continue
-                conn.execute(
-                    "INSERT INTO segments (id, obs, acts, true_rewards, render_state, info,"
-                    " created_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                    (
-                        row.id,
-                        row.obs,
-                        row.acts,
-                        row.true_rewards,
-                        row.render_state,
-                        row.info,
-                        now,
-                    ),
-                )
-                new += 1
+            return self._insert_segments(conn, rows, time.time())
+
+    @staticmethod
+    def _insert_segments(conn: sqlite3.Connection, rows: Sequence[tuple[Segment, _SegmentRow]],
+                         now: float) -> int:
+        """Insert encoded segments inside the caller's transaction; return how many were
+        new. ValueError if one conflicts with a stored segment (the caller rolls back)."""
+        new = 0
+        for seg, row in rows:
+            stored = conn.execute(
+                "SELECT obs, acts, true_rewards, render_state, info FROM segments WHERE id = ?",
+                (row.id,),
+            ).fetchone()
+            if stored is not None:
+                if not _same_segment(stored, seg, row.info):
+                    raise ValueError(
+                        f"segment {row.id!r} is already stored with different content;"
+                        " segment ids must be unique"
+                    )
+                continue
+            conn.execute(
+                "INSERT INTO segments (id, obs, acts, true_rewards, render_state, info,"
+                " created_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (row.id, row.obs, row.acts, row.true_rewards, row.render_state, row.info, now),
+            )
+            new += 1
         return new
 
     def get_segment(self, segment_id: str) -> Segment:
@@ -597,6 +674,118 @@ class LabelStore:
             ).fetchall()
         return dict(rows)
 
+    # ------------------------------------------------------------------------------- queries
+
+    def add_queries(self, queries: Sequence[QueryRecord],
+                    segments: Iterable[Segment] = ()) -> list[QueryRecord]:
+        """Store ``segments`` (as :meth:`put_segments`) and the ``queries`` between them in
+        one transaction and one fsync; return the queries as stored, ``seq`` set.
+
+        A query offered this way is durable before anyone can lease it. Storing a query id
+        again with the same content is a no-op (its stored record comes back); with other
+        content it is a ValueError. All or nothing: ValueError for a malformed query and
+        KeyError for a segment that is neither stored nor among ``segments``, each naming
+        the query, and then nothing is written.
+        """
+        checked = [_check_query(i, q) for i, q in enumerate(queries)]
+        rows = [(seg, _encode_segment(seg)) for seg in segments]
+        if not checked and not rows:
+            return []
+        self._require_queries()
+        now = time.time()
+        with self._transaction() as conn:
+            self._insert_segments(conn, rows, now)
+            missing = self._missing_segment_ids(
+                conn, [sid for q in checked for sid in (q.left_id, q.right_id)])
+            stored = self._queries_by_id(conn, [q.id for q in checked])
+            out: list[QueryRecord] = []
+            for i, query in enumerate(checked):
+                for field_name, sid in (("left_id", query.left_id),
+                                        ("right_id", query.right_id)):
+                    if sid in missing:
+                        raise KeyError(f"query #{i} ({query.id!r}): {field_name}: segment "
+                                       f"{sid!r} is not in the label store; store it with "
+                                       "the query")
+                old = stored.get(query.id)
+                if old is not None:
+                    if not _same_query(old, query):
+                        raise ValueError(f"query #{i}: id {query.id!r} is already stored with "
+                                         "different content; query ids must be unique")
+                    out.append(old)
+                    continue
+                cursor = conn.execute(
+                    f"INSERT INTO queries ({_QUERY_FIELDS})"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (query.id, query.left_id, query.right_id,
+                     None if math.isnan(query.disagreement) else query.disagreement,
+                     query.left_return, query.right_return, query.steps, query.created_at))
+                assert cursor.lastrowid is not None
+                record = replace(query, seq=cursor.lastrowid)
+                stored[query.id] = record
+                out.append(record)
+        return out
+
+    def queries(self, *, since_seq: int = 0) -> list[QueryRecord]:
+        """Every stored query with ``seq > since_seq``, in offer order."""
+        self._require_queries()
+        with self._connection() as conn:
+            rows = conn.execute(f"SELECT {_QUERY_COLUMNS} FROM queries WHERE seq > ?"
+                                " ORDER BY seq", (since_seq,)).fetchall()
+        return [_query_record(row) for row in rows]
+
+    def last_query_seq(self) -> int:
+        """The ``seq`` of the latest stored query (0 when none is)."""
+        self._require_queries()
+        with self._connection() as conn:
+            return int(conn.execute("SELECT coalesce(max(seq), 0) FROM queries").fetchone()[0])
+
+    def open_queries(self, labels_per_query: int) -> list[OpenQuery]:
+        """The stored queries with fewer than ``labels_per_query`` labels, in offer order,
+        each with the labels it has: what a restarted process offers again."""
+        if labels_per_query < 1:
+            raise ValueError(f"labels_per_query must be at least 1, got {labels_per_query}")
+        self._require_queries()
+        with self._connection() as conn:
+            rows = conn.execute(
+                f"SELECT {', '.join('q.' + c for c in _QUERY_COLUMNS.split(', '))},"
+                " count(c.id) FROM queries q LEFT JOIN comparisons c ON c.query_id = q.id"
+                " GROUP BY q.seq HAVING count(c.id) < ? ORDER BY q.seq",
+                (labels_per_query,)).fetchall()
+            partial = [row[0:9] for row in rows if row[9] > 0]
+            labels: dict[str, list[ComparisonRecord]] = {}
+            ids = [row[1] for row in partial]
+            for start in range(0, len(ids), 500):  # SQLite's bound-parameter limit
+                chunk = ids[start:start + 500]
+                for row in conn.execute(
+                        f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE query_id IN"
+                        f" ({','.join('?' * len(chunk))}) ORDER BY id", chunk):
+                    record = _record(row)
+                    assert record.query_id is not None
+                    labels.setdefault(record.query_id, []).append(record)
+        out = []
+        for row in rows:
+            query = _query_record(row[0:9])
+            out.append(OpenQuery(query, labels.get(query.id, [])))
+        return out
+
+    def _require_queries(self) -> None:
+        if self.schema_version < 2:
+            raise ValueError(f"label store {self.path!r} was opened without migrating its "
+                             f"schema version {self.schema_version}: it has no queries; open "
+                             "it with migrate=True")
+
+    @staticmethod
+    def _queries_by_id(conn: sqlite3.Connection, ids: Sequence[str]) -> dict[str, QueryRecord]:
+        found: dict[str, QueryRecord] = {}
+        unique = list(dict.fromkeys(ids))
+        for start in range(0, len(unique), 500):
+            chunk = unique[start:start + 500]
+            for row in conn.execute(f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id IN"
+                                    f" ({','.join('?' * len(chunk))})", chunk):
+                record = _query_record(row)
+                found[record.id] = record
+        return found
+
     # ---------------------------------------------------------------------------------- meta
 
     def set_meta(self, key: str, value: str) -> None:
@@ -666,6 +855,54 @@ def _check_comparison(
         request_id=request_id,
         query_id=query_id,
     )
+
+
+def _check_query(index: int, query: object) -> QueryRecord:
+    """``query`` as a QueryRecord to store, or a ValueError naming its index and field."""
+    if not isinstance(query, QueryRecord):
+        raise ValueError(f"query #{index}: expected a QueryRecord, got {type(query).__name__}")
+    where = f"query #{index} ({query.id!r})"
+    for name in ("id", "left_id", "right_id"):
+        value = getattr(query, name)
+        if not isinstance(value, str) or not value:
+            raise ValueError(f"{where}: {name} must be a non-empty string, got {value!r}")
+    if query.left_id == query.right_id:
+        raise ValueError(f"{where}: left_id and right_id are the same segment {query.left_id!r}")
+    if not isinstance(query.steps, int) or isinstance(query.steps, bool) or query.steps < 0:
+        raise ValueError(f"{where}: steps must be an integer >= 0, got {query.steps!r}")
+    for name in ("created_at", "disagreement", "left_return", "right_return"):
+        value = getattr(query, name)
+        if value is None and name in ("left_return", "right_return"):
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where}: {name} must be a number, got {value!r}")
+        if math.isinf(value) or (math.isnan(value) and name != "disagreement"):
+            raise ValueError(f"{where}: {name} must be finite, got {value!r}")
+    # NaN as the one math.nan object, so that records compare equal (tuples compare
+    # identical members as equal) whether they came from the caller or from the file.
+    disagreement = math.nan if math.isnan(query.disagreement) else float(query.disagreement)
+    return replace(query, created_at=float(query.created_at), disagreement=disagreement, seq=0,
+                   left_return=None if query.left_return is None else float(query.left_return),
+                   right_return=None if query.right_return is None
+                   else float(query.right_return))
+
+
+def _same_query(stored: QueryRecord, query: QueryRecord) -> bool:
+    """The same content, seq aside (a NaN disagreement equals a NaN one)."""
+    if math.isnan(stored.disagreement) or math.isnan(query.disagreement):
+        if not (math.isnan(stored.disagreement) and math.isnan(query.disagreement)):
+            return False
+        stored = replace(stored, disagreement=0.0)
+        query = replace(query, disagreement=0.0)
+    return replace(stored, seq=0) == replace(query, seq=0)
+
+
+def _query_record(row: Sequence[Any]) -> QueryRecord:
+    seq, qid, left_id, right_id, disagreement, left_return, right_return, steps, created = row
+    return QueryRecord(id=qid, left_id=left_id, right_id=right_id, created_at=created,
+                       disagreement=math.nan if disagreement is None else disagreement,
+                       left_return=left_return, right_return=right_return, steps=steps,
+                       seq=seq)
 
 
 def _check_segments(item: _NewComparison, missing: set[str]) -> None:

@@ -133,7 +133,8 @@ class RunDir:
             raise ValueError(f"{self.labels} is missing: a resume needs the run's labels; "
                              "restore the file, or start the run afresh with a new --run-dir")
         try:
-            with LabelStore(self.labels) as store:
+            # Not migrated here: a check leaves the directory as it was (the run migrates).
+            with LabelStore(self.labels, migrate=False) as store:
                 have = {r.seq for r in store.comparisons()}
         except ValueError as e:
             raise ValueError(f"{e}; restore the run's label store, or start afresh with a new "
