@@ -1,6 +1,8 @@
 """Acknowledged labels survive SIGKILL: the standalone LabelingService, killed mid-load and
 restarted over the same store, holds every label it answered OK exactly once, and answers a
-resubmission of each with the original label (``duplicate``) without storing anything."""
+resubmission of each with the original label (``duplicate``) without storing anything. A
+label whose submission the kill cut off is accepted after the restart (the query it answers
+is offered again), once."""
 
 from __future__ import annotations
 
@@ -178,13 +180,18 @@ def test_acknowledged_labels_survive_sigkill_and_resubmission_is_idempotent(
             assert (reply.label.seq, reply.label.query_id, reply.label.choice,
                     reply.label.request_id) == (ack.seq, ack.query_id, ack.choice,
                                                 ack.request_id)
-        # A submission cut off by the kill: retrying tells whether it was stored.
+        # A submission cut off by the kill: retrying returns the label if it was stored, and
+        # stores it now if it was not (its query was offered before the kill, so it is
+        # offered again, under its id).
         for item, reply in zip(unknown, resubmit(restarted.address, unknown), strict=True):
-            if item[3] in rows:
-                assert isinstance(reply, pb.SubmitLabelResponse) and reply.duplicate
-            else:
-                assert reply == grpc.StatusCode.NOT_FOUND
-        assert len(stored(store)) == count, "a resubmission stored something"
+            assert isinstance(reply, pb.SubmitLabelResponse), reply
+            assert reply.duplicate == (item[3] in rows)
+            assert (reply.label.query_id, reply.label.request_id) == (item[1], item[3])
+        late = sum(item[3] not in rows for item in unknown)
+        count += late
+        after = stored(store)
+        assert len(after) == count, "a resubmission stored something twice"
+        assert all(n == 1 for *_, n in after.values())
 
         # The restarted server keeps serving new labels.
         with grpc.insecure_channel(restarted.address) as channel:

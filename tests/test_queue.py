@@ -14,6 +14,7 @@ from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import (
     AlreadyLabeled,
     LeasedToOther,
+    Query,
     QueryNotFound,
     QueryQueue,
     QueueCounts,
@@ -255,4 +256,98 @@ def test_statistics_rate_and_empty_agreement(store: LabelStore) -> None:
     stats = queue.statistics()
     assert stats.labeled == 5 and stats.offered == 5 and stats.labels_per_second > 0
     assert math.isnan(stats.agreement)
+    queue.close()
+
+
+# -- durable offers: a restart offers again what is unanswered, under the same ids -------------
+def test_an_offer_is_durable_before_it_can_be_leased(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        queue = make_queue(store)
+        transactions = []
+        real = LabelStore._transaction
+        monkeypatch.setattr(LabelStore, "_transaction",
+                            lambda self: transactions.append(1) or real(self))
+        queries = queue.offer_many([(fake_segment(f"l{i}"), fake_segment(f"r{i}"))
+                                    for i in range(5)], [0.1 * i for i in range(5)])
+        assert len(transactions) == 1  # segments and queries: one transaction, one fsync
+        monkeypatch.undo()
+        # Another connection (another process) sees them before anyone leased one.
+        with LabelStore(path) as other:
+            assert [(q.id, q.left_id, q.right_id, q.disagreement) for q in other.queries()] == [
+                (q.id, q.left_id, q.right_id, q.disagreement) for q in queries]
+            assert other.segment_count() == 10
+        assert queue.lease("alice").query == queries[0]
+        queue.close()
+
+
+def test_a_restart_takes_the_answer_to_a_query_leased_before_it_exactly_once(
+        tmp_path: Path) -> None:
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        before = make_queue(store, lease_seconds=10)
+        q1 = before.offer(fake_segment("a"), fake_segment("b"), 0.5)
+        q2 = before.offer(fake_segment("c"), fake_segment("d"))
+        q3 = before.offer(fake_segment("e"), fake_segment("f"))
+        assert before.lease("alice").query == q1 and before.lease("bob").query == q2
+        before.submit(q3.id, Choice.LEFT, "carol", "r3", "human")
+        # The process dies with both leases held (nothing is closed or released).
+
+    clock = Clock()
+    got = []
+    with LabelStore(path) as store:
+        after = make_queue(store, lease_seconds=10, clock=clock, on_label=got.append,
+                           hold_restored_seconds=10)
+        assert after.restored == [q1, q2] == after.pending_queries()  # same ids, q3 answered
+        # Withheld from new leases while the old holders may still be answering...
+        assert after.lease("dave") is None
+        assert after.counts("dave") == QueueCounts(2, 0, 0, held=2)
+        assert after.seconds_until_a_lease_ends() == 10
+        # ...whose answers are taken at once (their leases are void, not needed).
+        record = after.submit(q1.id, Choice.RIGHT, "alice", "r1", "human")
+        assert (record.query_id, record.left_id, record.right_id) == (q1.id, "a", "b")
+        again = after.submit_async(q1.id, Choice.LEFT, "alice", "r1", "human").result()
+        assert again.duplicate and again.record == record
+        with pytest.raises(AlreadyLabeled):
+            after.submit(q1.id, Choice.LEFT, "erin", "r1b", "human")
+        assert got == [record] and store.comparison_count() == 2
+        clock.now = 10  # a lease period later, bob's query is offered again, as before
+        assert after.lease("dave").query == q2 and after.counts("x").held == 0
+        after.close()
+
+
+def test_a_restart_keeps_the_labels_a_query_has(tmp_path: Path) -> None:
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        before = make_queue(store, labels_per_query=2)
+        q = before.offer(fake_segment("a"), fake_segment("b"))
+        before.submit(q.id, Choice.LEFT, "alice", "r1", "human")
+    with LabelStore(path) as store:
+        after = make_queue(store, labels_per_query=2)
+        assert after.pending_queries() == [q]
+        assert after.lease("alice") is None  # alice answered it before the restart
+        with pytest.raises(AlreadyLabeled):
+            after.submit(q.id, Choice.RIGHT, "alice", "r2", "human")
+        after.submit(q.id, Choice.LEFT, "bob", "r3", "human")
+        assert after.pending() == 0 and after.statistics().agreement == 1.0
+        after.close()
+    with LabelStore(path) as store:
+        assert make_queue(store, labels_per_query=2).restored == []
+
+
+def test_queries_restored_from_an_old_checkpoint_are_stored_and_go_first(
+        store: LabelStore) -> None:
+    queue = make_queue(store)
+    new = queue.offer(fake_segment("c"), fake_segment("d"))
+    store.put_segments([fake_segment("a"), fake_segment("b")])
+    old = Query("old", "a", "b", 1.0, float("nan"), 3.0, 3.0, 3)  # stored by no queue
+    queue.restore([old, new])
+    assert [q.id for q in queue.pending_queries()] == ["old", new.id] and queue.offered == 1
+    assert [q.id for q in store.queries()] == [new.id, "old"]
+    assert queue.offer_position() == (1, 2)
+    queue.submit("old", Choice.TIE, "alice", "r", "human")
+    assert store.comparisons()[0].query_id == "old"
+    with pytest.raises(KeyError, match="segment 'x'"):
+        queue.restore([Query("bad", "x", "a", 1.0, 0.0)])
     queue.close()

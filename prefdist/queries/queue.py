@@ -19,14 +19,21 @@ same rules:
   label back, marked duplicate, and nothing changes — whatever the rest of the request says,
   and also after a restart, since the check is the store's.
 
-A query's segments are written to the label store when it is offered, so an answer can
-always be trained on (and a restarted run can re-offer it).
+- A query is durable from the moment it is offered: it is written to the label store with
+  its segments (many offers in one transaction) before it can be leased, so an answer can
+  always be trained on. A queue opened over a store offers again, under their ids, every
+  stored query that still lacks labels (with the labels it has), so an answer to any query
+  ever offered is accepted after a crash and restart. Leases do not survive a restart; so
+  that a labeler who held one at the crash can still answer, the restored queries may be
+  withheld from new leases for a while (``hold_restored_seconds``), normally one lease
+  period: every lease granted before the crash has ended by then.
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import queue as queue_module
 import threading
 import time
@@ -37,7 +44,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 from prefdist.core.types import Choice, Segment
-from prefdist.labels.store import ComparisonRecord, LabelStore
+from prefdist.labels.store import ComparisonRecord, LabelStore, OpenQuery, QueryRecord
 
 # A submission batch is capped so that one huge burst cannot hold the store's lock for long.
 _MAX_BATCH = 512
@@ -78,6 +85,18 @@ class Query:
     steps: int = 0
 
 
+def _query_of(record: QueryRecord) -> Query:
+    return Query(record.id, record.left_id, record.right_id, record.created_at,
+                 record.disagreement, record.left_return, record.right_return, record.steps)
+
+
+def _record_of(query: Query) -> QueryRecord:
+    return QueryRecord(id=query.id, left_id=query.left_id, right_id=query.right_id,
+                       created_at=query.created_at, disagreement=query.disagreement,
+                       left_return=query.left_return, right_return=query.right_return,
+                       steps=query.steps)
+
+
 @dataclass(frozen=True)
 class Lease:
     query: Query
@@ -97,6 +116,7 @@ class QueueCounts:
     pending: int  # waiting for labels, leased or not
     leased: int  # under a live lease
     available: int  # leasable now by the caller the counts were asked for
+    held: int = 0  # restored after a restart and not leasable yet (see the module docstring)
 
 
 @dataclass(frozen=True)
@@ -136,11 +156,18 @@ class QueryQueue:
     def __init__(self, store: LabelStore, lease_seconds: float = 60.0,
                  on_label: Callable[[ComparisonRecord], None] | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 labels_per_query: int = 1) -> None:
+                 labels_per_query: int = 1, hold_restored_seconds: float = 0.0) -> None:
+        """``hold_restored_seconds``: how long the queries restored from ``store`` (offered
+        by an earlier process, not fully answered) are withheld from new leases, so that
+        labelers who leased them before a crash can still answer; labels for them are taken
+        at once. ``lease_seconds`` covers every lease the earlier process granted."""
         if lease_seconds <= 0:
             raise ValueError(f"lease_seconds must be positive, got {lease_seconds}")
         if labels_per_query < 1:
             raise ValueError(f"labels_per_query must be at least 1, got {labels_per_query}")
+        if not hold_restored_seconds >= 0 or math.isinf(hold_restored_seconds):
+            raise ValueError("hold_restored_seconds must be finite and >= 0, got "
+                             f"{hold_restored_seconds}")
         self.store = store
         self.lease_seconds = lease_seconds
         self.labels_per_query = labels_per_query
@@ -157,6 +184,10 @@ class QueryQueue:
         self._inflight: dict[str, set[str]] = {}  # labelers whose label is being committed
         self._inflight_requests: dict[str, _Submission] = {}
         self._ready: set[str] = set()  # queries whose clips are rendered
+        # Restored queries withheld from new leases until then (on the queue's clock).
+        self._held: dict[str, float] = {}
+        self._stored_segments: set[str] = set()  # segment ids this queue has stored
+        self._last_seq = store.last_query_seq()  # the latest stored query's seq
         self._subscribers: list[Callable[[], None]] = []
         self.offered = 0
         self._by_labeler: dict[str, int] = store.counts_by_labeler()
@@ -173,49 +204,106 @@ class QueryQueue:
         self._committer.start()
         self._closed = False
         self._leasing_stopped = False  # stop_leasing(): the run has finished
+        # The queries restored from the store (see the module docstring), oldest first.
+        self.restored: list[Query] = self._reopen(store.open_queries(labels_per_query),
+                                                  hold_restored_seconds)
 
     # -- offering ----------------------------------------------------------------------------
     def offer(self, left: Segment, right: Segment, disagreement: float = float("nan")) -> Query:
-        """Store both segments durably and queue the pair for labeling."""
-        self.store.put_segments([left, right])
-        query = Query(uuid.uuid4().hex, left.id, right.id, time.time(), disagreement,
-                      left.truth.ret, right.truth.ret, len(left))
-        with self._lock:
-            self._add(query)
-            self.offered += 1
-        self._notify()
-        return query
+        """Store both segments and the query durably, then queue the pair for labeling."""
+        return self.offer_many([(left, right)], disagreement)[0]
 
     def offer_many(self, pairs: list[tuple[Segment, Segment]],
-                   disagreement: float = float("nan"),
+                   disagreement: float | list[float] = float("nan"),
                    segments_stored: bool = False) -> list[Query]:
-        """:meth:`offer` for many pairs, their segments stored in one transaction (one
-        fsync): a producer of many queries does not pay a disk flush per query. With
-        ``segments_stored`` the caller has already stored every segment (segments re-paired
-        into new queries) and they are not written or compared again."""
+        """:meth:`offer` for many pairs, their segments and queries stored in one
+        transaction (one fsync): a producer of many queries does not pay a disk flush per
+        query. ``disagreement``: one for all, or one per pair. With ``segments_stored`` the
+        caller has already stored every segment (segments re-paired into new queries) and
+        they are not written or compared again; segments this queue stored before are not
+        either."""
         if not pairs:
             return []
+        scores = ([float(disagreement)] * len(pairs) if isinstance(disagreement, float | int)
+                  else [float(d) for d in disagreement])
+        # NaN as math.nan, the store's: a query restored after a restart compares equal.
+        scores = [math.nan if math.isnan(d) else d for d in scores]
+        if len(scores) != len(pairs):
+            raise ValueError(f"{len(scores)} disagreements for {len(pairs)} pairs")
+        segments: dict[str, Segment] = {}
         if not segments_stored:
-            self.store.put_segments([seg for pair in pairs for seg in pair])
+            with self._lock:
+                known = set(self._stored_segments)
+            for seg in (seg for pair in pairs for seg in pair):
+                if seg.id not in known:
+                    segments.setdefault(seg.id, seg)
         now = time.time()
-        queries = [Query(uuid.uuid4().hex, left.id, right.id, now, disagreement,
-                         left.truth.ret, right.truth.ret, len(left)) for left, right in pairs]
+        queries = [Query(uuid.uuid4().hex, left.id, right.id, now, score,
+                         left.truth.ret, right.truth.ret, len(left))
+                   for (left, right), score in zip(pairs, scores, strict=True)]
+        stored = self.store.add_queries([_record_of(q) for q in queries], segments.values())
         with self._lock:
+            self._stored_segments.update(segments)
             for query in queries:
                 self._add(query)
             self.offered += len(queries)
+            self._last_seq = max(self._last_seq, *(r.seq for r in stored))
         self._notify()
         return queries
 
     def restore(self, queries: list[Query]) -> None:
         """Queue again, under their old ids, queries a previous process offered and nobody
-        answered, so a labeler's late answer still matches. Their segments are already in
-        the store, and they are not counted in ``offered`` again (the caller restores it)."""
+        fully answered that the store may not hold (a checkpoint of an earlier prefdist kept
+        them): they are stored now, and queued ahead of the other pending queries, withheld
+        from new leases as the constructor's ``hold_restored_seconds`` says. Their segments
+        are already in the store, and they are not counted in ``offered`` again (the caller
+        restores it)."""
+        stored = self.store.add_queries([_record_of(q) for q in queries])
+        by_id = {q.id: q for q in queries}
+        answers: dict[str, list[ComparisonRecord]] = {q.id: [] for q in queries}
+        for record in self.store.comparisons():  # the labels they have (overlap)
+            if record.query_id in answers:
+                answers[record.query_id].append(record)
+        opened = [OpenQuery(r, answers[r.id]) for r in stored
+                  if len(answers[r.id]) < self.labels_per_query]
         with self._lock:
-            for query in queries:
-                if query.id not in self._pending:
-                    self._add(query)
-        self._notify()
+            self._last_seq = max(self._last_seq, *(r.seq for r in stored), 0)
+        restored = self._reopen(opened, self._hold_seconds, front=True)
+        self.restored += [q for q in restored if q.id in by_id]
+
+    def _reopen(self, opened: list[OpenQuery], hold_seconds: float,
+                front: bool = False) -> list[Query]:
+        """Queue stored queries again with the labels they have, withheld from new leases
+        for ``hold_seconds`` (at the front of the pool with ``front``); returns them."""
+        self._hold_seconds = hold_seconds
+        until = self.clock() + hold_seconds
+        restored = []
+        with self._lock:
+            for item in reversed(opened) if front else opened:
+                query = _query_of(item.query)
+                if query.id in self._pending:
+                    continue
+                self._add(query)
+                if front:
+                    self._pending.move_to_end(query.id, last=False)
+                    self._free.move_to_end(query.id, last=False)
+                if hold_seconds > 0:
+                    self._held[query.id] = until
+                for record in item.labels:
+                    self._labeled_by.setdefault(query.id, set()).add(record.labeler)
+                    self._choices.setdefault(query.id, []).append(record.choice)
+                if self._full(query.id):  # cannot happen for an open query; be safe
+                    self._free.pop(query.id, None)
+                restored.append(query)
+        if restored:
+            self._notify()
+        return restored[::-1] if front else restored
+
+    def offer_position(self) -> tuple[int, int]:
+        """``(offered, seq)``, read together: the queries offered so far and the store seq
+        of the latest one, for a checkpoint (a resume counts the queries stored after it)."""
+        with self._lock:
+            return self.offered, self._last_seq
 
     def _add(self, query: Query) -> None:
         self._pending[query.id] = query
@@ -263,6 +351,15 @@ class QueryQueue:
                 changed = True
         return changed
 
+    def _is_held(self, qid: str, now: float) -> bool:
+        until = self._held.get(qid)
+        if until is None:
+            return False
+        if until > now:
+            return True
+        del self._held[qid]
+        return False
+
     def _full(self, qid: str) -> bool:
         return (len(self._labeled_by.get(qid, ())) + len(self._inflight.get(qid, ()))
                 >= self.labels_per_query)
@@ -280,7 +377,8 @@ class QueryQueue:
             reclaimed = self._reclaim(now)
             chosen = None
             for qid in (() if self._leasing_stopped else self._free):
-                if (ready_only and qid not in self._ready) or self._answered_by(qid, labeler):
+                if (ready_only and qid not in self._ready) or self._answered_by(qid, labeler) \
+                        or self._is_held(qid, now):
                     continue
                 chosen = qid
                 break
@@ -328,13 +426,16 @@ class QueryQueue:
 
     def counts(self, labeler: str | None = None, ready_only: bool = False) -> QueueCounts:
         """Pool sizes; ``available`` is what ``labeler`` could lease now."""
+        now = self.clock()
         with self._lock:
-            self._reclaim(self.clock())
+            self._reclaim(now)
+            held = sum(1 for qid in list(self._held) if self._is_held(qid, now))
             available = sum(
                 1 for qid in (() if self._leasing_stopped else self._free)
                 if not (ready_only and qid not in self._ready)
-                and not (labeler is not None and self._answered_by(qid, labeler)))
-            return QueueCounts(len(self._pending), len(self._leases), available)
+                and not (labeler is not None and self._answered_by(qid, labeler))
+                and not (held and qid in self._held))
+            return QueueCounts(len(self._pending), len(self._leases), available, held)
 
     def leases_by_labeler(self) -> dict[str, int]:
         with self._lock:
@@ -348,17 +449,29 @@ class QueryQueue:
         with self._lock:
             return len(self._pending)
 
+    def held(self) -> int:
+        """Pending queries restored after a restart and withheld from new leases now."""
+        now = self.clock()
+        with self._lock:
+            return sum(1 for qid in list(self._held) if self._is_held(qid, now))
+
     def seconds_until_a_lease_ends(self) -> float | None:
-        """When every pending query is under a live lease, the seconds until the earliest of
-        those leases runs out (a query may come back to the pool then); None when a pending
-        query has no lease (it waits for its clips, or for labelers who have not answered it)
-        or nothing is pending."""
+        """When every pending query is under a live lease (or withheld after a restart), the
+        seconds until the earliest of those leases (or holds) ends (a query may come back
+        to the pool then); None when a pending query is neither (it waits for its clips, or
+        for labelers who have not answered it) or nothing is pending."""
         now = self.clock()
         with self._lock:
             self._reclaim(now)
-            if not self._leases or len(self._leases) < len(self._pending):
+            held = [self._held[q] for q in list(self._held) if self._is_held(q, now)]
+            if not held:
+                if not self._leases or len(self._leases) < len(self._pending):
+                    return None
+                return max(0.0, min(e.expires_at for e in self._leases.values()) - now)
+            if any(q not in self._leases and q not in self._held for q in self._pending):
                 return None
-            return max(0.0, min(e.expires_at for e in self._leases.values()) - now)
+            ends = [e.expires_at for e in self._leases.values()] + held
+            return max(0.0, min(ends) - now)
 
     # -- change notification ---------------------------------------------------------------
     def subscribe(self, callback: Callable[[], None]) -> None:
@@ -559,6 +672,7 @@ class QueryQueue:
             self._labeled_by.pop(qid, None)
             self._choices.pop(qid, None)
             self._ready.discard(qid)
+            self._held.pop(qid, None)
         elif qid not in self._leases:
             self._free[qid] = None
         self._labeled += 1

@@ -23,9 +23,10 @@ The token file is the usual one (:meth:`prefdist.services.auth.TokenTable.from_f
 ``--port-file`` gets the bound port, written atomically once the server is serving, so a
 parent process that asked for port 0 can connect (a graceful stop removes it; a killed
 server leaves it behind). It serves until SIGTERM or SIGINT, then stops gracefully: calls in
-flight finish, submitted labels are committed, the store closes. Queries pending at a restart
-are not carried over (a new process offers new ones; a label for an old query is NOT_FOUND
-unless its request id was stored, when it is the duplicate); labels are.
+flight finish, submitted labels are committed, the store closes. Queries are carried over a
+restart, as in a run: every query it offered and nobody answered is offered again under its
+id (withheld from new leases for one lease period, for the labelers who held it), so a label
+for it is accepted; a resubmitted request id that was stored gets the stored label.
 """
 
 from __future__ import annotations
@@ -109,12 +110,17 @@ class SyntheticQueries:
         b = (a + self.rng.integers(1, len(self.pool), size=n)) % len(self.pool)  # b != a
         return [(self.pool[i], self.pool[j]) for i, j in zip(a.tolist(), b.tolist(), strict=True)]
 
+    def _pending(self) -> int:
+        # Queries withheld after a restart are not counted: labelers meanwhile need others.
+        return self.queue.pending() - self.queue.held()
+
     def fill(self) -> int:
-        """Offer queries until ``depth`` are pending; return how many were offered."""
+        """Offer queries until ``depth`` are pending (not counting those withheld after a
+        restart); return how many were offered."""
         if not self.pool:
             self._store_pool()
         offered = 0
-        while (missing := self.depth - self.queue.pending()) > 0 and \
+        while (missing := self.depth - self._pending()) > 0 and \
                 not self._stopping.is_set():
             n = min(missing, _OFFER_BATCH)
             self.queue.offer_many(self._pairs(n), segments_stored=True)
@@ -127,14 +133,14 @@ class SyntheticQueries:
 
     def _on_change(self) -> None:  # the thread that changed the queue
         # Wake the producer only when there is a refill to do, not at every lease and label.
-        if self.queue.pending() <= self.low:
+        if self._pending() <= self.low:
             self._wake.set()
 
     def _run(self) -> None:
         try:
             while not self._stopping.is_set():
                 self._wake.clear()  # before counting, so a change meanwhile is not missed
-                if self.queue.pending() <= self.low:
+                if self._pending() <= self.low:
                     self.fill()
                 else:
                     self._wake.wait(0.5)
@@ -208,7 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"standalone: {e}", file=sys.stderr)
         return 2
-    queue = QueryQueue(store, lease_seconds=args.lease_seconds)
+    queue = QueryQueue(store, lease_seconds=args.lease_seconds,
+                       hold_restored_seconds=args.lease_seconds)
     producer = SyntheticQueries(queue, args.depth, steps=args.steps, obs_shape=(args.obs_dim,),
                                 pool=args.pool, seed=args.seed)
     host = None
@@ -224,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.port_file:
             write_port_file(args.port_file, host.port)
         print(f"standalone: serving LabelingService on {host.address} (store {args.store}, "
-              f"{store.comparison_count()} labels stored, {args.depth} queries pending, "
+              f"{store.comparison_count()} labels stored, {queue.pending()} queries pending "
+              f"({len(queue.restored)} offered before a restart), "
               f"ready in {time.perf_counter() - started:.1f} s)", flush=True)
         while not stop.wait(0.5):
             if producer.error is not None:
