@@ -10,8 +10,10 @@ import json
 import os
 import shutil
 import signal
+import sqlite3
 import subprocess
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from helpers import metrics_rows, prefdist_command
+from helpers import metrics_rows, prefdist_command, wait_while_running
 
 from prefdist.cli import main
 from prefdist.core.types import Choice, Segment, SegmentTruth
@@ -143,6 +145,87 @@ def test_unanswered_queries_survive_a_restart_under_their_ids(tmp_path: Path) ->
         after.close()
 
 
+def tiny_reward_role(path: Path, budget: int) -> tuple[RewardModelRole, list[Segment]]:
+    """A human-feedback reward role (no in-process oracle) over the store at ``path``, and
+    segments to give it; half the label budget is owed at step 0, the rest by step 1000."""
+    spec = RewardNetSpec(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-2, 2, (1,)), members=3)
+    schedule = LabelSchedule(budget=budget, total_steps=1000, initial_fraction=0.5)
+    rng = np.random.default_rng(0)
+    segments = [Segment(rng.normal(size=(5, 3)).astype(np.float32),
+                        rng.normal(size=(5, 1)).astype(np.float32),
+                        SegmentTruth(rng.normal(size=5).astype(np.float32))) for _ in range(12)]
+    return RewardModelRole(spec, RewardRoleConfig(), schedule, str(path), seed=0), segments
+
+
+def test_a_query_offered_after_the_checkpoint_and_leased_at_the_crash_is_trained_on(
+        tmp_path: Path) -> None:
+    """Every offered query is in the store: one offered after the last checkpoint and
+    leased when the process died is offered again under its id, and its holder's answer is
+    accepted and trained on, its segments read from the store (the new process's segment
+    buffer never held them)."""
+    before, segments = tiny_reward_role(tmp_path / "l.sqlite", budget=6)
+    before.add_segments(segments)
+    assert before.request_labels(0) == 3
+    state = before.state_dict()
+    assert state["offered"] == 3 and state["queries_seq"] == 3 and "pending" not in state
+    assert before.request_labels(1000) == 3  # after the checkpoint
+    offered = before.queue.pending_queries()
+    leases = [before.queue.lease("alice") for _ in range(4)]
+    held = leases[-1].query  # the 4th offered: after the checkpoint
+    assert held == offered[3]
+    before.close()  # the process dies here, alice's leases with it
+
+    after, _ = tiny_reward_role(tmp_path / "l.sqlite", budget=6)
+    try:
+        assert after.load_state_dict(state) == 0
+        assert after.queue.offered == 6  # the schedule counts the queries stored after it
+        assert [q.id for q in after.queue.pending_queries()] == [q.id for q in offered]
+        assert after.queue.lease("bob") is None  # withheld for their old holders a while
+        assert len(after.queries.buffer) == 0
+        record = after.queue.submit(held.id, Choice.LEFT, "alice", "late", "human")
+        assert (record.left_id, record.right_id) == (held.left_id, held.right_id)
+        assert after.labels == 1 and after.queue.pending() == 5
+        again = after.queue.submit_async(held.id, Choice.LEFT, "alice", "late", "human")
+        assert again.result().duplicate and after.labels == 1
+        after.add_segments(segments)
+        assert after.request_labels(1000) == 0  # the budget was offered before the crash
+        resumed = after.state_dict()
+    finally:
+        after.close()
+    with LabelStore(tmp_path / "l.sqlite") as store:
+        assert [r.request_id for r in store.comparisons()] == ["late"]
+    assert resumed["label_seqs"] == [record.seq] and resumed["queries_seq"] == 6
+
+
+def test_a_checkpoint_listing_pending_queries_resumes_them_into_the_store(
+        tmp_path: Path) -> None:
+    """A checkpoint of an earlier prefdist lists its unanswered queries (``pending``) and
+    its store has none: they are offered again under their ids and stored from then on."""
+    before, segments = tiny_reward_role(tmp_path / "l.sqlite", budget=6)
+    before.add_segments(segments)
+    assert before.request_labels(0) == 3
+    queries = before.queue.pending_queries()
+    before.queue.submit(queries[0].id, Choice.LEFT, "alice", "r0", "human")
+    state = before.state_dict()
+    del state["queries_seq"]
+    state["pending"] = [asdict(q) for q in before.queue.pending_queries()]
+    before.close()
+    with sqlite3.connect(tmp_path / "l.sqlite") as conn:
+        conn.execute("DELETE FROM queries")  # as an earlier prefdist's store
+    conn.close()
+
+    for _ in range(2):  # and once more from the same checkpoint, as after a second crash
+        after, _ = tiny_reward_role(tmp_path / "l.sqlite", budget=6)
+        try:
+            assert after.load_state_dict(state) == 0
+            assert after.queue.offered == 3
+            assert [q.id for q in after.queue.pending_queries()] == [q.id for q in queries[1:]]
+        finally:
+            after.close()
+    with LabelStore(tmp_path / "l.sqlite") as store:
+        assert [q.id for q in store.queries()] == [q.id for q in queries[1:]]
+
+
 def test_resume_takes_in_labels_stored_after_the_checkpoint(finished_run: Path,
                                                             tmp_path: Path) -> None:
     """A finished run trains on with a larger step target; labels committed after its
@@ -218,6 +301,86 @@ def test_a_sigkilled_run_resumes_with_its_labels_and_curve(tmp_path: Path) -> No
         assert got[-1]["labels"] == store.comparison_count(include_incomparable=False)
     assert summary["env_steps"] == got[-1]["env_steps"] >= target
     assert json.loads((run_dir / "summary.json").read_text())["env_steps"] == target
+
+
+def test_an_answer_to_a_query_leased_before_a_sigkill_is_taken_after_the_resume(
+        tmp_path: Path) -> None:
+    """Over real gRPC: a labeler leases the initial queries of a human-feedback run, the run
+    is killed -9 (the queries were offered after its last checkpoint), and once it is resumed
+    the labeler's answers, under the query ids of its void leases, are accepted, stored once
+    and trained on."""
+    import threading
+
+    import grpc
+
+    from prefdist.services.auth import metadata
+    from prefdist.v1 import labeling_pb2 as pb
+    from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+
+    run_dir, tokens = tmp_path / "run", tmp_path / "tokens.json"
+    tokens.write_text(json.dumps({"tokens": [
+        {"token": "o" * 32, "labeler": "ora", "role": "oracle"}]}))
+    md = metadata("o" * 32)
+    # 8 labels: the 2 initial ones are offered at once, and RL waits for their answers. One
+    # short update (2 envs of the preset's 8) once they are in.
+    proc = subprocess.Popen(
+        prefdist_command("train", "pendulum", "--feedback", "human", "--listen", "127.0.0.1:0",
+                         "--tokens", str(tokens), "--steps", "256", "--labels", "8",
+                         "--run-dir", str(run_dir), "--quiet", "--set", "pretrain_epochs=2",
+                         "--set", "envs_per_worker=2"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_while_running((run_dir / "services.json").exists, proc, "the services came up",
+                           timeout=60)
+        address = json.loads((run_dir / "services.json").read_text())["address"]
+        with grpc.insecure_channel(address) as channel:
+            stub = pb_grpc.LabelingServiceStub(channel)
+            leased = []
+            while len(leased) < 2:
+                reply = stub.LeaseQuery(pb.LeaseQueryRequest(wait={"seconds": 5}),
+                                        metadata=md, timeout=30)
+                assert reply.HasField("query") or proc.poll() is None, proc.communicate()
+                if reply.HasField("query"):
+                    leased.append(reply.query)
+        assert (run_dir / "checkpoint.pt").exists()  # written before the queries were offered
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        assert store.comparison_count() == 0
+
+    run = Run.resume(run_dir)
+    summary: dict[str, Any] = {}
+    # A daemon: a failed assertion must not leave pytest waiting on a run that waits for labels.
+    thread = threading.Thread(target=lambda: summary.update(run.run()), daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 60
+        while run.services is None:
+            assert time.monotonic() < deadline and thread.is_alive()
+            time.sleep(0.05)
+        with grpc.insecure_channel(run.services["address"]) as channel:
+            stub = pb_grpc.LabelingServiceStub(channel)
+            replies = []
+            for i, query in enumerate(leased):
+                choice = (pb.CHOICE_LEFT if query.left.true_return >= query.right.true_return
+                          else pb.CHOICE_RIGHT)
+                request = pb.SubmitLabelRequest(query_id=query.query_id, choice=choice,
+                                                request_id=f"after-kill-{i}")
+                replies.append(stub.SubmitLabel(request, metadata=md, timeout=30))
+                again = stub.SubmitLabel(request, metadata=md, timeout=30)  # a retry
+                assert again.duplicate and again.label == replies[-1].label
+    finally:
+        thread.join(timeout=120)  # pretraining waited for these two answers
+    assert not thread.is_alive() and summary["env_steps"] == 256
+    assert [r.duplicate for r in replies] == [False, False]
+    assert [r.label.query_id for r in replies] == [q.query_id for q in leased]
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        mine = [r for r in store.comparisons() if r.labeler == "ora"]
+    assert sorted(r.request_id for r in mine) == ["after-kill-0", "after-kill-1"]
+    trained = load_checkpoint(run_dir / "checkpoint.pt")["reward"]["label_seqs"]
+    assert {r.label.seq for r in replies} <= set(trained) and summary["labels"] >= 2
 
 
 def test_a_run_killed_while_pretraining_resumes_with_the_initial_labels_it_had(

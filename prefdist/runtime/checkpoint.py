@@ -19,9 +19,13 @@ never a torn file. What a checkpoint holds (format 1)::
     rng             the driver process's global torch and numpy RNG states
 
 Labels are not copied into it: the label store is their durable record and is committed
-before a label is acknowledged. A resume rebuilds the reward model's dataset from the store
-(the checkpoint keeps each member's bootstrap counts) and takes in the labels committed after
-the checkpoint, so no acknowledged label is lost whenever the run died.
+before a label is acknowledged. Nor are the queries offered for labeling: each is stored
+before it can be leased, and a resume offers again those still unanswered (the reward state
+keeps only the count offered and the store seq of the latest, ``queries_seq``; checkpoints
+of earlier versions list their unanswered queries as ``pending``, and those still load).
+A resume rebuilds the reward model's dataset from the store (the checkpoint keeps each
+member's bootstrap counts) and takes in the labels committed after the checkpoint, so no
+acknowledged label is lost whenever the run died.
 
 Loading uses ``torch.load(weights_only=True)`` with numpy arrays allowed, so opening a
 checkpoint never runs code from the file.

@@ -4,6 +4,11 @@ Segments from the env workers go into a bounded buffer; as the label schedule ow
 the pairs the ensemble disagrees on most (of ``oversample`` times as many candidates) are
 offered on the query queue, which human labelers, the gRPC oracle and the in-process oracle
 all lease from. A pair is never asked twice.
+
+Every offered query is in the label store (see :mod:`prefdist.queries.queue`), so a
+checkpoint keeps only the schedule's position: how many queries were offered and the store
+seq of the latest. A resume counts the queries stored after that seq as offered too, and the
+queue offers again every stored query that is not answered, whenever it was offered.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import copy
 import math
 from collections.abc import Callable
 from contextlib import AbstractContextManager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -54,12 +59,19 @@ class QuerySource:
     """
 
     def __init__(self, config: RewardRoleConfig, schedule: LabelSchedule, store: LabelStore,
-                 seed: int, on_label: Callable[[ComparisonRecord], None]) -> None:
+                 seed: int, on_label: Callable[[ComparisonRecord], None],
+                 hold_restored: bool = True) -> None:
+        """``hold_restored``: queries that an earlier process offered and nobody answered
+        are withheld from new leases for one lease period, so that the labelers who held
+        them when it died can still answer (False where no labeler outlives the process:
+        the in-process oracle)."""
         self.config = config
         self.schedule = schedule
         self.buffer = SegmentBuffer(config.buffer_capacity)
         self.queue = QueryQueue(store, lease_seconds=config.lease_seconds, on_label=on_label,
-                                labels_per_query=config.labels_per_query)
+                                labels_per_query=config.labels_per_query,
+                                hold_restored_seconds=config.lease_seconds if hold_restored
+                                else 0.0)
         self.rng = np.random.default_rng(seed)
         self._asked: set[frozenset[str]] = set()
 
@@ -77,10 +89,11 @@ class QuerySource:
             pairs = select_queries(scorer, self.buffer, owed, self.rng,
                                    oversample=self.config.oversample,
                                    method=self.config.selection, exclude=self._asked)
+        # One transaction for all of them: the store's writes are on the labels' path too.
+        self.queue.offer_many([(self.buffer.get(p.left_id), self.buffer.get(p.right_id))
+                               for p in pairs], [p.disagreement for p in pairs])
         for pair in pairs:
             self._asked.add(frozenset((pair.left_id, pair.right_id)))
-            self.queue.offer(self.buffer.get(pair.left_id), self.buffer.get(pair.right_id),
-                             pair.disagreement)
         return len(pairs)
 
     def recent_steps(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -100,10 +113,10 @@ class QuerySource:
                 "labels_per_second": round(answered.labels_per_second, 3)}
 
     def state_dict(self) -> dict[str, Any]:
-        """The schedule's position (queries offered), queries still unanswered, the pairs
-        already asked and the selection RNG."""
-        return {"offered": self.queue.offered,
-                "pending": [asdict(q) for q in self.queue.pending_queries()],
+        """The schedule's position (queries offered, and the store seq of the latest), the
+        pairs already asked and the selection RNG. The queries themselves are in the store."""
+        offered, seq = self.queue.offer_position()
+        return {"offered": offered, "queries_seq": seq,
                 "asked": sorted(sorted(pair) for pair in self._asked),
                 "rng": copy.deepcopy(self.rng.bit_generator.state)}
 
@@ -111,16 +124,29 @@ class QuerySource:
         self._asked = {frozenset(pair) for pair in state["asked"]}
         self.rng.bit_generator.state = state["rng"]
 
-    def resume_queue(self, state: dict[str, Any], records: list[ComparisonRecord],
-                     later: list[ComparisonRecord]) -> None:
-        """Offer again the checkpoint's unanswered queries (``records``: every stored label;
-        ``later``: those the checkpoint lacks), under their ids, and count the labels of
-        queries offered after the checkpoint towards the schedule too."""
-        pending = [Query(**q) for q in state["pending"]]
-        pending_ids = {q.id for q in pending}
-        answered = {r.query_id for r in records}
-        self.queue.offered = int(state["offered"]) + sum(
-            1 for r in later if r.query_id not in pending_ids)
-        self.queue.restore([q for q in pending if q.id not in answered])
+    def resume_queue(self, state: dict[str, Any], later: list[ComparisonRecord]) -> None:
+        """Restore the schedule's position from the checkpoint ``state``, counting what was
+        offered after it: the queries stored after its ``queries_seq``, and (labels of an
+        earlier prefdist, which stored no queries) every query answered by a label the
+        checkpoint lacks (``later``). The queue offered again every unanswered stored query
+        when it was opened; a checkpoint of an earlier prefdist also lists its unanswered
+        queries (``pending``), which are stored and offered again here."""
+        legacy = [Query(**q) for q in state.get("pending", [])]
+        legacy_ids = {q.id for q in legacy}
+        stored = self.queue.store.queries()
+        stored_ids = {q.id for q in stored}
+        after = [q for q in stored if q.seq > int(state.get("queries_seq", 0))
+                 and q.id not in legacy_ids]
+        unstored: set[str] = set()
+        loose = 0  # labels stored with no query (not through a queue)
         for record in later:
-            self._asked.add(frozenset((record.left_id, record.right_id)))
+            if record.query_id is None:
+                loose += 1
+            elif record.query_id not in legacy_ids and record.query_id not in stored_ids:
+                unstored.add(record.query_id)
+        self.queue.offered = int(state["offered"]) + len(after) + len(unstored) + loose
+        if legacy:
+            self.queue.restore([q for q in legacy if q.id not in stored_ids])
+        for pair in [*((q.left_id, q.right_id) for q in after),
+                     *((r.left_id, r.right_id) for r in later)]:
+            self._asked.add(frozenset(pair))

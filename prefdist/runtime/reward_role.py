@@ -74,8 +74,11 @@ class RewardModelRole(RoleIdentity):
         self.fitting = ContinuousFitter(model, config.fit, self.store, seed,
                                         recent_steps=self._recent_steps,
                                         norm_steps=config.norm_steps, amp=config.amp)
+        # Labels come from outside this process unless the oracle is in it: queries the
+        # process offered before a crash are kept for the labelers who may hold them.
         self.queries = QuerySource(config, schedule, self.store, seed,
-                                   on_label=self.fitting.on_label)
+                                   on_label=self.fitting.on_label,
+                                   hold_restored=oracle is None)
         self.oracle = OracleLabeler(self.queries.queue, oracle, self.store) if oracle else None
         self.serving: Serving | None = None
 
@@ -188,14 +191,15 @@ class RewardModelRole(RoleIdentity):
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """For a checkpoint: the fitter's state (model, fitter, label seqs, last fit), the
-        query source's (offered, pending, asked, selection RNG) and the oracle's RNG.
-        Segments are not copied: every labeled or offered segment is durable in the store.
+        query source's (offered, the latest query's store seq, asked, selection RNG) and the
+        oracle's RNG. Neither segments nor queries are copied: every offered query and its
+        segments are durable in the store.
         Tensors are on the CPU whatever the device, so the state loads anywhere."""
         fitting = to_cpu(self.fitting.state_dict())
         queries = self.queries.state_dict()
         return {"model": fitting["model"], "fitter": fitting["fitter"],
                 "label_seqs": fitting["label_seqs"], "offered": queries["offered"],
-                "pending": queries["pending"], "asked": queries["asked"],
+                "queries_seq": queries["queries_seq"], "asked": queries["asked"],
                 "rng": queries["rng"],
                 "oracle_rng": self.oracle.oracle.rng_state() if self.oracle else None,
                 "last_fit": fitting["last_fit"]}
@@ -203,13 +207,15 @@ class RewardModelRole(RoleIdentity):
     def load_state_dict(self, state: Mapping[str, Any]) -> int:
         """Restore :meth:`state_dict` on a freshly built role over the same label store, then
         take in every stored label the checkpoint lacks (committed after it was written), in
-        store order, with fresh bootstrap draws. Returns how many such labels there were."""
+        store order, with fresh bootstrap draws. Returns how many such labels there were.
+        Every stored query still unanswered is on offer again (the queue restored them when
+        the role was built), so a label for any of them, whenever it was offered, counts."""
         records = self.store.comparisons()
         later = self.fitting.load_state_dict(state, records)
         self.queries.load_asked(dict(state))
         if self.oracle is not None and state.get("oracle_rng") is not None:
             self.oracle.oracle.set_rng_state(state["oracle_rng"])
-        self.queries.resume_queue(dict(state), records, later)
+        self.queries.resume_queue(dict(state), later)
         self.fitting.take_in(later)
         return len(later)
 
