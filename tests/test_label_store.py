@@ -472,6 +472,22 @@ def test_a_bad_query_stores_nothing_and_says_which(tmp_path: Path) -> None:
         assert s.segment_count() == 0
 
 
+def test_queries_and_labels_written_together_are_all_or_nothing(store: LabelStore) -> None:
+    many = [query(f"q{i}", f"seg-{i % 4}", f"seg-{(i + 1) % 4}") for i in range(300)]
+    segs = store.encode_segments([make_segment(9)])
+    with pytest.raises(KeyError, match=r"comparison #1 .*'nope'"):
+        store.write(segments=segs, queries=many,
+                    comparisons=[label(request_id="ok"), label(request_id="x", right_id="nope")])
+    assert store.queries() == [] and store.comparison_count() == 0
+    assert not store.has_segment("seg-9")
+    written = store.write(segments=segs, queries=many, comparisons=[label(request_id="ok")])
+    assert [q.seq for q in written.queries] == list(range(1, 301))  # several statements
+    assert written.queries == store.queries() and written.comparisons[0][1]
+    assert store.has_segment("seg-9")
+    with pytest.raises(ValueError, match="encode_segments"):
+        store.write(segments=[make_segment(10)])  # type: ignore[list-item]
+
+
 def test_open_queries_are_those_short_of_labels_with_the_labels_they_have(
         store: LabelStore) -> None:
     store.add_queries([query("q1", "seg-0", "seg-1"), query("q2", "seg-1", "seg-2"),

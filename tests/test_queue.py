@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -351,3 +352,48 @@ def test_queries_restored_from_an_old_checkpoint_are_stored_and_go_first(
     with pytest.raises(KeyError, match="segment 'x'"):
         queue.restore([Query("bad", "x", "a", 1.0, 0.0)])
     queue.close()
+
+
+def test_offers_share_the_labels_group_commit_and_a_bad_one_fails_alone(
+        store: LabelStore, monkeypatch: pytest.MonkeyPatch) -> None:
+    queue = make_queue(store)
+    q1, q2 = queue.offer_many([(fake_segment("a"), fake_segment("b")),
+                               (fake_segment("c"), fake_segment("d"))])
+    writes = []
+    real = store.write
+    monkeypatch.setattr(store, "write", lambda **kw: writes.append(kw) or real(**kw))
+    with store._lock:  # the writer thread blocks on its first label, the rest queue up
+        first = queue.submit_async(q1.id, Choice.LEFT, "alice", "r1", "human")
+        while queue._inbox.qsize():  # taken, alone
+            time.sleep(0.001)
+        second = queue.submit_async(q2.id, Choice.LEFT, "alice", "r2", "human")
+        good = threading.Thread(target=lambda: queue.offer(fake_segment("e"),
+                                                           fake_segment("f")))
+        bad: list[BaseException] = []
+
+        def offer_unstored() -> None:
+            try:  # segments said to be stored, and they are not
+                queue.offer_many([(fake_segment("x"), fake_segment("y"))],
+                                 segments_stored=True)
+            except KeyError as e:
+                bad.append(e)
+
+        threads = [good, threading.Thread(target=offer_unstored)]
+        for t in threads:
+            t.start()
+        while queue._inbox.qsize() < 3:
+            time.sleep(0.001)
+    for t in threads:
+        t.join()
+    assert first.result().record.query_id == q1.id
+    assert second.result().record.query_id == q2.id and not second.result().duplicate
+    assert len(bad) == 1 and "segment 'x'" in str(bad[0])
+    # One transaction for the second label and both offers; it failed on the bad offer,
+    # then the good offer and the label were written on their own.
+    shared = [w for w in writes if w.get("comparisons") and w.get("queries")]
+    assert len(shared) == 1 and len(shared[0]["queries"]) == 2
+    assert store.comparison_count() == 2 and queue.pending() == 1
+    assert [q.left_id for q in store.queries()] == ["a", "c", "e"]
+    queue.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        queue.offer(fake_segment("g"), fake_segment("h"))

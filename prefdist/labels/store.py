@@ -115,6 +115,8 @@ _OPTIONAL_FIELDS = frozenset({"query_id", "mu"})
 _QUERY_FIELDS = ("id, left_id, right_id, disagreement, left_return, right_return, steps,"
                  " created_at")
 _QUERY_COLUMNS = "seq, " + _QUERY_FIELDS
+# Rows per multi-row INSERT of queries: 8 parameters each, under the 999 of older SQLite builds.
+_QUERY_CHUNK = 124
 # Rows per multi-row INSERT: 10 parameters each, under the 999 of older SQLite builds.
 _INSERT_CHUNK = 99
 
@@ -167,6 +169,15 @@ class OpenQuery:
 
 
 @dataclass(frozen=True)
+class WriteResult:
+    """What :meth:`LabelStore.write` stored: the queries (``seq`` set) and, per comparison,
+    ``(record, created)`` as :meth:`LabelStore.add_comparisons` returns them."""
+
+    queries: list[QueryRecord]
+    comparisons: list[tuple[ComparisonRecord, bool]]
+
+
+@dataclass(frozen=True)
 class _NewComparison:
     """A submission that has passed every check that does not need the database."""
 
@@ -188,6 +199,14 @@ class _SegmentRow:
     true_rewards: bytes
     render_state: bytes
     info: str
+
+
+@dataclass(frozen=True)
+class EncodedSegment:
+    """A segment compressed for :meth:`LabelStore.write` (see ``encode_segments``)."""
+
+    segment: Segment
+    row: _SegmentRow
 
 
 class LabelStore:
@@ -471,6 +490,10 @@ class LabelStore:
         Items repeating a request id (stored earlier, or earlier in ``items``) come back as
         the original record with ``created=False``.
         """
+        return self.write(comparisons=items).comparisons
+
+    @staticmethod
+    def _check_comparison_items(items: Sequence[Mapping[str, Any]]) -> list[_NewComparison]:
         checked: list[_NewComparison] = []
         for i, raw in enumerate(items):
             with _item_context(i, raw):
@@ -483,31 +506,30 @@ class LabelStore:
                 if missing:
                     raise ValueError(f"missing field(s) {sorted(missing)}")
                 checked.append(_check_comparison(**raw))
+        return checked
+
+    def _insert_comparison_batch(self, conn: sqlite3.Connection, checked: list[_NewComparison],
+                                 now: float) -> list[tuple[ComparisonRecord, bool]]:
+        # A few statements for the whole batch, not three lookups and an insert per item:
+        # each statement gives up the GIL and must win it back, which under a busy server
+        # costs far more than the statement. The write lock is held from BEGIN IMMEDIATE on,
+        # so what the lookups find stays true until COMMIT.
         if not checked:
             return []
-        now = time.time()
-        results: list[tuple[ComparisonRecord, bool]] = []
-        with self._transaction() as conn:
-            # A few statements for the whole batch, not three lookups and an insert per item:
-            # each statement gives up the GIL and must win it back, which under a busy
-            # server costs far more than the statement. The write lock is held from BEGIN
-            # IMMEDIATE on, so what the lookups find stays true until COMMIT.
-            stored = self._comparisons_by_request(conn, [item.request_id for item in checked])
-            missing = self._missing_segment_ids(
-                conn, [sid for item in checked for sid in (item.left_id, item.right_id)])
-            new: dict[str, int] = {}  # request id -> index in `checked` of its first use
-            for i, item in enumerate(checked):
-                if item.request_id not in stored and item.request_id not in new:
-                    with _item_context(i, item):
-                        _check_segments(item, missing)
-                    new[item.request_id] = i
-            records = self._insert_new_comparisons(conn, [(i, checked[i]) for i in new.values()],
-                                                   now)
-            stored.update((record.request_id, record) for record in records)
-            for i, item in enumerate(checked):
-                created = new.get(item.request_id) == i
-                results.append((stored[item.request_id], created))
-        return results
+        stored = self._comparisons_by_request(conn, [item.request_id for item in checked])
+        missing = self._missing_segment_ids(
+            conn, [sid for item in checked for sid in (item.left_id, item.right_id)])
+        new: dict[str, int] = {}  # request id -> index in `checked` of its first use
+        for i, item in enumerate(checked):
+            if item.request_id not in stored and item.request_id not in new:
+                with _item_context(i, item):
+                    _check_segments(item, missing)
+                new[item.request_id] = i
+        records = self._insert_new_comparisons(conn, [(i, checked[i]) for i in new.values()],
+                                               now)
+        stored.update((record.request_id, record) for record in records)
+        return [(stored[item.request_id], new.get(item.request_id) == i)
+                for i, item in enumerate(checked)]
 
     @staticmethod
     def _comparisons_by_request(conn: sqlite3.Connection, request_ids: Sequence[str]
@@ -687,43 +709,86 @@ class LabelStore:
         KeyError for a segment that is neither stored nor among ``segments``, each naming
         the query, and then nothing is written.
         """
-        checked = [_check_query(i, q) for i, q in enumerate(queries)]
-        rows = [(seg, _encode_segment(seg)) for seg in segments]
-        if not checked and not rows:
-            return []
-        self._require_queries()
+        return self.write(segments=self.encode_segments(segments), queries=queries).queries
+
+    def encode_segments(self, segments: Iterable[Segment]) -> list[EncodedSegment]:
+        """Segments compressed for :meth:`write`: the costly part of storing them, done
+        before the write lock is taken (by the caller's thread, not a committing one)."""
+        return [EncodedSegment(seg, _encode_segment(seg)) for seg in segments]
+
+    def write(self, *, segments: Sequence[EncodedSegment] = (),
+              queries: Sequence[QueryRecord] = (),
+              comparisons: Sequence[Mapping[str, Any]] = ()) -> WriteResult:
+        """:meth:`put_segments`, :meth:`add_queries` and :meth:`add_comparisons` in one
+        transaction and one fsync, all or nothing: new queries can share a group commit
+        with labels, so offering them costs the labels no disk flush of their own. The
+        checks and errors are those of the three methods."""
+        checked_queries = [_check_query(i, q) for i, q in enumerate(queries)]
+        checked = self._check_comparison_items(comparisons)
+        for encoded in segments:
+            if not isinstance(encoded, EncodedSegment):
+                raise ValueError("segments must come from encode_segments, got "
+                                 f"{type(encoded).__name__}")
+        if not checked_queries and not segments and not checked:
+            return WriteResult([], [])
+        if checked_queries:
+            self._require_queries()
+        params = [(q.id, q.left_id, q.right_id,
+                   None if math.isnan(q.disagreement) else q.disagreement,
+                   q.left_return, q.right_return, q.steps, q.created_at)
+                  for q in checked_queries]
         now = time.time()
-        with self._transaction() as conn:
-            self._insert_segments(conn, rows, now)
-            missing = self._missing_segment_ids(
-                conn, [sid for q in checked for sid in (q.left_id, q.right_id)])
-            stored = self._queries_by_id(conn, [q.id for q in checked])
-            out: list[QueryRecord] = []
-            for i, query in enumerate(checked):
-                for field_name, sid in (("left_id", query.left_id),
-                                        ("right_id", query.right_id)):
-                    if sid in missing:
-                        raise KeyError(f"query #{i} ({query.id!r}): {field_name}: segment "
-                                       f"{sid!r} is not in the label store; store it with "
-                                       "the query")
-                old = stored.get(query.id)
-                if old is not None:
-                    if not _same_query(old, query):
-                        raise ValueError(f"query #{i}: id {query.id!r} is already stored with "
-                                         "different content; query ids must be unique")
-                    out.append(old)
-                    continue
-                cursor = conn.execute(
-                    f"INSERT INTO queries ({_QUERY_FIELDS})"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (query.id, query.left_id, query.right_id,
-                     None if math.isnan(query.disagreement) else query.disagreement,
-                     query.left_return, query.right_return, query.steps, query.created_at))
-                assert cursor.lastrowid is not None
-                record = replace(query, seq=cursor.lastrowid)
-                stored[query.id] = record
-                out.append(record)
-        return out
+        with self._transaction() as conn:  # SQL only in here: labels wait for this lock
+            self._insert_segments(conn, [(e.segment, e.row) for e in segments], now)
+            stored, seqs = self._insert_queries(conn, checked_queries, params)
+            results = self._insert_comparison_batch(conn, checked, now)
+        return WriteResult([stored[q.id] if q.id in stored else QueryRecord(
+            q.id, q.left_id, q.right_id, q.created_at, q.disagreement, q.left_return,
+            q.right_return, q.steps, seqs[q.id]) for q in checked_queries], results)
+
+    def _insert_queries(self, conn: sqlite3.Connection, checked: list[QueryRecord],
+                        params: list[tuple[object, ...]]
+                        ) -> tuple[dict[str, QueryRecord], dict[str, int]]:
+        """Insert the queries not stored yet, inside the caller's transaction; returns the
+        ones already stored (by id) and the new ones' seqs (by id)."""
+        if not checked:
+            return {}, {}
+        missing = self._missing_segment_ids(
+            conn, [sid for q in checked for sid in (q.left_id, q.right_id)])
+        for i, query in enumerate(checked):
+            for field_name, sid in (("left_id", query.left_id), ("right_id", query.right_id)):
+                if sid in missing:
+                    raise KeyError(f"query #{i} ({query.id!r}): {field_name}: segment {sid!r} "
+                                   "is not in the label store; store it with the query")
+        stored = self._queries_by_id(conn, [q.id for q in checked])
+        new: dict[str, tuple[object, ...]] = {}  # in order
+        for i, query in enumerate(checked):
+            old = stored.get(query.id)
+            if old is not None:
+                if not _same_query(old, query):
+                    raise ValueError(f"query #{i}: id {query.id!r} is already stored with "
+                                     "different content; query ids must be unique")
+            elif query.id in new:
+                if new[query.id] != params[i]:
+                    raise ValueError(f"query #{i}: id {query.id!r} is given twice with "
+                                     "different content; query ids must be unique")
+            else:
+                new[query.id] = params[i]
+        # A few multi-row statements, not one per query (each statement gives up the GIL
+        # and must win it back). AUTOINCREMENT numbers one statement's rows in order, and
+        # the write lock is ours, so the last seq says every row's.
+        seqs: dict[str, int] = {}
+        fresh = list(new.values())
+        for start in range(0, len(fresh), _QUERY_CHUNK):
+            chunk = fresh[start:start + _QUERY_CHUNK]
+            cursor = conn.execute(
+                f"INSERT INTO queries ({_QUERY_FIELDS}) VALUES "
+                + ",".join(["(?, ?, ?, ?, ?, ?, ?, ?)"] * len(chunk)),
+                [value for row in chunk for value in row])
+            assert cursor.lastrowid is not None
+            first = cursor.lastrowid - len(chunk) + 1
+            seqs.update((str(row[0]), first + k) for k, row in enumerate(chunk))
+        return stored, seqs
 
     def queries(self, *, since_seq: int = 0) -> list[QueryRecord]:
         """Every stored query with ``seq > since_seq``, in offer order."""
@@ -881,10 +946,14 @@ def _check_query(index: int, query: object) -> QueryRecord:
     # NaN as the one math.nan object, so that records compare equal (tuples compare
     # identical members as equal) whether they came from the caller or from the file.
     disagreement = math.nan if math.isnan(query.disagreement) else float(query.disagreement)
-    return replace(query, created_at=float(query.created_at), disagreement=disagreement, seq=0,
-                   left_return=None if query.left_return is None else float(query.left_return),
-                   right_return=None if query.right_return is None
-                   else float(query.right_return))
+    if (query.seq == 0 and type(query.created_at) is float and disagreement is query.disagreement
+            and all(r is None or type(r) is float
+                    for r in (query.left_return, query.right_return))):
+        return query  # already as stored: the usual case, and no copy to make
+    return QueryRecord(
+        query.id, query.left_id, query.right_id, float(query.created_at), disagreement,
+        None if query.left_return is None else float(query.left_return),
+        None if query.right_return is None else float(query.right_return), query.steps)
 
 
 def _same_query(stored: QueryRecord, query: QueryRecord) -> bool:

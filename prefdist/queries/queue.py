@@ -44,7 +44,13 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 from prefdist.core.types import Choice, Segment
-from prefdist.labels.store import ComparisonRecord, LabelStore, OpenQuery, QueryRecord
+from prefdist.labels.store import (
+    ComparisonRecord,
+    EncodedSegment,
+    LabelStore,
+    OpenQuery,
+    QueryRecord,
+)
 
 # A submission batch is capped so that one huge burst cannot hold the store's lock for long.
 _MAX_BATCH = 512
@@ -150,6 +156,14 @@ class _Submission:
     followers: list[Future[Submitted]] = field(default_factory=list)
 
 
+@dataclass
+class _Offer:
+    queries: list[Query]
+    records: list[QueryRecord]
+    segments: list[EncodedSegment]
+    future: Future[list[Query]] = field(default_factory=Future)
+
+
 class QueryQueue:
     """Pending queries, leases on them, and group-committed labels for them."""
 
@@ -198,7 +212,8 @@ class QueryQueue:
         self._rate_started = time.monotonic()
         self._agree_pairs, self._pairs = (self._stored_agreement() if labels_per_query > 1
                                           else (0, 0))
-        self._inbox: queue_module.SimpleQueue[_Submission | None] = queue_module.SimpleQueue()
+        self._inbox: queue_module.SimpleQueue[_Submission | _Offer | None] = \
+            queue_module.SimpleQueue()
         self._committer = threading.Thread(target=self._commit_loop, daemon=True,
                                            name="label-commit")
         self._committer.start()
@@ -241,15 +256,19 @@ class QueryQueue:
         queries = [Query(uuid.uuid4().hex, left.id, right.id, now, score,
                          left.truth.ret, right.truth.ret, len(left))
                    for (left, right), score in zip(pairs, scores, strict=True)]
-        stored = self.store.add_queries([_record_of(q) for q in queries], segments.values())
+        # Written by the label writer thread, in the transaction of the labels waiting then
+        # (if any): offering costs the labels no disk flush of their own. Compressing the
+        # segments is done here, on the offering thread.
+        offer = _Offer(queries, [_record_of(q) for q in queries],
+                       self.store.encode_segments(segments.values()))
+        if threading.current_thread() is self._committer:
+            raise RuntimeError("offer from the label writer thread (an on_label or "
+                               "subscriber callback) would wait for itself")
         with self._lock:
-            self._stored_segments.update(segments)
-            for query in queries:
-                self._add(query)
-            self.offered += len(queries)
-            self._last_seq = max(self._last_seq, *(r.seq for r in stored))
-        self._notify()
-        return queries
+            if self._closed:
+                raise RuntimeError("the query queue is closed")
+            self._inbox.put(offer)  # under the lock: close() puts its stop after it
+        return offer.future.result()
 
     def restore(self, queries: list[Query]) -> None:
         """Queue again, under their old ids, queries a previous process offered and nobody
@@ -519,7 +538,7 @@ class QueryQueue:
                 if self._full(query_id):
                     self._free.pop(query_id, None)
             self._inflight_requests[request_id] = sub
-        self._inbox.put(sub)
+            self._inbox.put(sub)  # under the lock: close() puts its stop after it
         return future
 
     def submit(self, query_id: str, choice: Choice, labeler: str, request_id: str,
@@ -561,24 +580,46 @@ class QueryQueue:
             try:
                 self._commit(batch)
             except BaseException as e:  # never leave a caller waiting forever
-                for sub in batch:
-                    self._finish(sub, error=e)
+                for item in batch:
+                    if isinstance(item, _Offer):
+                        self._finish_offer(item, e)
+                    else:
+                        self._finish(item, error=e)
 
-    def _commit(self, batch: list[_Submission]) -> None:
-        originals = self.store.get_comparisons_by_request([s.request_id for s in batch])
+    def _commit(self, everything: list[_Submission | _Offer]) -> None:
+        offers = [item for item in everything if isinstance(item, _Offer)]
+        batch = [item for item in everything if isinstance(item, _Submission)]
+        originals = (self.store.get_comparisons_by_request([s.request_id for s in batch])
+                     if batch else {})
         to_insert = [s for s in batch if s.accepted and s.request_id not in originals]
         results: dict[int, tuple[ComparisonRecord, bool] | BaseException] = {}
-        if to_insert:
+        stored: dict[int, list[QueryRecord] | BaseException] = {}
+        if to_insert or offers:
             items = [self._item(s) for s in to_insert]
-            try:
-                for sub, result in zip(to_insert, self.store.add_comparisons(items), strict=True):
+            try:  # offers and labels in one transaction
+                written = self.store.write(
+                    segments=[e for offer in offers for e in offer.segments],
+                    queries=[r for offer in offers for r in offer.records], comparisons=items)
+                start = 0
+                for offer in offers:
+                    stored[id(offer)] = written.queries[start:start + len(offer.records)]
+                    start += len(offer.records)
+                for sub, result in zip(to_insert, written.comparisons, strict=True):
                     results[id(sub)] = result
             except Exception:  # find the bad one(s); the rest still commit
+                for offer in offers:
+                    try:
+                        stored[id(offer)] = self.store.write(segments=offer.segments,
+                                                             queries=offer.records).queries
+                    except Exception as e:
+                        stored[id(offer)] = e
                 for sub, item in zip(to_insert, items, strict=True):
                     try:
                         results[id(sub)] = self.store.add_comparison(**item)
                     except Exception as e:
                         results[id(sub)] = e
+        for offer in offers:
+            self._finish_offer(offer, stored[id(offer)])
         for sub in batch:
             if sub.request_id in originals:
                 self._finish(sub, submitted=Submitted(originals[sub.request_id], True),
@@ -594,6 +635,19 @@ class QueryQueue:
                 assert sub.refusal is not None
                 self._finish(sub, error=self._refine(sub), notify=False)
         self._notify()  # once per batch, not once per label
+
+    def _finish_offer(self, offer: _Offer, result: list[QueryRecord] | BaseException) -> None:
+        """Queue an offer's queries once they are durable (or hand the offerer the error)."""
+        if isinstance(result, BaseException):
+            offer.future.set_exception(result)
+            return
+        with self._lock:
+            self._stored_segments.update(e.segment.id for e in offer.segments)
+            for query in offer.queries:
+                self._add(query)
+            self.offered += len(offer.queries)
+            self._last_seq = max(self._last_seq, *(r.seq for r in result))
+        offer.future.set_result(offer.queries)
 
     def _item(self, sub: _Submission) -> dict[str, object]:
         query = self._pending_or_none(sub.query_id)
