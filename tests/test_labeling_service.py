@@ -650,7 +650,7 @@ def stall_commits(store: LabelStore, monkeypatch: pytest.MonkeyPatch,
     """Make every label insert wait (for the returned event, or ``seconds``) before it
     writes: a commit that is still under way when a test needs it to be."""
     release = threading.Event()
-    for name in ("add_comparisons", "add_comparison"):
+    for name in ("write", "add_comparisons", "add_comparison"):
         original = getattr(store, name)
 
         def stalled(*args: Any, _original: Any = original, **kwargs: Any) -> Any:
