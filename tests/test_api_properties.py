@@ -1,7 +1,8 @@
 """Property-based tests of the labeling API (hypothesis), over real gRPC on loopback and a
 real SQLite store, against a simple model of the query queue.
 
-Random sequences of lease, submit (valid, invalid, duplicate, for unknown or stale queries),
+Random sequences of lease, submit (valid, invalid, duplicate, for unknown queries or ones
+offered before a restart),
 release, lease expiry (a controlled clock) and server restarts keep three invariants:
 
 * every acknowledged label is stored exactly once, as acknowledged (ListLabels, after every
@@ -100,8 +101,9 @@ class Model:
     acked: dict[str, Acked] = field(default_factory=dict)  # request id -> label
     done: set[str] = field(default_factory=set)  # queries with their label
     leases: dict[str, tuple[str, float]] = field(default_factory=dict)  # query -> holder, end
-    offered: set[str] = field(default_factory=set)  # by this server process
-    before_restart: set[str] = field(default_factory=set)  # offered by an earlier process
+    offered: set[str] = field(default_factory=set)  # ever, by any process over the store
+    seen: list[str] = field(default_factory=list)  # the same, in the order first leased
+    held: dict[str, float] = field(default_factory=dict)  # restored query -> held until
 
     def holder(self, query_id: str, now: float) -> str | None:
         held = self.leases.get(query_id)
@@ -113,7 +115,10 @@ class Server:
 
     def __init__(self, store_path: Path, tokens: TokenTable, clock: Clock) -> None:
         self.store = LabelStore(store_path)
-        self.queue = QueryQueue(self.store, lease_seconds=LEASE_SECONDS, clock=clock)
+        # As a human-feedback run has it: queries restored at a restart are withheld from new
+        # leases for one lease period (their old holders' answers are taken meanwhile).
+        self.queue = QueryQueue(self.store, lease_seconds=LEASE_SECONDS, clock=clock,
+                                hold_restored_seconds=LEASE_SECONDS)
         self.producer = SyntheticQueries(self.queue, depth=3, steps=2, obs_shape=(2,),
                                          act_shape=(1,), pool=8, seed=0)
         self.producer.fill()  # and again after every step (not on its thread: deterministic)
@@ -166,7 +171,9 @@ class LabelingMachine(RuleBasedStateMachine):
         return reply, grpc.StatusCode.OK
 
     def pick(self, pool: set[str], index: int) -> str | None:
-        items = sorted(pool)
+        """The ``index``-th of ``pool`` in the order the queries were first seen: ids are
+        random, but that order replays exactly (hypothesis needs the same draws)."""
+        items = [q for q in self.model.seen if q in pool]
         return items[index % len(items)] if items else None
 
     # -- rules --------------------------------------------------------------------------
@@ -180,16 +187,18 @@ class LabelingMachine(RuleBasedStateMachine):
         qid, now = reply.query.query_id, self.clock.now
         assert qid not in self.model.done, "leased a query that has its label"
         assert self.model.holder(qid, now) in (None, who), "leased a query someone holds"
-        self.model.offered.add(qid)
+        assert self.model.held.get(qid, 0.0) <= now, "leased a restored query still held back"
+        if qid not in self.model.offered:
+            self.model.offered.add(qid)
+            self.model.seen.append(qid)
         self.model.leases[qid] = (who, now + LEASE_SECONDS)
 
     @rule(who=st.sampled_from(LABELERS), which=st.sampled_from(
-              ["offered", "offered", "offered", "done", "stale", "unknown"]),
+              ["offered", "offered", "offered", "done", "unknown"]),
           index=st.integers(0, 1000), choice=st.sampled_from(CHOICES))
     def submit(self, who: str, which: str, index: int, choice: int) -> None:
         m, now = self.model, self.clock.now
-        pools = {"offered": m.offered - m.done, "done": m.done,
-                 "stale": m.before_restart - m.done}
+        pools = {"offered": m.offered - m.done, "done": m.done}
         qid = (self.pick(pools[which], index) if which != "unknown"
                else f"q-{index}-{uuid.uuid4().hex}")
         if qid is None:
@@ -203,21 +212,18 @@ class LabelingMachine(RuleBasedStateMachine):
         if qid in m.done:
             assert code == grpc.StatusCode.ALREADY_EXISTS
             return
-        if which == "stale":  # a query offered before a restart, never answered
-            assert code in (grpc.StatusCode.OK, grpc.StatusCode.NOT_FOUND)
-        elif m.holder(qid, now) not in (None, who):
+        if m.holder(qid, now) not in (None, who):
             assert code == grpc.StatusCode.FAILED_PRECONDITION
             return
-        else:
-            assert code == grpc.StatusCode.OK
-        if code == grpc.StatusCode.OK:
-            assert isinstance(reply, pb.SubmitLabelResponse) and not reply.duplicate
-            label = reply.label
-            assert (label.query_id, label.choice, label.request_id, label.labeler_id) == (
-                qid, choice, rid, who)
-            m.acked[rid] = Acked(who, qid, choice, label.seq)
-            m.done.add(qid)
-            m.leases.pop(qid, None)
+        # Any query ever offered (before a restart too) takes its first answer.
+        assert code == grpc.StatusCode.OK
+        assert isinstance(reply, pb.SubmitLabelResponse) and not reply.duplicate
+        label = reply.label
+        assert (label.query_id, label.choice, label.request_id, label.labeler_id) == (
+            qid, choice, rid, who)
+        m.acked[rid] = Acked(who, qid, choice, label.seq)
+        m.done.add(qid)
+        m.leases.pop(qid, None)
 
     @precondition(lambda self: bool(self.model.acked))
     @rule(index=st.integers(0, 1000), same_labeler=st.booleans(),
@@ -225,7 +231,7 @@ class LabelingMachine(RuleBasedStateMachine):
     def resubmit(self, index: int, same_labeler: bool, choice: int) -> None:
         """A retried request id: the stored label, whatever the other fields say; another
         labeler's use of it is ALREADY_EXISTS. Nothing is stored either way."""
-        rid = sorted(self.model.acked)[index % len(self.model.acked)]
+        rid = list(self.model.acked)[index % len(self.model.acked)]  # in acknowledgement order
         acked = self.model.acked[rid]
         who = acked.labeler if same_labeler else next(n for n in LABELERS if n != acked.labeler)
         reply, code = self.call("SubmitLabel", pb.SubmitLabelRequest(
@@ -283,15 +289,14 @@ class LabelingMachine(RuleBasedStateMachine):
 
     @rule()
     def restart(self) -> None:
-        """The server stops and starts again over the same store: leases are gone, labels
-        and request ids are kept."""
+        """The server stops and starts again over the same store: leases are gone; labels,
+        request ids and every query offered are kept (an answer to any of them is taken)."""
         assert self.server is not None
         self.server.close()
         self.server = None
         m = self.model
-        m.before_restart |= m.offered - m.done
-        m.offered.clear()
         m.leases.clear()
+        m.held = {q: self.clock.now + LEASE_SECONDS for q in m.offered - m.done}
         self.server = Server(self.path, self.table, self.clock)
 
     # -- invariants ---------------------------------------------------------------------
