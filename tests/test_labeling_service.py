@@ -7,6 +7,7 @@ the label store before and after (a refused call never changes what the server s
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import os
@@ -919,6 +920,137 @@ def test_list_labels_refuses_a_malformed_page_token(srv: Server, token: str) -> 
             lambda: srv.stub.ListLabels(pb.ListLabelsRequest(page_token=token),
                                         metadata=md(ADMIN), timeout=TIMEOUT),
             "page_token .* is malformed")
+
+
+# -- precise errors: client strings, integer ranges, malformed messages ----------------------
+
+LONG = "q" * 20_000  # echoed in full, the status message would pass grpcio's 16 KiB limit
+
+
+@pytest.mark.parametrize("rpc", ["SubmitLabel", "ReleaseLease", "GetClip"])
+def test_a_long_unknown_id_is_not_found_and_echoed_briefly(srv: Server, rpc: str) -> None:
+    srv.offer()
+    call = {"SubmitLabel": lambda: srv.submit(ALICE, LONG),
+            "ReleaseLease": lambda: srv.release(ALICE, LONG),
+            "GetClip": lambda: srv.get_clip(ALICE, LONG)}[rpc]
+    error = refused(srv, grpc.StatusCode.NOT_FOUND, call)
+    details = error.details() or ""
+    assert f"{'q' * 64!r}… (20000 characters)" in details, details
+    assert len(details) < 400, details
+    assert srv.lease(ALICE).HasField("query")  # the query offered is untouched
+
+
+def test_a_request_id_used_by_another_labeler_is_echoed_briefly(srv: Server) -> None:
+    srv.offer()
+    srv.offer()
+    first, second = srv.lease(ALICE).query, srv.lease(BOB).query
+    request_id = "r" * 128
+    srv.submit(ALICE, first.query_id, request_id=request_id)
+    error = refused(srv, grpc.StatusCode.ALREADY_EXISTS,
+                    lambda: srv.submit(BOB, second.query_id, request_id=request_id))
+    assert f"{'r' * 64!r}… (128 characters)" in (error.details() or "")
+
+
+@pytest.mark.parametrize(("wait", "match"), [
+    (duration_pb2.Duration(seconds=1, nanos=1_000_000_000), "nanos must be within"),
+    (duration_pb2.Duration(nanos=-2**31), "nanos must be within"),
+    (duration_pb2.Duration(seconds=1, nanos=-1), "same sign"),
+    (duration_pb2.Duration(seconds=-1, nanos=1), "same sign"),
+    (duration_pb2.Duration(seconds=2**63 - 1), "seconds must be within"),
+    (duration_pb2.Duration(seconds=-2**63), "seconds must be within"),
+    (duration_pb2.Duration(seconds=-1), "zero or positive"),
+])
+def test_a_wait_outside_durations_range_is_invalid(srv: Server, wait: duration_pb2.Duration,
+                                                   match: str) -> None:
+    srv.offer()
+    refused(srv, grpc.StatusCode.INVALID_ARGUMENT, lambda: srv.lease(ALICE, wait=wait),
+            f"wait .*{match}|{match}")
+    assert srv.stats(ADMIN).leased == 0
+    # The largest valid Duration is a valid wait (capped at 30 s; a query is there at once).
+    assert srv.lease(ALICE, wait=duration_pb2.Duration(seconds=315_576_000_000)).HasField("query")
+
+
+def crafted_page_token(text: str) -> str:
+    return base64.urlsafe_b64encode(f"seq:{text}".encode()).decode().rstrip("=")
+
+
+@pytest.mark.parametrize("seq", [str(2**63), str(2**64), str(2**64 + 1), "-1", "+1", " 1",
+                                 "1" * 5000, "0x10", "1e3", ""])
+def test_a_crafted_page_token_out_of_range_is_invalid(srv: Server, seq: str) -> None:
+    srv.offer()
+    srv.submit(ORACLE, srv.lease(ORACLE).query.query_id)
+    token = crafted_page_token(seq)
+    error = refused(srv, grpc.StatusCode.INVALID_ARGUMENT,
+                    lambda: srv.stub.ListLabels(pb.ListLabelsRequest(page_token=token),
+                                                metadata=md(ADMIN), timeout=TIMEOUT),
+                    "page_token .* is malformed")
+    assert len(error.details() or "") < 400
+
+
+def test_the_largest_seq_is_a_valid_page_token(srv: Server) -> None:
+    srv.offer()
+    srv.submit(ORACLE, srv.lease(ORACLE).query.query_id)
+    page = srv.stub.ListLabels(pb.ListLabelsRequest(page_token=crafted_page_token(
+        str(2**63 - 1))), metadata=md(ADMIN), timeout=TIMEOUT)
+    assert list(page.labels) == [] and page.next_page_token == ""
+
+
+CORRUPT = b"\x0a\x05ab"  # field 1, length 5, then only 2 bytes
+BAD_UTF8 = b"\x0a\x02\xff\xfe"  # string field 1 holding bytes that are not UTF-8
+
+
+def raw_call(channel: grpc.Channel, method: Any, data: bytes, token: str) -> Any:
+    """Call ``method`` (a MethodDescriptor) with ``data`` as the request's bytes."""
+    path = f"/{method.containing_service.full_name}/{method.name}"
+    kind = {(False, False): channel.unary_unary, (False, True): channel.unary_stream,
+            (True, False): channel.stream_unary,
+            (True, True): channel.stream_stream}[(method.client_streaming,
+                                                  method.server_streaming)]
+    request = iter([data]) if method.client_streaming else data
+    result = kind(path)(request, metadata=md(token), timeout=TIMEOUT)
+    return list(result) if method.server_streaming else result
+
+
+def every_method() -> list[Any]:
+    from grpc_reflection.v1alpha import reflection_pb2
+
+    services = [pb.DESCRIPTOR.services_by_name["LabelingService"],
+                health_pb2.DESCRIPTOR.services_by_name["Health"],
+                reflection_pb2.DESCRIPTOR.services_by_name["ServerReflection"]]
+    # Health.List is not implemented by grpcio-health's servicer (UNIMPLEMENTED).
+    return [m for s in services for m in s.methods if m.full_name != "grpc.health.v1.Health.List"]
+
+
+@pytest.mark.parametrize("method", every_method(), ids=lambda m: m.full_name)
+def test_a_corrupt_request_is_invalid_argument(srv: Server, method: Any) -> None:
+    srv.offer()
+    error = refused(srv, grpc.StatusCode.INVALID_ARGUMENT,
+                    lambda: raw_call(srv.channel, method, CORRUPT, ADMIN),
+                    f"not a valid {re.escape(method.input_type.full_name)} message")
+    assert "Unexpected" not in (error.details() or "")
+
+
+def test_a_string_that_is_not_utf8_is_invalid_argument(srv: Server) -> None:
+    srv.offer()
+    submit = pb.DESCRIPTOR.services_by_name["LabelingService"].methods_by_name["SubmitLabel"]
+    refused(srv, grpc.StatusCode.INVALID_ARGUMENT,
+            lambda: raw_call(srv.channel, submit, BAD_UTF8, ALICE), "UTF-8")
+    assert srv.lease(ALICE).HasField("query")
+
+
+def test_a_bug_in_a_handler_is_internal_and_its_text_stays_on_the_server(
+        srv: Server, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    def broken() -> Any:
+        raise OverflowError("secret internals 12345")
+
+    srv.offer()
+    monkeypatch.setattr(srv.queue, "statistics", broken)
+    error = refused(srv, grpc.StatusCode.INTERNAL, lambda: srv.stats(ADMIN),
+                    "GetStatistics failed inside the server")
+    assert "secret" not in (error.details() or "")
+    assert "secret internals 12345" in caplog.text  # logged with its traceback
+    monkeypatch.undo()
+    assert srv.stats(ADMIN).pending == 1
 
 
 # -- GetServerInfo ---------------------------------------------------------------------------

@@ -345,8 +345,14 @@ def _tensor(shape: list[int], dtype: int = common_pb2.D_TYPE_FLOAT32,
      "actions has 20 bytes of data, but shape [5, 1] of D_TYPE_FLOAT64 needs 5 x 8 = 40"),
     (_tensor([MAX_ROWS + 1, 3]), _tensor([MAX_ROWS + 1, 1]), CODE.RESOURCE_EXHAUSTED,
      f"observations has {MAX_ROWS + 1} rows, more than the maximum of 65536: split the batch"),
+    (_tensor([5] + [1] * 40), _tensor([5, 1]), CODE.INVALID_ARGUMENT,
+     "observations has 41 dimensions in its shape, more than the 32 an array may have"),
+    (_tensor([0, 2**62]), _tensor([0, 1]), CODE.INVALID_ARGUMENT,
+     "observations's shape [0, 4611686018427387904] describes more bytes than an array"),
+    (_tensor([5, 3]), _tensor([5, 1], 2**31 - 1, 20), CODE.INVALID_ARGUMENT,
+     "actions: dtype 2147483647 is not a known DType"),
 ], ids=["obs-shape", "obs-rank", "act-shape", "batch-sizes", "obs-dtype", "act-dtype",
-        "obs-bytes", "act-bytes", "rows"])
+        "obs-bytes", "act-bytes", "rows", "obs-dimensions", "obs-overflow", "act-dtype-range"])
 def test_predict_refusals(service: Service, observations: common_pb2.Tensor,
                           actions: common_pb2.Tensor, code: grpc.StatusCode, detail: str
                           ) -> None:
@@ -443,6 +449,43 @@ def test_watch_skips_versions_not_after_after_version(service: Service) -> None:
         assert version == 2
     finally:
         call.cancel()
+
+
+@pytest.mark.parametrize("after", [2**63, 2**64 - 1])
+def test_watch_refuses_an_after_version_beyond_int64(service: Service, after: int) -> None:
+    service.publish(make_model(1))
+    call = service.stub.WatchWeights(reward_model_pb2.WatchWeightsRequest(after_version=after),
+                                     metadata=MD, timeout=5)
+    error = rpc_error(lambda: next(call))
+    assert error.code() == CODE.INVALID_ARGUMENT
+    assert f"after_version must be at most {2**63 - 1}" in error.details()
+    # The largest int64 is a valid after_version: nothing is newer, so nothing comes.
+    call = service.stub.WatchWeights(
+        reward_model_pb2.WatchWeightsRequest(after_version=2**63 - 1), metadata=MD, timeout=0.5)
+    assert rpc_error(lambda: next(call)).code() == CODE.DEADLINE_EXCEEDED
+    assert_serving(service)
+
+
+@pytest.mark.parametrize(("service_name", "method"), [
+    ("RewardModelService", "GetModelInfo"), ("RewardModelService", "PredictRewards"),
+    ("RewardModelService", "WatchWeights"), ("TrainerService", "GetRunStatus")])
+def test_a_corrupt_request_is_invalid_argument(service: Service, service_name: str,
+                                               method: str) -> None:
+    service.publish(make_model(1))
+    descriptor = (reward_model_pb2 if service_name == "RewardModelService" else trainer_pb2
+                  ).DESCRIPTOR.services_by_name[service_name].methods_by_name[method]
+    channel = open_channel(service.host.address)
+    try:
+        make = channel.unary_stream if descriptor.server_streaming else channel.unary_unary
+        call = make(f"/{descriptor.containing_service.full_name}/{method}")
+        error = rpc_error(lambda: list(call(b"\x0a\x05ab", metadata=MD, timeout=5)) if
+                          descriptor.server_streaming else call(b"\x0a\x05ab", metadata=MD,
+                                                                timeout=5))
+    finally:
+        channel.close()
+    assert error.code() == CODE.INVALID_ARGUMENT, error.details()
+    assert f"not a valid {descriptor.input_type.full_name} message" in error.details()
+    assert_serving(service)
 
 
 def test_watch_ends_unavailable_at_shutdown(service: Service) -> None:

@@ -31,6 +31,9 @@ _DTYPE_OF: dict[np.dtype, int] = {
     np.dtype(np.int64): pb.D_TYPE_INT64,
 }
 INTEGER_DTYPES = frozenset({pb.D_TYPE_UINT8, pb.D_TYPE_INT32, pb.D_TYPE_INT64})
+# numpy 1.x's limit (2.x allows 64): a longer shape is refused before anything is computed
+# from it, and error messages that quote a shape stay short.
+MAX_DIMENSIONS = 32
 
 
 def dtype_name(dtype: int) -> str:
@@ -54,6 +57,9 @@ def numpy_dtype(dtype: int) -> np.dtype:
 def tensor_to_numpy(tensor: pb.Tensor, name: str = "tensor") -> np.ndarray:
     """The array ``tensor`` describes (a writable copy in native byte order). ``name`` starts
     every error message, e.g. ``observations``."""
+    if len(tensor.shape) > MAX_DIMENSIONS:
+        raise ValueError(f"{name} has {len(tensor.shape)} dimensions in its shape, more than "
+                         f"the {MAX_DIMENSIONS} an array may have")
     shape = tuple(int(d) for d in tensor.shape)
     if any(d < 0 for d in shape):
         raise ValueError(f"{name} has a negative dimension in its shape {list(shape)}")
@@ -61,6 +67,10 @@ def tensor_to_numpy(tensor: pb.Tensor, name: str = "tensor") -> np.ndarray:
         dtype = numpy_dtype(tensor.dtype)
     except ValueError as e:
         raise ValueError(f"{name}: {e}") from None
+    # numpy cannot shape even an empty array whose other dimensions overflow its index type.
+    if math.prod(d for d in shape if d) * dtype.itemsize > np.iinfo(np.intp).max:
+        raise ValueError(f"{name}'s shape {list(shape)} describes more bytes than an array "
+                         "can hold")
     count = math.prod(shape)
     expected = count * dtype.itemsize
     if len(tensor.data) != expected:

@@ -33,7 +33,9 @@ from prefdist.queries.queue import (
     Submitted,
 )
 from prefdist.services.auth import Identity, Role, TokenTable, caller, requires
+from prefdist.services.checks import INT64_MAX, brief, duration_seconds, scrub
 from prefdist.services.convert import duration, timestamp
+from prefdist.services.handlers import add_servicer
 from prefdist.services.server import ServerConfig
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
@@ -93,8 +95,11 @@ def parse_page_token(token: str) -> int:
     except (binascii.Error, UnicodeDecodeError, ValueError):
         raw = ""
     digits = raw[len(_PAGE_TOKEN_PREFIX):] if raw.startswith(_PAGE_TOKEN_PREFIX) else ""
-    if not digits.isdigit() or int(digits) >= 2**63 or page_token(int(digits)) != token:
-        raise ValueError(f"page_token {token[:64]!r} is malformed: pass the next_page_token "
+    # A seq is an int64 of at most 19 digits: the length test keeps int() from parsing (or
+    # refusing, past 4,300 digits) a number no store holds.
+    if not (digits.isdigit() and len(digits) <= 19) or int(digits) > INT64_MAX or \
+            page_token(int(digits)) != token:
+        raise ValueError(f"page_token {brief(token)} is malformed: pass the next_page_token "
                          "of an earlier ListLabels response as it was received, or an empty "
                          "page_token for the first page")
     return int(digits)
@@ -140,7 +145,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         self._outcomes_scheduled = False
 
     def add_to(self, server: grpc.aio.Server) -> None:
-        pb_grpc.add_LabelingServiceServicer_to_server(self, server)
+        add_servicer(server, self, pb.DESCRIPTOR.services_by_name["LabelingService"])
         self._loop = asyncio.get_running_loop()
         self._changed = asyncio.Event()
         self.queue.subscribe(self._on_change)
@@ -259,8 +264,11 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
                          context: grpc.aio.ServicerContext) -> pb.LeaseQueryResponse:
         identity = caller()
         await self._refuse_without_clips(identity, context)
-        wait = request.wait.ToNanoseconds() / 1e9 if request.HasField("wait") else 0.0
-        if wait < 0 or not math.isfinite(wait):
+        try:
+            wait = duration_seconds("wait", request.wait) if request.HasField("wait") else 0.0
+        except ValueError as e:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        if wait < 0:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                                 f"wait must be zero or positive, got {wait} s")
         remaining = context.time_remaining()
@@ -292,19 +300,20 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "clip_id is empty")
         if self.clips is None:
             await context.abort(grpc.StatusCode.NOT_FOUND,
-                                f"clip {request.clip_id!r} does not exist: "
+                                f"clip {brief(request.clip_id)} does not exist: "
                                 f"{self.no_clips_reason}")
         assert self.clips is not None
         try:
             meta, data = await asyncio.to_thread(self.clips.read, request.clip_id)
         except KeyError:
             await context.abort(grpc.StatusCode.NOT_FOUND,
-                                f"clip {request.clip_id!r} does not exist (never rendered, "
-                                "or pruned)")
+                                f"clip {brief(request.clip_id)} does not exist (never "
+                                "rendered, or pruned)")
         except ValueError as e:
             await context.abort(grpc.StatusCode.DATA_LOSS,
-                                f"clip {request.clip_id!r} is corrupt on the server ({e}); "
-                                "it will be re-rendered, lease again")
+                                f"clip {brief(request.clip_id)} is corrupt on the server "
+                                f"({scrub(str(e), request.clip_id)}); it will be re-rendered, "
+                                "lease again")
         # The metadata of the bytes read (their checksum), not a second clip_for lookup that
         # may since have changed or gone.
         first = pb.Clip(clip_id=meta.clip_id, segment_id=meta.segment_id,
@@ -333,26 +342,28 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         try:
             choice = Choice(request.choice)
         except ValueError:
-            await context.abort(code, f"choice {request.choice} is not a known Choice value")
+            await context.abort(code, f"choice {request.choice} is not a known Choice value "
+                                "(CHOICE_LEFT, CHOICE_RIGHT, CHOICE_TIE, CHOICE_INCOMPARABLE)")
         source = "oracle" if identity.role == Role.ORACLE else "human"
         try:
             future = self.queue.submit_async(request.query_id, choice, identity.labeler,
                                              request.request_id, source)
             submitted = await self._outcome_of(future)
         except QueryNotFound as e:
-            await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+            await context.abort(grpc.StatusCode.NOT_FOUND, scrub(str(e), request.query_id))
         except AlreadyLabeled as e:
-            await context.abort(grpc.StatusCode.ALREADY_EXISTS, str(e))
+            await context.abort(grpc.StatusCode.ALREADY_EXISTS, scrub(str(e), request.query_id))
         except LeasedToOther as e:
-            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                scrub(str(e), request.query_id))
         except ValueError as e:
-            await context.abort(code, str(e))
+            await context.abort(code, scrub(str(e), request.query_id, request.request_id))
         except RuntimeError as e:  # the queue closed: the server is going down
             await context.abort(grpc.StatusCode.UNAVAILABLE, f"label not stored: {e}")
         record = submitted.record
         if submitted.duplicate and record.labeler != identity.labeler:
             await context.abort(grpc.StatusCode.ALREADY_EXISTS,
-                                f"request id {request.request_id!r} was used by another "
+                                f"request id {brief(request.request_id)} was used by another "
                                 "labeler; use a fresh id for each label")
         return pb.SubmitLabelResponse(label=label_message(record),
                                       duplicate=submitted.duplicate)
@@ -365,9 +376,10 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         try:
             released = self.queue.release(request.query_id, caller().labeler)
         except QueryNotFound as e:
-            await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+            await context.abort(grpc.StatusCode.NOT_FOUND, scrub(str(e), request.query_id))
         except LeasedToOther as e:
-            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                scrub(str(e), request.query_id))
         return pb.ReleaseLeaseResponse(released=released)
 
     @requires()

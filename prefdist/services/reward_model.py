@@ -29,6 +29,7 @@ from prefdist.core.devices import resolve_device
 from prefdist.reward.model import RewardModel, RewardNetSpec
 from prefdist.reward.nets import MlpRewardEnsemble
 from prefdist.services.auth import TokenTable, requires
+from prefdist.services.checks import INT64_MAX
 from prefdist.services.convert import (
     INTEGER_DTYPES,
     dtype_name,
@@ -36,6 +37,7 @@ from prefdist.services.convert import (
     space_to_proto,
     tensor_to_numpy,
 )
+from prefdist.services.handlers import add_servicer
 from prefdist.v1 import common_pb2
 from prefdist.v1 import reward_model_pb2 as pb
 from prefdist.v1 import reward_model_pb2_grpc as pb_grpc
@@ -307,7 +309,7 @@ class RewardModelServicer(pb_grpc.RewardModelServiceServicer):
         self._closing = False
 
     def add_to(self, server: grpc.aio.Server) -> None:
-        pb_grpc.add_RewardModelServiceServicer_to_server(self, server)
+        add_servicer(server, self, pb.DESCRIPTOR.services_by_name["RewardModelService"])
         self._loop = asyncio.get_running_loop()
         self._changed = asyncio.Event()
         self.published.subscribe(self._on_publish)
@@ -375,6 +377,10 @@ class RewardModelServicer(pb_grpc.RewardModelServiceServicer):
     async def WatchWeights(self, request: pb.WatchWeightsRequest,
                            context: grpc.aio.ServicerContext):
         sent = request.after_version
+        if sent > INT64_MAX:  # versions are int64 in the checkpoint and the snapshot
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                f"after_version must be at most {INT64_MAX} (versions are "
+                                f"int64), got {sent}; send 0 to start with the current one")
         while not self._closing:
             current = self.published.latest()
             if current is not None and current.version > sent:

@@ -25,9 +25,11 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import grpc
-from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1 import health_pb2
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection, reflection_pb2
+
+from prefdist.services.handlers import add_servicer
 
 DEFAULT_HOST = "127.0.0.1"
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -123,13 +125,9 @@ def _serve_reflection(server: grpc.aio.Server, names: list[str]) -> None:
     servicer answers both (one servicer, registered under both service names)."""
     servicer = reflection.aio.ReflectionServicer(
         [*names, reflection.SERVICE_NAME, REFLECTION_V1])
+    descriptor = reflection_pb2.DESCRIPTOR.services_by_name["ServerReflection"]
     for service in (reflection.SERVICE_NAME, REFLECTION_V1):
-        handlers = {"ServerReflectionInfo": grpc.stream_stream_rpc_method_handler(
-            servicer.ServerReflectionInfo,
-            request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
-            response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString)}
-        server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service,
-                                                                              handlers),))
+        add_servicer(server, servicer, descriptor, name=service)
 
 
 class ServiceHost:
@@ -181,7 +179,7 @@ class ServiceHost:
         self.server = grpc.aio.server(options=options,
                                       maximum_concurrent_rpcs=cfg.max_concurrent_rpcs)
         self.health = HealthServicer()
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        add_servicer(self.server, self.health, health_pb2.DESCRIPTOR.services_by_name["Health"])
         for service in self.services:
             service.add_to(self.server)
         names = [s.name for s in self.services]

@@ -21,6 +21,7 @@ import grpc
 
 from prefdist.services.auth import TokenTable, requires
 from prefdist.services.convert import timestamp
+from prefdist.services.handlers import add_servicer
 from prefdist.v1 import trainer_pb2 as pb
 from prefdist.v1 import trainer_pb2_grpc as pb_grpc
 
@@ -144,7 +145,7 @@ class TrainerServicer(pb_grpc.TrainerServiceServicer):
         self.tokens = tokens
 
     def add_to(self, server: grpc.aio.Server) -> None:
-        pb_grpc.add_TrainerServiceServicer_to_server(self, server)
+        add_servicer(server, self, pb.DESCRIPTOR.services_by_name["TrainerService"])
 
     async def close(self) -> None:
         """No long-lived calls to end."""

@@ -94,8 +94,9 @@ class LabelingServiceServicer:
         answers OK with no `query` and a `retry_after` hint: that is the documented "nothing
         pending" answer, not an error. Callers with the labeler role are offered only queries
         whose two clips are rendered; oracle-role callers get any query, with true returns.
-        Errors: INVALID_ARGUMENT for a negative `wait`; FAILED_PRECONDITION when the caller
-        needs clips and this run renders none (e.g. no renderer is configured).
+        Errors: INVALID_ARGUMENT for a negative `wait`, or one outside google.protobuf.Duration's
+        range (nanos beyond +-999,999,999 or of the other sign than seconds); FAILED_PRECONDITION
+        when the caller needs clips and this run renders none (e.g. no renderer is configured).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -67,8 +67,8 @@ class RewardModelServiceServicer:
     def PredictRewards(self, request, context):
         """r̂ for a batch of (observation, action) pairs, with the newest published weights.
         Errors: INVALID_ARGUMENT when a tensor's shape does not match the model's spaces (the
-        message names the expected shape), the batch sizes differ, a dtype is unspecified, or
-        the bytes do not match shape and dtype; RESOURCE_EXHAUSTED for more than 65,536 rows
+        message names the expected shape) or has more than 32 dimensions, the batch sizes
+        differ, a dtype is unspecified or unknown, or the bytes do not match shape and dtype; RESOURCE_EXHAUSTED for more than 65,536 rows
         or a message above the size limit (split the batch); FAILED_PRECONDITION before the
         first fit.
         """
@@ -82,6 +82,7 @@ class RewardModelServiceServicer:
         same `version`; concatenate their `data` in `chunk_index` order. Versions only
         increase; a slow reader may skip versions (it always gets the newest). Runs until the
         client cancels or the server shuts down (then UNAVAILABLE).
+        Errors: INVALID_ARGUMENT for an `after_version` above 2^63 - 1 (versions are int64).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
