@@ -49,6 +49,8 @@ def _address_changes(args: argparse.Namespace) -> list[str]:
             changes.append(f"{key}={value}")
     if getattr(args, "no_reflection", False):
         changes.append("reflection=false")
+    if getattr(args, "insecure", False):
+        changes.append("insecure=true")
     return changes
 
 
@@ -67,8 +69,17 @@ def _start(run: Run) -> dict[str, Any] | None:
         NotEnoughCapacity,
     )
     from prefdist.runtime.run import RunInterrupted, RunStopped
-    from prefdist.services.server import PortInUse
+    from prefdist.services.server import InsecureListen, PortInUse
 
+    if run.config.serves:  # before anything starts: plaintext beyond loopback is opt-in
+        server = run.config.server_config()
+        try:
+            server.check_transport()
+        except InsecureListen as e:
+            print(f"prefdist: {e}", file=sys.stderr)
+            return None
+        if warning := server.insecure_warning():
+            print(f"prefdist: {warning}", file=sys.stderr, flush=True)
     try:
         with run.signals:  # the first SIGTERM or SIGINT stops at the next safe point
             return run.run()
@@ -286,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "RUN_DIR/tokens.json")
     train.add_argument("--tls-cert", metavar="PEM", help="serve over TLS with this certificate")
     train.add_argument("--tls-key", metavar="PEM", help="... and this private key")
+    train.add_argument("--insecure", action="store_true",
+                       help="allow serving without TLS on an address beyond loopback (refused "
+                       "otherwise: tokens would travel in clear text); warns at every start")
     train.add_argument("--no-reflection", action="store_true",
                        help="turn gRPC server reflection off")
     train.add_argument("--quiet", action="store_true")

@@ -14,7 +14,6 @@ import os
 import re
 import socket
 import stat
-import subprocess
 import threading
 import time
 import uuid
@@ -29,6 +28,7 @@ import pytest
 from fakes import MemoryClips, fake_segment
 from google.protobuf import duration_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from helpers import self_signed
 
 from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
@@ -1147,16 +1147,6 @@ def test_stop_lets_a_submission_in_flight_commit(srv: Server,
 
 
 # -- TLS and server configuration ------------------------------------------------------------
-
-
-def self_signed(directory: Path, name: str = "server") -> tuple[Path, Path]:
-    cert, key = directory / f"{name}.crt", directory / f"{name}.key"
-    subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
-         "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "2", "-subj", "/CN=localhost",
-         "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
-        check=True, capture_output=True, timeout=30)
-    return cert, key
 
 
 @pytest.fixture(scope="module")

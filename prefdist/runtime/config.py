@@ -76,6 +76,8 @@ class RunConfig:
     tokens_file: str = ""
     tls_cert: str = ""  # PEM certificate and key: serve over TLS
     tls_key: str = ""
+    # Serve plaintext on an address beyond loopback all the same (refused without it).
+    insecure: bool = False
     reflection: bool = True  # gRPC server reflection
     lease_seconds: float = 60.0  # how long a labeler holds a query
     labels_per_query: int = 1  # >1: overlapping labels from different labelers (human only)
@@ -177,7 +179,7 @@ class RunConfig:
     def server_config(self) -> ServerConfig:
         return ServerConfig(listen=self.listen or DEFAULT_LISTEN,
                             tls_cert=self.tls_cert or None, tls_key=self.tls_key or None,
-                            reflection=self.reflection,
+                            insecure=self.insecure, reflection=self.reflection,
                             # Health checkers get a second to see NOT_SERVING at shutdown.
                             drain_seconds=1.0)
 
@@ -238,7 +240,7 @@ RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
                    "fit_rounds_per_update", "fit_epochs_per_round", "placement", "address",
                    "workers", "worker_cpus", "learner_device", "reward_device",
                    "worker_device", "role_gpus", "worker_gpus", "amp",
-                   "listen", "tokens_file", "tls_cert", "tls_key", "reflection",
+                   "listen", "tokens_file", "tls_cert", "tls_key", "insecure", "reflection",
                    "lease_seconds", "wait_for_initial_labels", "render_depth",
                    "render_workers", "render_gpus", "clip_size", "clip_fps", "clip_store_mb",
                    "keep_labeled_clips", "side_by_side_clips", "finished_serve_seconds",

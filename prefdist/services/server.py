@@ -4,10 +4,11 @@ Every server gets standard health checking (``grpc.health.v1``), server reflecti
 v1alpha; on by default, ``reflection=False`` to turn it off), a message-size limit (larger
 requests end with RESOURCE_EXHAUSTED before reaching a handler), a cap on concurrent calls
 (RESOURCE_EXHAUSTED beyond it) and TLS when a certificate and key are given. The default
-listen address is 127.0.0.1. :meth:`ServiceHost.stop` is graceful: health flips to
-NOT_SERVING, watch streams end with UNAVAILABLE, new calls are still taken for
-``drain_seconds`` (so that health checkers polling Check see NOT_SERVING), and then calls in
-flight get ``grace_seconds`` to finish.
+listen address is 127.0.0.1; an address beyond loopback without TLS is refused (bearer
+tokens would cross the network in clear text) unless ``insecure=True`` says so.
+:meth:`ServiceHost.stop` is graceful: health flips to NOT_SERVING, watch streams end with
+UNAVAILABLE, new calls are still taken for ``drain_seconds`` (so that health checkers
+polling Check see NOT_SERVING), and then calls in flight get ``grace_seconds`` to finish.
 
 The host runs in whatever process owns the state it serves (the reward-model role), so
 lease and submit never cross a process boundary.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import socket
 import threading
 from collections.abc import Callable, Sequence
@@ -42,11 +44,33 @@ class PortInUse(ValueError):
     """The address the services are to listen on is taken."""
 
 
+class InsecureListen(ValueError):
+    """A listen address beyond loopback without TLS, and no explicit ``insecure``."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (the host part of HOST:PORT, IPv6 in brackets or not) reaches only
+    this machine: ``localhost``, 127.0.0.0/8 or ::1. Any other name counts as beyond
+    loopback, whatever it resolves to today."""
+    host = host.strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
+
+
 @dataclass(frozen=True)
 class ServerConfig:
     listen: str = f"{DEFAULT_HOST}:0"  # port 0: any free port (see ServiceHost.port)
     tls_cert: str | None = None  # PEM files; both or neither
     tls_key: str | None = None
+    # Serve in plaintext beyond loopback all the same (check_transport); warn when it does.
+    insecure: bool = False
     reflection: bool = True
     max_message_bytes: int = MAX_MESSAGE_BYTES
     max_concurrent_rpcs: int = 1024
@@ -70,6 +94,28 @@ class ServerConfig:
             raise ValueError("max_concurrent_rpcs must be positive")
         if not (self.grace_seconds >= 0 and self.drain_seconds >= 0):
             raise ValueError("grace_seconds and drain_seconds must be zero or positive")
+
+    @property
+    def plaintext_beyond_loopback(self) -> bool:
+        """Whether calls (and their bearer tokens) would cross a network unencrypted."""
+        return self.tls_cert is None and not is_loopback(self.listen.rpartition(":")[0])
+
+    def check_transport(self) -> None:
+        """Refuse (InsecureListen) plaintext beyond loopback unless ``insecure`` is set."""
+        if self.plaintext_beyond_loopback and not self.insecure:
+            raise InsecureListen(
+                f"refusing to listen on {self.listen} without TLS: bearer tokens and labels "
+                "would cross the network in clear text. Give --tls-cert PEM --tls-key PEM, "
+                "listen on 127.0.0.1 (an SSH tunnel reaches it), or pass --insecure to serve "
+                "plaintext anyway")
+
+    def insecure_warning(self) -> str | None:
+        """The warning to print at every start that serves plaintext beyond loopback."""
+        if not self.plaintext_beyond_loopback:
+            return None
+        return (f"warning: serving on {self.listen} without TLS (--insecure): bearer tokens "
+                "and labels cross the network in clear text; anyone on the path can read "
+                "them and act as their owners")
 
     def check_port_free(self) -> None:
         """Refuse, before a run starts anything, a ``listen`` address that this machine cannot
@@ -137,6 +183,7 @@ class ServiceHost:
 
     def __init__(self, services: Sequence[Service], config: ServerConfig | None = None) -> None:
         self.config = config or ServerConfig()
+        self.config.check_transport()
         self.services = list(services)
         credentials = _credentials(self.config)
         self.loop = asyncio.new_event_loop()

@@ -17,9 +17,13 @@ actions by default) drawn from a pool of ``--pool`` stored when it starts. Use i
 ::
 
     python -m prefdist.services.standalone --store /tmp/labels.sqlite --tokens tokens.json \\
-        [--listen 127.0.0.1:PORT] [--depth N] [--lease-seconds S] [--port-file F] [--pool N]
+        [--listen 127.0.0.1:PORT] [--depth N] [--lease-seconds S] [--port-file F] [--pool N] \\
+        [--tls-cert PEM --tls-key PEM] [--insecure]
 
-The token file is the usual one (:meth:`prefdist.services.auth.TokenTable.from_file`).
+Listening beyond loopback needs TLS (``--tls-cert``, ``--tls-key``), or ``--insecure`` to
+serve plaintext all the same (a warning says so at every start); without either it is
+refused before the store is touched. The token file is the usual one
+(:meth:`prefdist.services.auth.TokenTable.from_file`).
 ``--port-file`` gets the bound port, written atomically once the server is serving, so a
 parent process that asked for port 0 can connect (a graceful stop removes it; a killed
 server leaves it behind). It serves until SIGTERM or SIGINT, then stops gracefully: calls in
@@ -175,6 +179,11 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--tokens", required=True, help="JSON token file")
     p.add_argument("--listen", default="127.0.0.1:0",
                    help="HOST:PORT to serve on (default 127.0.0.1:0, any free port)")
+    p.add_argument("--tls-cert", metavar="PEM", help="serve over TLS with this certificate")
+    p.add_argument("--tls-key", metavar="PEM", help="... and this private key")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow serving without TLS on an address beyond loopback (refused "
+                        "otherwise: tokens would travel in clear text); warns at every start")
     p.add_argument("--depth", type=int, default=256,
                    help="queries kept pending (default 256)")
     p.add_argument("--lease-seconds", type=float, default=60.0,
@@ -209,7 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tokens = TokenTable.from_file(args.tokens)
         config = ServerConfig(listen=args.listen, max_concurrent_rpcs=args.max_concurrent_rpcs,
-                              grace_seconds=args.grace_seconds)
+                              grace_seconds=args.grace_seconds, tls_cert=args.tls_cert,
+                              tls_key=args.tls_key, insecure=args.insecure)
+        config.check_transport()  # before the store is created
+        if warning := config.insecure_warning():
+            print(f"standalone: {warning}", file=sys.stderr, flush=True)
         store = LabelStore(args.store)
     except ValueError as e:
         print(f"standalone: {e}", file=sys.stderr)

@@ -3,7 +3,12 @@
 ::
 
     python tools/labeler/serve.py --target HOST:PORT [--listen 127.0.0.1:8080] \\
-        [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem] [--undo-seconds 5]
+        [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem] [--undo-seconds 5] \\
+        [--insecure]
+
+The page is served over plain HTTP only on loopback; beyond it, HTTPS (``--tls-cert``,
+``--tls-key``) or ``--insecure``, which warns at every start, as does a plaintext
+``--target`` beyond loopback (no ``--tls-ca``).
 
 It is a plain gRPC client of the public API (``proto/prefdist/v1/labeling.proto``) and holds
 nothing of its own: every browser request carries the labeler's token in an
@@ -44,6 +49,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import ipaddress
 import json
 import re
 import select
@@ -457,6 +463,35 @@ class Handler(BaseHTTPRequestHandler):
                                         "leased": x.leased} for x in s.labelers]})
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` reaches only this machine (``localhost``, 127.0.0.0/8, ::1); any other
+    name counts as beyond loopback. (As prefdist.services.server.is_loopback, which this
+    file does not import: it needs nothing of prefdist but the generated code.)"""
+    host = host.strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
+
+
+def plaintext_warnings(target: str, listen: str, tls_ca: str | None,
+                       tls_cert: str | None) -> list[str]:
+    """What crosses a network in clear text with these settings, one line each."""
+    warnings = []
+    if tls_cert is None and not is_loopback(parse_listen(listen)[0]):
+        warnings.append(f"warning: serving the page on {listen} over plain HTTP (--insecure): "
+                        "labelers' tokens cross the network in clear text")
+    if tls_ca is None and not is_loopback(target.rpartition(":")[0] or target):
+        warnings.append(f"warning: talking to {target} without TLS (no --tls-ca): labelers' "
+                        "tokens cross the network in clear text")
+    return warnings
+
+
 def parse_listen(listen: str) -> tuple[str, int]:
     host, sep, port = listen.rpartition(":")
     if not sep or not host or not port.isdigit() or int(port) > 65535:
@@ -467,11 +502,18 @@ def parse_listen(listen: str) -> tuple[str, int]:
 def make_server(target: str, listen: str = "127.0.0.1:8080", tls_ca: str | None = None,
                 tls_cert: str | None = None, tls_key: str | None = None,
                 handler: type[BaseHTTPRequestHandler] | None = None,
-                undo_seconds: float = UNDO_SECONDS) -> LabelerServer:
+                undo_seconds: float = UNDO_SECONDS, insecure: bool = False) -> LabelerServer:
     """Bind the HTTP server (port 0: any free port; see ``server.url``). The page holds each
-    label for ``undo_seconds`` before sending it (0: at once)."""
+    label for ``undo_seconds`` before sending it (0: at once). Plain HTTP beyond loopback is
+    refused unless ``insecure``."""
     if (tls_cert is None) != (tls_key is None):
         raise ValueError("HTTPS needs both --tls-cert and --tls-key")
+    host, _ = parse_listen(listen)
+    if tls_cert is None and not is_loopback(host) and not insecure:
+        raise ValueError(f"refusing to serve the page on {listen} over plain HTTP: labelers' "
+                         "tokens would cross the network in clear text. Give --tls-cert PEM "
+                         "--tls-key PEM, listen on 127.0.0.1, or pass --insecure to serve "
+                         "plain HTTP anyway")
     if not 0 <= undo_seconds < float("inf"):
         raise ValueError(f"--undo-seconds must be zero or positive, got {undo_seconds}")
     context = None
@@ -503,6 +545,9 @@ def main(argv: list[str] | None = None) -> int:
                                     "against it (default: plaintext)")
     p.add_argument("--tls-cert", help="PEM certificate to serve the page over HTTPS")
     p.add_argument("--tls-key", help="PEM private key for --tls-cert")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain HTTP on an address beyond loopback (refused otherwise: "
+                        "tokens would travel in clear text); warns at every start")
     p.add_argument("--undo-seconds", type=float, default=UNDO_SECONDS, metavar="S",
                    help="hold each label on the page for S seconds before sending it, so that "
                         f"Backspace can take it back (default {UNDO_SECONDS:g}; 0: send at "
@@ -510,10 +555,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         server = make_server(args.target, args.listen, args.tls_ca, args.tls_cert,
-                             args.tls_key, undo_seconds=args.undo_seconds)
+                             args.tls_key, undo_seconds=args.undo_seconds,
+                             insecure=args.insecure)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    for warning in plaintext_warnings(args.target, args.listen, args.tls_ca, args.tls_cert):
+        print(warning, file=sys.stderr, flush=True)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
