@@ -117,10 +117,16 @@ def test_not_enough_cpus_is_refused_before_anything_is_written(
 
 
 @pytest.mark.slow
-def test_ray_run_spreads_workers_over_processes(ray_session: Any, tmp_path: Path) -> None:
+def test_ray_run_spreads_workers_over_processes(ray_session: Any, tmp_path: Path,
+                                                capfd: pytest.CaptureFixture[str]) -> None:
     run_dir = tmp_path / "run"
     run = Run(tiny(4096), run_dir)
     summary = run.run()
+    # Restartable workers get their constructor arguments inlined, not as object-store
+    # references, so Ray logs no error-level "constructor arguments in the object store"
+    # line at start (once per process: this holds while no earlier test of the session
+    # made Ray log it).
+    assert "constructor arguments in the object store" not in capfd.readouterr().err
     assert summary["placement"] == "ray" and summary["workers"] == 2
     assert summary["env_steps"] >= 4096 and summary["worker_restarts"] == 0
     # One node: the Ray node this process is on (node ids, so two nodes of one host differ).
@@ -241,9 +247,36 @@ def test_losing_the_reward_model_or_learner_stops_the_run_and_resume_loses_no_la
     assert set(killed["labels"]) <= set(after)  # every label stored before the loss is kept
 
 
-def test_a_worker_with_large_constructor_arguments_restarts(ray_session: Any) -> None:
-    # Ray drops constructor arguments over 100 kB once the actor has started, so without
-    # the placement holding them a restart fails for good (ray-project/ray#53727).
+def test_restartable_arguments_are_inlined_where_they_fit() -> None:
+    import gymnasium as gym
+    from ray import cloudpickle
+
+    from prefdist.reward.model import RewardNetSpec
+    from prefdist.runtime.placement import restartable_argument
+
+    def put(value: Any) -> str:
+        raise AssertionError("inlined arguments never go to the object store")
+
+    small = {"seed": 3, "device": "cpu"}
+    assert restartable_argument(small, put) is small
+    # An Atari worker's spec: 110 kB pickled, under 1 kB compressed; it arrives whole.
+    atari = RewardNetSpec(gym.spaces.Box(0, 255, (84, 84, 4), np.uint8), gym.spaces.Discrete(6),
+                          members=3, target_std=0.05)
+    packed = restartable_argument(atari, put)
+    assert packed is not atari and len(cloudpickle.dumps(packed)) < 2048
+    unpacked = cloudpickle.loads(cloudpickle.dumps(packed))
+    assert unpacked.obs_space == atari.obs_space and unpacked.act_space == atari.act_space
+    # What cannot be made small enough goes to the object store, held by the caller.
+    noise = np.random.default_rng(0).integers(0, 256, 200_000, dtype=np.uint8)
+    assert restartable_argument(noise, lambda value: ("held", value.size)) == ("held", 200_000)
+
+
+@pytest.mark.parametrize("kind", ["compressible", "incompressible"])
+def test_a_worker_with_large_constructor_arguments_restarts(ray_session: Any, kind: str
+                                                            ) -> None:
+    # Ray drops constructor arguments over 100 kB from the object store once the actor has
+    # started, so a restart would fail for good (ray-project/ray#53727): the placement
+    # inlines them compressed where it can, and otherwise holds them.
     class Holder:  # a restartable role with a large argument, as an Atari worker has
         def __init__(self, big: np.ndarray) -> None:
             self.total = float(big.sum())
@@ -252,10 +285,12 @@ def test_a_worker_with_large_constructor_arguments_restarts(ray_session: Any) ->
             return os.getpid(), self.total
 
     placement = RayPlacement(worker_cpus=0.5)
-    big = np.ones(500_000, dtype=np.float32)  # 2 MB
+    big = (np.ones(500_000, dtype=np.float32) if kind == "compressible"  # 2 MB
+           else np.random.default_rng(1).random(500_000, dtype=np.float32))
+    expected = float(big.sum())
     handle = placement.spawn(Kind.WORKER, Holder, big)
     pid, total = handle.ask(Holder.state)
-    assert total == 500_000.0
+    assert total == expected
     time.sleep(2)  # Ray frees the arguments it holds shortly after the actor starts
     os.kill(pid, signal.SIGKILL)
     deadline = time.monotonic() + 30
@@ -266,7 +301,7 @@ def test_a_worker_with_large_constructor_arguments_restarts(ray_session: Any) ->
         except WorkerLost:
             assert time.monotonic() < deadline, "the worker never came back"
             time.sleep(0.2)
-    assert new_pid != pid and total == 500_000.0
+    assert new_pid != pid and total == expected
     placement.shutdown()
     assert wait_for_free_cpus(RAY_CPUS) == RAY_CPUS
 

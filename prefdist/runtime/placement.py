@@ -13,6 +13,7 @@ import math
 import os
 import socket
 import sys
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Concatenate, ParamSpec, Protocol, TypeVar
@@ -264,6 +265,49 @@ class RayHandle(Handle[T]):
         return RayFuture(getattr(self.actor, self._method_name(method)).remote(*args, **kwargs))
 
 
+# Ray inlines a constructor argument of up to 100 KiB (its max_direct_call_object_size) in
+# the actor's creation task, which the GCS keeps and replays at every restart. A larger one
+# goes to the object store instead, which Ray frees once the actor has first started (so a
+# restart would fail: ray-project/ray#53727), and for which it logs an error-level line
+# ("... has constructor arguments in the object store and max_restarts > 0") at every start.
+# Below the limit by a margin for what Ray adds to the pickled bytes.
+INLINE_ARGUMENT_BYTES = 90 * 1024
+
+
+class _Deflated:
+    """A constructor argument as zlib-compressed cloudpickle bytes. It unpickles as the
+    value itself: the role receives exactly what was passed."""
+
+    def __init__(self, blob: bytes) -> None:
+        self.blob = blob
+
+    def __reduce__(self) -> tuple[Callable[[bytes], Any], tuple[bytes]]:
+        return _inflate, (self.blob,)
+
+
+def _inflate(blob: bytes) -> Any:
+    from ray import cloudpickle
+
+    return cloudpickle.loads(zlib.decompress(blob))
+
+
+def restartable_argument(value: Any, put: Callable[[Any], Any]) -> Any:
+    """``value`` as a constructor argument of an actor Ray restarts, so that every restart
+    finds it: as is where Ray inlines it; compressed where that makes it small enough to
+    inline (an Atari worker's spaces and spec: their bounds are uniform arrays); else
+    ``put(value)``, an object-store reference the caller must hold for the actor's life
+    (Ray then logs its line about object-store arguments, true but taken care of)."""
+    from ray import cloudpickle
+
+    data = cloudpickle.dumps(value)
+    if len(data) <= INLINE_ARGUMENT_BYTES:
+        return value
+    blob = zlib.compress(data)
+    if len(blob) <= INLINE_ARGUMENT_BYTES:
+        return _Deflated(blob)
+    return put(value)
+
+
 class RayPlacement:
     """Roles as Ray actors. Env workers are spread over the nodes (Ray's SPREAD) and
     restarted by Ray when their process or node dies, on whatever node then has room (the
@@ -315,7 +359,8 @@ class RayPlacement:
                 ) from None
             self.owned = True
         self._actors: list[Any] = []
-        self._pinned: list[Any] = []  # restartable actors' constructor arguments (see spawn)
+        # Restartable actors' constructor arguments too large to inline (see spawn).
+        self._pinned: list[Any] = []
 
     def _pin(self, value: Any) -> Any:
         ref = self._ray.put(value)
@@ -356,12 +401,13 @@ class RayPlacement:
             if gpu:
                 options["num_gpus"] = self.role_gpus
         if options.get("max_restarts"):
-            # A restart rebuilds the actor from its constructor arguments. Ray keeps those
-            # over 100 kB (an Atari worker's spaces and nets' spec) only until the actor
-            # first starts, so a restart would fail (ray-project/ray#53727): hold them in
-            # the object store, referenced from here, for as long as this placement lives.
-            args = tuple(self._pin(a) for a in args)  # type: ignore[assignment]
-            kwargs = {k: self._pin(v) for k, v in kwargs.items()}  # type: ignore[assignment]
+            # A restart rebuilds the actor from its constructor arguments: inline them where
+            # they fit, else hold them in the object store for as long as this placement
+            # lives (restartable_argument).
+            args = tuple(restartable_argument(a, self._pin)  # type: ignore[assignment]
+                         for a in args)
+            kwargs = {k: restartable_argument(v, self._pin)  # type: ignore[assignment]
+                      for k, v in kwargs.items()}
         assert isinstance(role, type)
         actor = ray.remote(role).options(**options).remote(*args, **kwargs)
         self._actors.append(actor)
