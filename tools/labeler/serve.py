@@ -126,6 +126,14 @@ RPC_OF = {"/api/identity": "GetIdentity", "/api/lease": "LeaseQuery", "/api/clip
           "/api/stats": "GetStatistics"}
 
 
+def brief(value: str, limit: int = 64) -> str:
+    """``value`` quoted for an error message, cut to its first ``limit`` characters (as the
+    service quotes a caller's strings)."""
+    if len(value) <= limit:
+        return repr(value)
+    return f"{value[:limit]!r}… ({len(value)} characters)"
+
+
 class HttpError(Exception):
     """An answer of this server's own (bad HTTP request, bad upstream reply)."""
 
@@ -315,7 +323,7 @@ class Handler(BaseHTTPRequestHandler):
             route = routes.get(path)
             if route is None:
                 self.close_connection = True  # whatever body it has is unread
-                self._error(404, "NOT_FOUND", f"no {self.command} {path} here")
+                self._error(404, "NOT_FOUND", f"no {self.command} {brief(path)} here")
                 return
             route()
         except HttpError as e:
@@ -424,7 +432,7 @@ class Handler(BaseHTTPRequestHandler):
         if choice is None:
             raise HttpError(400, "INVALID_ARGUMENT",
                             f"choice must be one of {', '.join(CHOICES)}, got "
-                            f"{body.get('choice')!r}")
+                            f"{brief(str(body.get('choice')))}")
         request = pb.SubmitLabelRequest(query_id=str(body.get("query_id", "")), choice=choice,
                                         request_id=str(body.get("request_id", "")))
         r = self.server.stub.SubmitLabel(request, metadata=self._metadata(),
