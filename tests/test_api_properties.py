@@ -10,6 +10,9 @@ release, lease expiry (a controlled clock) and server restarts keep three invari
 * every status code is one the proto documents for that RPC, and the one the model expects;
 * no call crashes the server (it answers the next call).
 
+And any message (every field any value of its type) or any bytes, sent to every RPC, get
+one of the codes the proto documents for it.
+
 CI runs a bounded number of examples; ``HYPOTHESIS_PROFILE=long`` runs many more (see
 tests/README.md or docs, "Property-based tests").
 """
@@ -21,13 +24,16 @@ import secrets
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import grpc
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
 
-from hypothesis import HealthCheck, settings  # noqa: E402
+from google.protobuf import message_factory  # noqa: E402
+from google.protobuf.descriptor import FieldDescriptor  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.stateful import (  # noqa: E402
     RuleBasedStateMachine,
@@ -61,18 +67,22 @@ LABELERS = ("ann", "ben")
 CALL_TIMEOUT = 10.0
 # Codes each RPC may answer (the proto's file comment for every RPC, plus its own list).
 COMMON = {grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED,
-          grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.DEADLINE_EXCEEDED,
-          grpc.StatusCode.UNAVAILABLE}
+          grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.RESOURCE_EXHAUSTED,
+          grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.UNAVAILABLE}
 DOCUMENTED = {
-    "LeaseQuery": COMMON | {grpc.StatusCode.INVALID_ARGUMENT,
-                            grpc.StatusCode.FAILED_PRECONDITION},
-    "SubmitLabel": COMMON | {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
-                             grpc.StatusCode.ALREADY_EXISTS,
+    "LeaseQuery": COMMON | {grpc.StatusCode.FAILED_PRECONDITION},
+    "GetClip": COMMON | {grpc.StatusCode.NOT_FOUND, grpc.StatusCode.DATA_LOSS},
+    "SubmitLabel": COMMON | {grpc.StatusCode.NOT_FOUND, grpc.StatusCode.ALREADY_EXISTS,
                              grpc.StatusCode.FAILED_PRECONDITION},
-    "ReleaseLease": COMMON | {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
-                              grpc.StatusCode.FAILED_PRECONDITION},
-    "ListLabels": COMMON | {grpc.StatusCode.INVALID_ARGUMENT},
+    "ReleaseLease": COMMON | {grpc.StatusCode.NOT_FOUND, grpc.StatusCode.FAILED_PRECONDITION},
+    "WatchQueries": COMMON | {grpc.StatusCode.FAILED_PRECONDITION},
+    "GetStatistics": COMMON,
+    "GetIdentity": COMMON,
+    "ListLabels": COMMON,
+    "GetServerInfo": COMMON,
 }
+SERVICE = pb.DESCRIPTOR.services_by_name["LabelingService"]
+assert set(DOCUMENTED) == set(SERVICE.methods_by_name), "a new RPC needs its codes here"
 CHOICES = (pb.CHOICE_LEFT, pb.CHOICE_RIGHT, pb.CHOICE_TIE, pb.CHOICE_INCOMPARABLE)
 
 
@@ -322,6 +332,118 @@ class LabelingMachine(RuleBasedStateMachine):
             label = by_request[rid]
             assert (label.seq, label.labeler_id, label.query_id, label.choice) == (
                 acked.seq, acked.labeler, acked.query_id, acked.choice)
+
+
+# -- any message, any bytes, on every RPC -------------------------------------------------------
+def messages(descriptor: Any, depth: int = 0) -> st.SearchStrategy[dict[str, Any]]:
+    """Keyword arguments for a message of ``descriptor``: every field present or not, with
+    any value its type can hold (enum values beyond those defined included), nested
+    messages (Duration, Timestamp) three deep."""
+    fd = FieldDescriptor
+    ints = {fd.TYPE_INT32: st.integers(-2**31, 2**31 - 1),
+            fd.TYPE_SINT32: st.integers(-2**31, 2**31 - 1),
+            fd.TYPE_UINT32: st.integers(0, 2**32 - 1),
+            fd.TYPE_INT64: st.integers(-2**63, 2**63 - 1),
+            fd.TYPE_SINT64: st.integers(-2**63, 2**63 - 1),
+            fd.TYPE_UINT64: st.integers(0, 2**64 - 1),
+            fd.TYPE_ENUM: st.integers(-2**31, 2**31 - 1)}
+    fields: dict[str, st.SearchStrategy[Any]] = {}
+    for f in descriptor.fields:
+        value: st.SearchStrategy[Any]
+        if f.type in ints:
+            value = st.one_of(st.integers(-3, 3), ints[f.type]).filter(
+                lambda v, t=f.type: v >= 0 or t not in (fd.TYPE_UINT32, fd.TYPE_UINT64))
+        elif f.type == fd.TYPE_BOOL:
+            value = st.booleans()
+        elif f.type in (fd.TYPE_DOUBLE, fd.TYPE_FLOAT):
+            value = st.floats(width=32 if f.type == fd.TYPE_FLOAT else 64)
+        elif f.type == fd.TYPE_STRING:
+            value = st.one_of(st.text(max_size=40), st.text(min_size=200, max_size=300),
+                              st.just("x" * 20_000))
+        elif f.type == fd.TYPE_BYTES:
+            value = st.binary(max_size=64)
+        elif f.type == fd.TYPE_MESSAGE and depth < 3:
+            cls = message_factory.GetMessageClass(f.message_type)
+            value = messages(f.message_type, depth + 1).map(lambda kw, c=cls: c(**kw))
+        else:
+            continue
+        if f.is_repeated:
+            value = st.lists(value, max_size=3)
+        fields[f.name] = value
+    return st.fixed_dictionaries({}, optional=fields)
+
+
+@pytest.fixture(scope="module")
+def serving(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    tokens = {"labeler": secrets.token_hex(16), "oracle": secrets.token_hex(16),
+              "admin": secrets.token_hex(16)}
+    table = TokenTable({tokens["labeler"]: Identity("lia", Role.LABELER),
+                        tokens["oracle"]: Identity("ora", Role.ORACLE),
+                        tokens["admin"]: Identity("adm", Role.ADMIN)})
+    server = Server(tmp_path_factory.mktemp("fuzz") / "labels.sqlite", table, Clock())
+    try:
+        yield server, tokens
+    finally:
+        server.close()
+
+
+def call_raw(server: Server, rpc: str, payload: bytes, token: str) -> grpc.StatusCode:
+    """``payload`` as the request's bytes, as they arrive on the wire; the call's code."""
+    method = SERVICE.methods_by_name[rpc]
+    path = f"/{SERVICE.full_name}/{rpc}"
+    md = metadata(token)
+    try:
+        if method.server_streaming:
+            stream = server.channel.unary_stream(path)(payload, metadata=md, timeout=1.0)
+            for _ in stream:  # WatchQueries never ends by itself: its deadline ends it
+                pass
+        else:
+            server.channel.unary_unary(path)(payload, metadata=md, timeout=CALL_TIMEOUT)
+    except grpc.RpcError as e:
+        return e.code()
+    return grpc.StatusCode.OK
+
+
+def still_serving(server: Server, token: str) -> None:
+    info = server.stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=metadata(token),
+                                     timeout=CALL_TIMEOUT)
+    assert info.max_message_bytes > 0
+
+
+def allowed(rpc: str, code: grpc.StatusCode) -> bool:
+    ok = {grpc.StatusCode.OK}
+    if rpc == "WatchQueries":  # the test's deadline ends the stream
+        ok.add(grpc.StatusCode.DEADLINE_EXCEEDED)
+    return code in DOCUMENTED[rpc] | ok
+
+
+@pytest.mark.slow
+@settings(settings.get_profile(PROFILE), max_examples=4 * settings.get_profile(
+    PROFILE).max_examples)
+@given(rpc=st.sampled_from(sorted(DOCUMENTED)), role=st.sampled_from(["labeler", "oracle",
+                                                                       "admin"]),
+       data=st.data())
+def test_any_message_on_any_rpc_gets_a_documented_code(serving: Any, rpc: str, role: str,
+                                                       data: st.DataObject) -> None:
+    server, tokens = serving
+    method = SERVICE.methods_by_name[rpc]
+    fields = data.draw(messages(method.input_type), label="fields")
+    request = message_factory.GetMessageClass(method.input_type)(**fields)
+    code = call_raw(server, rpc, request.SerializeToString(), tokens[role])
+    assert allowed(rpc, code), f"{rpc}({fields}) as {role}: {code}"
+    still_serving(server, tokens["oracle"])
+
+
+@pytest.mark.slow
+@settings(settings.get_profile(PROFILE), max_examples=4 * settings.get_profile(
+    PROFILE).max_examples)
+@given(rpc=st.sampled_from(sorted(DOCUMENTED)), payload=st.binary(max_size=300))
+def test_any_bytes_on_any_rpc_get_a_documented_code(serving: Any, rpc: str,
+                                                    payload: bytes) -> None:
+    server, tokens = serving
+    code = call_raw(server, rpc, payload, tokens["admin"])
+    assert allowed(rpc, code), f"{rpc}({payload!r}): {code}"
+    still_serving(server, tokens["oracle"])
 
 
 @pytest.mark.slow
