@@ -300,7 +300,7 @@ def test_a_client_generated_from_the_protos_alone_labels_a_query(live: Live,
     assert out["lease_expire_time"] and out["create_time"]
     assert out["server_info"] == {
         "max_message_bytes": 16 * 1024 * 1024, "max_concurrent_rpcs": 1024,
-        "per_token_concurrent_rpcs": 0, "lease_seconds": 60.0, "clip_chunk_bytes": 65536,
+        "per_token_concurrent_rpcs": 480, "lease_seconds": 60.0, "clip_chunk_bytes": 65536,
         "labels_per_query": 1,
         "clip_media_types": ['video/webm; codecs="vp8"', 'video/webm; codecs="vp9"']}
     assert out["label"] == {"seq": out["label"]["seq"], "choice": "CHOICE_RIGHT",

@@ -1064,7 +1064,7 @@ def test_server_info_reports_the_servers_limits(make_server: Callable[..., Serve
         info = server.stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=md(token),
                                          timeout=TIMEOUT)
         assert (info.max_message_bytes, info.max_concurrent_rpcs,
-                info.per_token_concurrent_rpcs) == (4 * 1024 * 1024, 64, 0)
+                info.per_token_concurrent_rpcs) == (4 * 1024 * 1024, 64, 16)
         assert info.lease_duration.ToNanoseconds() / 1e9 == 42.5
         assert (info.clip_chunk_bytes, info.labels_per_query) == (CHUNK_BYTES, 3)
         assert CHUNK_BYTES == 64 * 1024
@@ -1074,7 +1074,9 @@ def test_server_info_reports_the_servers_limits(make_server: Callable[..., Serve
     plain = make_server(clips=False)
     info = plain.stub.GetServerInfo(pb.GetServerInfoRequest(), metadata=md(ORACLE),
                                     timeout=TIMEOUT)
-    assert (info.max_message_bytes, info.max_concurrent_rpcs) == (16 * 1024 * 1024, 1024)
+    # Five tokens share the 1024 - 64 calls left beside the unauthenticated budget.
+    assert (info.max_message_bytes, info.max_concurrent_rpcs,
+            info.per_token_concurrent_rpcs) == (16 * 1024 * 1024, 1024, 192)
     assert info.lease_duration.ToNanoseconds() / 1e9 == 60.0 and info.labels_per_query == 1
     assert list(info.clip_media_types) == []
     # The message-size limit it reports is the one enforced.
@@ -1242,7 +1244,9 @@ def test_default_listen_address_is_loopback() -> None:
 
 
 @pytest.mark.parametrize("kwargs", [{"max_message_bytes": 0}, {"max_message_bytes": 64 * 1024},
-                                    {"max_concurrent_rpcs": 0},
+                                    {"max_concurrent_rpcs": 0}, {"max_concurrent_rpcs": 1},
+                                    {"max_concurrent_rpcs": 8, "unauthenticated_rpcs": 8},
+                                    {"unauthenticated_rpcs": 0}, {"per_token_rpcs": -1},
                                     {"grace_seconds": -1.0}, {"drain_seconds": -1.0}])
 def test_server_config_refuses_nonsense_limits(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ValueError):

@@ -76,7 +76,8 @@ def tokens() -> TokenTable:
 
 
 def start_host(published: PublishedModel, board: RunStatusBoard, port: int = 0) -> ServiceHost:
-    return ServiceHost([RewardModelServicer(published, tokens()), TrainerServicer(board, tokens())],
+    table = tokens()  # one server, one table (its call budgets count each token across both)
+    return ServiceHost([RewardModelServicer(published, table), TrainerServicer(board, table)],
                        ServerConfig(listen=f"127.0.0.1:{port}", reflection=False,
                                     grace_seconds=0.5))
 

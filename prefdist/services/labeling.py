@@ -45,8 +45,6 @@ MAX_REQUEST_ID = 128
 MAX_LEASE_WAIT_S = 30.0
 MAX_PAGE = 1000
 DEFAULT_PAGE = 100
-# No per-token concurrency budget: GetServerInfo says 0 (one token may use the whole cap).
-PER_TOKEN_CONCURRENT_RPCS = 0
 _RETRY_AFTER_S = 1.0  # retry_after when no lease's end bounds the wait
 _PAGE_TOKEN_PREFIX = "seq:"
 _WATCH_COALESCE_S = 0.05
@@ -455,7 +453,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         return pb.GetServerInfoResponse(
             max_message_bytes=cfg.max_message_bytes,
             max_concurrent_rpcs=cfg.max_concurrent_rpcs,
-            per_token_concurrent_rpcs=PER_TOKEN_CONCURRENT_RPCS,
+            per_token_concurrent_rpcs=cfg.token_share(len(self.tokens)),
             lease_duration=duration(self.queue.lease_seconds),
             clip_chunk_bytes=CHUNK_BYTES, labels_per_query=self.queue.labels_per_query,
             clip_media_types=self.clip_media_types)

@@ -2,13 +2,15 @@
 
 Every server gets standard health checking (``grpc.health.v1``), server reflection (v1 and
 v1alpha; on by default, ``reflection=False`` to turn it off), a message-size limit (larger
-requests end with RESOURCE_EXHAUSTED before reaching a handler), a cap on concurrent calls
-(RESOURCE_EXHAUSTED beyond it) and TLS when a certificate and key are given. The default
-listen address is 127.0.0.1; an address beyond loopback without TLS is refused (bearer
-tokens would cross the network in clear text) unless ``insecure=True`` says so.
-:meth:`ServiceHost.stop` is graceful: health flips to NOT_SERVING, watch streams end with
-UNAVAILABLE, new calls are still taken for ``drain_seconds`` (so that health checkers
-polling Check see NOT_SERVING), and then calls in flight get ``grace_seconds`` to finish.
+requests end with RESOURCE_EXHAUSTED before reaching a handler), call budgets (a cap on
+concurrent calls, with a small part of it for unauthenticated calls and a share of the rest
+for each token: :mod:`prefdist.services.budgets`; RESOURCE_EXHAUSTED beyond) and TLS when a
+certificate and key are given. The default listen address is 127.0.0.1; an address beyond
+loopback without TLS is refused (bearer tokens would cross the network in clear text) unless
+``insecure=True`` says so. :meth:`ServiceHost.stop` is graceful: health flips to
+NOT_SERVING, watch streams end with UNAVAILABLE, new calls are still taken for
+``drain_seconds`` (so that health checkers polling Check see NOT_SERVING), and then calls in
+flight get ``grace_seconds`` to finish.
 
 The host runs in whatever process owns the state it serves (the reward-model role), so
 lease and submit never cross a process boundary.
@@ -31,6 +33,8 @@ from grpc_health.v1 import health_pb2
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection, reflection_pb2
 
+from prefdist.services.auth import TokenTable
+from prefdist.services.budgets import CallBudgets, token_share
 from prefdist.services.handlers import add_servicer
 
 DEFAULT_HOST = "127.0.0.1"
@@ -73,7 +77,13 @@ class ServerConfig:
     insecure: bool = False
     reflection: bool = True
     max_message_bytes: int = MAX_MESSAGE_BYTES
+    # Calls in flight at once, in all. Of them, unauthenticated calls (health, reflection,
+    # calls without an accepted token) may hold `unauthenticated_rpcs` (None: an eighth, at
+    # most 64), and each token its share of the rest: `per_token_rpcs`, or with 0 the rest
+    # divided among the tokens (see prefdist.services.budgets).
     max_concurrent_rpcs: int = 1024
+    unauthenticated_rpcs: int | None = None
+    per_token_rpcs: int = 0
     grace_seconds: float = 5.0
     # How long stop() keeps taking calls after health turns NOT_SERVING, before the grace
     # begins: health checkers polling Check (load balancers, probes) see NOT_SERVING and
@@ -90,8 +100,17 @@ class ServerConfig:
             # Replies are capped too: below a clip chunk plus its metadata GetClip would fail.
             raise ValueError(f"max_message_bytes must be at least {MIN_MESSAGE_BYTES} (one "
                              f"clip chunk and its metadata), got {self.max_message_bytes}")
-        if self.max_concurrent_rpcs <= 0:
-            raise ValueError("max_concurrent_rpcs must be positive")
+        if self.max_concurrent_rpcs < 2:
+            raise ValueError("max_concurrent_rpcs must be at least 2 (room for one "
+                             f"unauthenticated call and one with a token), got "
+                             f"{self.max_concurrent_rpcs}")
+        if not 0 < self.unauthenticated_budget < self.max_concurrent_rpcs:
+            raise ValueError(f"unauthenticated_rpcs must be at least 1 and below "
+                             f"max_concurrent_rpcs ({self.max_concurrent_rpcs}), got "
+                             f"{self.unauthenticated_rpcs}")
+        if self.per_token_rpcs < 0:
+            raise ValueError(f"per_token_rpcs must be zero (a fair share) or positive, got "
+                             f"{self.per_token_rpcs}")
         if not (self.grace_seconds >= 0 and self.drain_seconds >= 0):
             raise ValueError("grace_seconds and drain_seconds must be zero or positive")
 
@@ -116,6 +135,18 @@ class ServerConfig:
         return (f"warning: serving on {self.listen} without TLS (--insecure): bearer tokens "
                 "and labels cross the network in clear text; anyone on the path can read "
                 "them and act as their owners")
+
+    @property
+    def unauthenticated_budget(self) -> int:
+        """Unauthenticated calls in flight at once (``unauthenticated_rpcs`` resolved)."""
+        if self.unauthenticated_rpcs is not None:
+            return self.unauthenticated_rpcs
+        return max(1, min(64, self.max_concurrent_rpcs // 8))
+
+    def token_share(self, tokens: int) -> int:
+        """Calls one token may hold at once on a server with ``tokens`` tokens."""
+        return token_share(self.max_concurrent_rpcs, self.unauthenticated_budget,
+                           self.per_token_rpcs, tokens)
 
     def check_port_free(self) -> None:
         """Refuse, before a run starts anything, a ``listen`` address that this machine cannot
@@ -176,15 +207,29 @@ def _serve_reflection(server: grpc.aio.Server, names: list[str]) -> None:
         add_servicer(server, servicer, descriptor, name=service)
 
 
+def _shared_tokens(services: Sequence[Service]) -> TokenTable | None:
+    """The one token table ``services`` authenticate with (None: they take no tokens)."""
+    tables = {id(t): t for s in services if (t := getattr(s, "tokens", None)) is not None}
+    if len(tables) > 1:
+        raise ValueError("the services of one server must share one TokenTable (the call "
+                         "budgets count each token across all of them)")
+    return next(iter(tables.values()), None)
+
+
 class ServiceHost:
     """Serve ``services`` until :meth:`stop`. Construction binds the port (so a busy port
     or a bad certificate fails here, in the caller's thread); the loop runs in a daemon
-    thread."""
+    thread. The call budgets count tokens of the services' (shared) ``tokens`` table;
+    services without one get grpc's plain cap of ``max_concurrent_rpcs`` calls."""
 
     def __init__(self, services: Sequence[Service], config: ServerConfig | None = None) -> None:
         self.config = config or ServerConfig()
         self.config.check_transport()
         self.services = list(services)
+        tokens = _shared_tokens(self.services)
+        self.budgets = None if tokens is None else CallBudgets(
+            tokens, self.config.max_concurrent_rpcs, self.config.unauthenticated_budget,
+            self.config.per_token_rpcs)
         credentials = _credentials(self.config)
         self.loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self.loop.run_forever, daemon=True,
@@ -223,8 +268,11 @@ class ServiceHost:
             ("grpc.max_send_message_length", cfg.max_message_bytes),
             ("grpc.so_reuseport", 0),  # a second server on the same port must fail
         ]
-        self.server = grpc.aio.server(options=options,
-                                      maximum_concurrent_rpcs=cfg.max_concurrent_rpcs)
+        if self.budgets is not None:  # they count every call: grpc's own cap would too
+            self.server = grpc.aio.server(options=options, interceptors=[self.budgets])
+        else:
+            self.server = grpc.aio.server(options=options,
+                                          maximum_concurrent_rpcs=cfg.max_concurrent_rpcs)
         self.health = HealthServicer()
         add_servicer(self.server, self.health, health_pb2.DESCRIPTOR.services_by_name["Health"])
         for service in self.services:
