@@ -283,7 +283,11 @@ def test_calls_without_an_accepted_token_use_the_unauthenticated_budget(
         assert info.value.details() == "unknown token"
         assert stub.GetIdentity(pb.GetIdentityRequest(), metadata=metadata(ALICE),
                                 timeout=TIMEOUT).labeler_id == "alice"
+    deadline = time.monotonic() + 5  # a call's slot is given back as its task ends, just
+    while budgets.token_calls and time.monotonic() < deadline:  # after its reply
+        time.sleep(0.01)
     assert budgets.token_calls == 0 and not budgets.by_token
+    assert budgets.unauthenticated_calls == 0
 
 
 @pytest.mark.parametrize(("kwargs", "share"), [

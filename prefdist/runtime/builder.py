@@ -126,6 +126,28 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     return Roles(group, learner, reward, schedule, identities)
 
 
+def run_tokens(config: RunConfig, run_dir: RunDir, tokens: TokenTable | None
+               ) -> tuple[TokenTable, str, dict[str, str]]:
+    """The run's token table, where it comes from (a file, or ``$PREFDIST_TOKENS``) and the
+    tokens of RUN_DIR/tokens.json to print (labeler id -> token; none when the run brings its
+    own). A fresh RUN_DIR/tokens.json holds an admin (``local``) and an ``oracle`` token, and
+    for human feedback a ``labeler`` token too; an existing one (a resumed run) is kept as it
+    is, so a token its admin removed stays removed."""
+    from prefdist.services.auth import TOKENS_ENV, Identity, Role, generate_tokens
+
+    if tokens is not None:
+        return tokens, config.tokens_file, {}
+    if os.environ.get(TOKENS_ENV):
+        return TokenTable.from_env(), f"${TOKENS_ENV}", {}
+    # Someone labels a human-feedback run: a labeler token of its own (the admin token sees
+    # everyone's statistics and lists every label, which a labeler has no need of).
+    identities = [Identity("local", Role.ADMIN), Identity("oracle", Role.ORACLE)]
+    if config.feedback == "human":
+        identities.append(Identity("labeler", Role.LABELER))
+    generated = generate_tokens(run_dir.tokens, identities)
+    return TokenTable.from_file(run_dir.tokens), str(run_dir.tokens), generated
+
+
 def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_dir: RunDir,
                    reward: Handle[RewardModelRole], tokens: TokenTable | None,
                    run_status: dict[str, Any], node: str,
@@ -136,17 +158,9 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
     from prefdist.envs.instructions import instructions_for
     from prefdist.render.frames import RenderSettings
     from prefdist.runtime.serving import ClipSettings, ServeSettings
-    from prefdist.services.auth import TOKENS_ENV, generate_tokens
     from prefdist.services.labeling import TaskDescription
 
-    generated: dict[str, str] = {}
-    if tokens is not None:
-        where = config.tokens_file
-    elif os.environ.get(TOKENS_ENV):
-        tokens, where = TokenTable.from_env(), f"${TOKENS_ENV}"
-    else:
-        generated = generate_tokens(run_dir.tokens)
-        tokens, where = TokenTable.from_file(run_dir.tokens), str(run_dir.tokens)
+    tokens, where, generated = run_tokens(config, run_dir, tokens)
     clips, renderers = None, []
     if config.feedback == "human":
         width, height = config.clip_dimensions()
@@ -171,10 +185,15 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
                      f"--token {generated['oracle']}")
     if "local" in generated:
         lines.append(f"  your admin token: {generated['local']}")
+    if "labeler" in generated:
+        lines.append(f"  a labeler token: {generated['labeler']}")
     if config.feedback == "human":
         lines.append(f"  label it yourself: python tools/labeler/serve.py --target "
-                     f"{address}, then open http://127.0.0.1:8080/ and sign in with a "
-                     "labeler or admin token")
+                     f"{address}, then open http://127.0.0.1:8080/ and sign in with "
+                     + ("the labeler token" if "labeler" in generated else
+                        "a labeler or admin token"))
+    if not where.startswith("$"):
+        lines.append(f"  add or revoke tokens: edit {where}, then kill -HUP {os.getpid()}")
     notice("\n".join(lines))
     return services
 

@@ -38,6 +38,7 @@ from prefdist.runtime.continuous_fitter import ContinuousFitter
 from prefdist.runtime.query_source import QuerySource, RewardRoleConfig
 from prefdist.runtime.roles import RoleIdentity
 from prefdist.runtime.serving import ServeSettings, Serving
+from prefdist.services.auth import TokenChanges, TokenTable
 
 __all__ = ["OracleLabeler", "RewardModelRole", "RewardRoleConfig"]
 
@@ -106,6 +107,12 @@ class RewardModelRole(RoleIdentity):
             self.report(run_status)  # this role's figures too, before anyone can ask
             self.fitting.add_publisher(self.serving.publish)
         return self.serving.start()
+
+    def update_tokens(self, tokens: TokenTable) -> TokenChanges:
+        """The driver reread its token file (SIGHUP): the services take ``tokens`` now."""
+        if self.serving is None:
+            raise RuntimeError("this run's services have not started")
+        return self.serving.update_tokens(tokens)
 
     def report(self, run_status: Mapping[str, Any]) -> None:
         """The driver's view of the run, with this role's figures, for TrainerService."""

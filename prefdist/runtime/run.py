@@ -21,14 +21,14 @@ import math
 import signal
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from prefdist.core.calls import WorkerLost
+from prefdist.core.calls import Handle, WorkerLost
 from prefdist.core.memory import reuse_freed_memory
 from prefdist.envs.tasks import resolve_task
 from prefdist.rl.buffers import concat_batches
@@ -50,7 +50,7 @@ from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
 from prefdist.runtime.signals import GracefulStop, exit_status
-from prefdist.services.auth import TokenTable
+from prefdist.services.auth import TokenChanges, TokenFileReloader, TokenTable, reload_on_sighup
 
 __all__ = ["Run", "RunConfig", "RunStopped", "override"]
 
@@ -218,6 +218,7 @@ class Run:
             self._checkpoint(roles, update, steps, returns, policy,
                              time.perf_counter() - start, pretraining)
 
+        hangup = contextlib.ExitStack()
         try:
             if resumed is not None:
                 self._restore(roles)
@@ -226,6 +227,7 @@ class Run:
                     cfg, self.task, placement, self.dir, reward, self.tokens,
                     self._status({"env_steps": steps}, "training" if resumed else "pretraining"),
                     roles.identities["reward_model"]["node"], self.notice)
+                hangup.enter_context(self._tokens_reread_on_sighup(reward))
             policy = learner.ask(LearnerRole.weights)
             if reward is not None and (resumed is None or resumed.get("pretraining")):
                 if resumed is None:
@@ -294,10 +296,32 @@ class Run:
                     self._linger(cfg.finished_serve_seconds)
             return summary
         finally:
+            hangup.close()
             metrics.close()
             roles.close()
             if self.services is not None:
                 self.dir.clear_services()
+
+    @contextlib.contextmanager
+    def _tokens_reread_on_sighup(self, reward: Handle[RewardModelRole]) -> Iterator[None]:
+        """Meanwhile SIGHUP rereads the run's token file into its services (edit it, then
+        ``kill -HUP <pid>``): added tokens work at once, revoked ones are refused and their
+        open streams end. A file that does not parse changes nothing (the notice says why).
+        Tokens from $PREFDIST_TOKENS have no file to reread."""
+        where = str((self.services or {}).get("tokens", ""))
+        if not where or where.startswith("$"):
+            yield
+            return
+
+        def apply(table: TokenTable) -> TokenChanges:
+            return reward.ask(RewardModelRole.update_tokens, table)
+
+        reloader = TokenFileReloader(where, apply, self.notice)
+        try:
+            with reload_on_sighup(reloader):
+                yield
+        finally:
+            reloader.close()
 
     @property
     def _reward_device(self) -> str:

@@ -23,7 +23,7 @@ from prefdist.render.frames import RenderSettings
 from prefdist.render.renderer import ClipRenderer
 from prefdist.render.worker import RenderWorker
 from prefdist.reward.model import RewardNetSpec
-from prefdist.services.auth import TokenTable
+from prefdist.services.auth import TokenChanges, TokenTable
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.reward_model import PublishedModel, RewardModelServicer
 from prefdist.services.server import ServerConfig, ServiceHost
@@ -80,6 +80,7 @@ class Serving:
             TrainerServicer(self.board, settings.tokens),
         ]
         self._server = settings.server
+        self._tokens = settings.tokens
         self.host: ServiceHost | None = None
 
     def start(self) -> str:
@@ -104,6 +105,11 @@ class Serving:
         renderer.start()
         self.renderer, self.clip_store = renderer, clip_store
         return ""
+
+    def update_tokens(self, tokens: TokenTable) -> TokenChanges:
+        """Serve with ``tokens`` from now on (a reread token file); open streams of revoked
+        tokens end."""
+        return self._tokens.update(tokens)
 
     def publish(self, weights: dict[str, Any], labels: int, heldout_accuracy: float) -> None:
         """New weights for RewardModelService's readers and watchers."""

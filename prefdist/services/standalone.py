@@ -23,7 +23,9 @@ actions by default) drawn from a pool of ``--pool`` stored when it starts. Use i
 Listening beyond loopback needs TLS (``--tls-cert``, ``--tls-key``), or ``--insecure`` to
 serve plaintext all the same (a warning says so at every start); without either it is
 refused before the store is touched. The token file is the usual one
-(:meth:`prefdist.services.auth.TokenTable.from_file`).
+(:meth:`prefdist.services.auth.TokenTable.from_file`); SIGHUP rereads it (tokens added or
+revoked, expiries changed; a file that does not parse keeps the tokens in force, and the
+server says why on stderr).
 ``--port-file`` gets the bound port, written atomically once the server is serving, so a
 parent process that asked for port 0 can connect (a graceful stop removes it; a killed
 server leaves it behind). It serves until SIGTERM or SIGINT, then stops gracefully: calls in
@@ -36,6 +38,7 @@ for it is accepted; a resubmitted request id that was stored gets the stored lab
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import os
 import signal
@@ -49,7 +52,7 @@ import numpy as np
 from prefdist.core.types import Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
-from prefdist.services.auth import TokenTable
+from prefdist.services.auth import TokenFileReloader, TokenTable, reload_on_sighup
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
 
@@ -205,6 +208,10 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def _log(message: str) -> None:
+    print(f"standalone: {message}", file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     stop = threading.Event()
@@ -232,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     producer = SyntheticQueries(queue, args.depth, steps=args.steps, obs_shape=(args.obs_dim,),
                                 pool=args.pool, seed=args.seed)
     host = None
+    reloader = TokenFileReloader(args.tokens, tokens.update, _log)
+    hangup = contextlib.ExitStack()
+    hangup.enter_context(reload_on_sighup(reloader))
     try:
         started = time.perf_counter()
         producer.fill()  # serve with a full pool, so the first clients find work
@@ -254,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"standalone: {e}", file=sys.stderr)
         return 2
     finally:
+        hangup.close()
+        reloader.close()
         producer.stop()
         if host is not None:
             host.stop()
