@@ -253,12 +253,15 @@ class Chaos:
             self.train.wait()  # Ray's processes die with it (they share its fate on Linux)
             self.start_train(resume=True)
             return "run"
-        if what == "worker":
-            pids = subprocess.run(["pgrep", "-f", "ray::EnvWorker"], capture_output=True,
-                                  text=True).stdout.split()
-            if pids:
-                os.kill(int(random.choice(pids)), signal.SIGKILL)
-                return "worker"
+        if what == "worker":  # once there is one (a resumed run may be starting its own)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and not self.finished():
+                pids = subprocess.run(["pgrep", "-f", "ray::EnvWorker"], capture_output=True,
+                                      text=True).stdout.split()
+                if pids:
+                    os.kill(int(random.choice(pids)), signal.SIGKILL)
+                    return "worker"
+                time.sleep(0.5)
             return "worker (none found)"
         if self.web is not None:
             self.web.kill()
@@ -293,7 +296,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--kills", type=int, default=5)
     p.add_argument("--labelers", type=int, default=8)
     p.add_argument("--preset", default="half-cheetah")
-    p.add_argument("--steps", type=int, default=60_000)
+    p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--labels", type=int, default=200)
     p.add_argument("--think", type=float, nargs=2, default=(0.5, 3.0), metavar=("LO", "HI"),
                    help="seconds a labeler thinks before answering (uniform)")
@@ -326,15 +329,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 t.start()
                 threads.append(t)
             # Kill at random moments spread over the run (its length is unknown in advance:
-            # each kill comes after a random wait of 20-60 s of the run serving).
-            for _ in range(args.kills):
-                wait = rng.uniform(20, 60)
+            # each kill comes after a random wait of 15-45 s), every kind in turn, in a
+            # random order.
+            order = [kinds[i % len(kinds)] for i in range(args.kills)]
+            rng.shuffle(order)
+            for what in order:
+                wait = rng.uniform(15, 45)
                 deadline = time.monotonic() + wait
                 while time.monotonic() < deadline and not chaos.finished():
                     time.sleep(0.5)
                 if chaos.finished():
                     break
-                events.append(chaos.kill(rng.choice(kinds)))
+                events.append(chaos.kill(what))
                 print(f"chaos: {time.monotonic() - started:.0f} s: killed {events[-1]}",
                       flush=True)
             while not chaos.finished() and time.monotonic() - started < args.timeout:
