@@ -1,6 +1,6 @@
 """A real `ray up` of deploy/local.yaml on this one machine, its hosts Linux namespaces.
 
-    sudo python deploy/netns_cluster.py            # root: it makes network namespaces
+    sudo .venv/bin/python deploy/netns_cluster.py   # root: it makes network namespaces
 
 It builds a private network (10.77.0.0/24 on a bridge in a namespace of its own, with no
 way out) and hosts on it, each with its own address, PID and mount namespace, home and
@@ -64,6 +64,14 @@ class Unavailable(RuntimeError):
 
 class Failed(RuntimeError):
     """A step of the flow did not do what it should."""
+
+
+class Stopped(Failed):
+    """SIGINT or SIGTERM: the flow stops, and removes what it made."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
 
 
 def missing_prerequisites() -> str | None:
@@ -505,7 +513,8 @@ def run_cluster(options: Options, out: TextIO = sys.stdout) -> dict[str, Any]:
         log(f"removed namespace {stale}, left by an earlier run")
     base = Path(tempfile.mkdtemp(prefix="netns-cluster-", dir=options.base_dir))
     net = Network(base, options.subnet, options.workers, log)
-    summary: dict[str, Any] = {"ok": False, "hosts": {h.name: h.ip for h in net.hosts.values()}}
+    summary: dict[str, Any] = {"ok": False, "hosts": {h.name: h.ip for h in net.hosts.values()},
+                               "workdir": str(base)}
     deadline = time.monotonic() + options.timeout
 
     def left() -> float:
@@ -616,6 +625,8 @@ def run_cluster(options: Options, out: TextIO = sys.stdout) -> dict[str, Any]:
             summary["run"]["role_hosts"] = {
                 role: nodes.get(n, n) for role, n in run_summary.get("role_nodes", {}).items()}
             summary["run"]["workers_live"] = live
+            # The lost worker restarted on another host and rejoined before the end.
+            summary["rejoined"] = bool(live) and live[-1] == max(live) > min(live)
             log(f"job {summary['job']}; the run's summary: " + json.dumps(summary["run"]))
 
         with clock.step("ray down"):
@@ -636,6 +647,8 @@ def run_cluster(options: Options, out: TextIO = sys.stdout) -> dict[str, Any]:
         return summary
     except Failed as error:
         summary["error"] = str(error)
+        if isinstance(error, Stopped):
+            summary["signal"] = error.signum
         log(f"FAILED: {error}")
         return summary
     finally:
@@ -666,7 +679,7 @@ def _sockets_and_mountpoints(directory: str, names: list[str]) -> list[str]:
 
 
 def _stop_on_signal(signum: int, frame: object) -> None:
-    raise SystemExit(128 + signum)  # unwinds through run_cluster's finally
+    raise Stopped(signum)  # unwinds through run_cluster's finally
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -690,6 +703,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"netns_cluster: cannot run here: {reason}", file=sys.stderr)
         return SKIP
     print(json.dumps(summary))
+    if "signal" in summary:
+        return 128 + int(summary["signal"])
     return 0 if summary["ok"] else 1
 
 

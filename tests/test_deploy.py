@@ -195,6 +195,10 @@ def test_ray_version_is_the_tested_one() -> None:
         f"deploy/Dockerfile pins Ray {pinned} but the tests ran with Ray {ray.__version__}: "
         "update RAY_VERSION and the Ray versions in deploy/, or install that Ray")
     assert dependency("ray").specifier.contains(pinned)
+    # The extra that `ray up` and `ray job submit` need on the user's machine (read from
+    # pyproject.toml where tomllib is there to read it).
+    extras = project().get("optional-dependencies")
+    assert extras is None or extras["cluster"] == [f"ray[default]=={pinned}"]
     assert '"ray[default]==${RAY_VERSION}"' in DOCKERFILE.read_text()
     mentioned = set()
     for path in [*CONFIGS, README, DOCKERFILE]:
