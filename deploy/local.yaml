@@ -52,7 +52,7 @@ worker_setup_commands: []
 # `ray dashboard deploy/local.yaml`, which tunnels to it over SSH.
 # The head runs Ray's v1 autoscaler: with this provider the v2 one (the default since Ray
 # 2.50, which `ray up` asks for by exporting RAY_enable_autoscaler_v2=1) never records the
-# head as running, counts it against max_workers and so starts only one of two workers.
+# head as running and starts only one of two workers (deploy/netns_cluster.py showed it).
 head_start_ray_commands:
   - ray stop
   - ulimit -n 65536; RAY_enable_autoscaler_v2=0 ray start --head --port=6379 --object-manager-port=8076 --autoscaling-config=~/ray_bootstrap_config.yaml

@@ -354,10 +354,12 @@ def find_commands(words: list[str], program: str) -> list[list[str]]:
 
 def commands(text: str, program: str) -> list[list[str]]:
     """``program`` command lines in the README's code blocks (continuations joined,
-    comments cut) and inline code spans, as argv lists."""
+    comments cut; ``text`` blocks are recorded output, not commands) and inline code
+    spans, as argv lists."""
     sources = []
-    for block in re.findall(r"```\w*\n(.*?)```", text, flags=re.S):
-        sources += re.sub(r"\\\n\s*", " ", block).splitlines()
+    for language, block in re.findall(r"```(\w*)\n(.*?)```", text, flags=re.S):
+        if language != "text":
+            sources += re.sub(r"\\\n\s*", " ", block).splitlines()
     prose = re.sub(r"```.*?```", "", text, flags=re.S).replace("\n", " ")
     sources += re.findall(r"`([^`]+)`", prose)
     return [argv for source in sources for argv in find_commands(shell_words(source), program)]
