@@ -16,7 +16,7 @@ deploy/README.md says for machines you already have:
    worker is killed (the host is lost); the run must finish;
 4. `ray down`, then the namespaces and everything in them are removed (also on failure, on
    SIGINT and SIGTERM; and if this script is SIGKILLed, the hosts die with it and the next
-   start removes the namespaces it left).
+   start removes the namespaces and files it left).
 
 Every address in use belongs to these namespaces: nothing here listens on, or sends
 from, this machine's own network. Its last line is a JSON summary; it exits 0 when the run
@@ -183,8 +183,9 @@ def kill_netns_processes(netns: str, timeout: float = 10.0) -> int:
     return len(killed)
 
 
-def remove_stale_namespaces() -> list[str]:
-    """Namespaces of an earlier run of this script that died without removing them."""
+def remove_stale(base_dir: Path) -> list[str]:
+    """The namespaces and host files of earlier runs of this script that died without
+    removing them (SIGKILLed: their hosts died with them)."""
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     removed = []
     for name in (line.split()[0] for line in listed.splitlines() if line.strip()):
@@ -193,6 +194,11 @@ def remove_stale_namespaces() -> list[str]:
             kill_netns_processes(name)
             subprocess.run(["ip", "netns", "delete", name], capture_output=True)
             removed.append(name)
+    for path in base_dir.glob("netns-cluster-*-*"):
+        match = re.fullmatch(r"netns-cluster-(\d+)-\w+", path.name)
+        if match and path.is_dir() and not Path(f"/proc/{match[1]}").exists():
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(str(path))
     return removed
 
 
@@ -464,7 +470,7 @@ def host_init(home: str, tmp: str, argv: list[str]) -> int:
 
 @dataclass
 class Options:
-    steps: int = 40960  # long enough for the lost worker to come back on another host
+    steps: int = 61440  # long enough for the lost worker to come back on another host
     labels: int = 10
     workers: int = 2
     subnet: str = "10.77.0"
@@ -509,9 +515,10 @@ def run_cluster(options: Options, out: TextIO = sys.stdout) -> dict[str, Any]:
         raise Unavailable(reason)
     clock = Clock(out)
     log = clock.log
-    for stale in remove_stale_namespaces():
-        log(f"removed namespace {stale}, left by an earlier run")
-    base = Path(tempfile.mkdtemp(prefix="netns-cluster-", dir=options.base_dir))
+    base_dir = options.base_dir or Path(tempfile.gettempdir())
+    for stale in remove_stale(base_dir):
+        log(f"removed {stale}, left by an earlier run")
+    base = Path(tempfile.mkdtemp(prefix=f"netns-cluster-{os.getpid()}-", dir=base_dir))
     net = Network(base, options.subnet, options.workers, log)
     summary: dict[str, Any] = {"ok": False, "hosts": {h.name: h.ip for h in net.hosts.values()},
                                "workdir": str(base)}

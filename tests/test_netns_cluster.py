@@ -3,7 +3,7 @@ namespaces on this machine, each with its own address and sshd; a preference run
 with `ray job submit`; a worker host lost mid-run; `ray down`; the namespaces removed.
 
 The config the hosts run is local.yaml with only what namespaces need changed, which is
-checked everywhere. The launch itself takes about 3 minutes on a 2-core machine, so it runs
+checked everywhere. The launch itself takes 2 to 4 minutes on a 2-core machine, so it runs
 only when asked for (``PREFDIST_RAY_UP=1``, see deploy/README.md), as root, with sshd,
 rsync and Ray's dashboard extras (``pip install -e '.[cluster]'``); it skips naming what
 is missing otherwise.
@@ -74,7 +74,7 @@ def test_ray_status_nodes_are_counted() -> None:
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("PREFDIST_RAY_UP") != "1",
-                    reason="a real `ray up` on namespace hosts takes ~3 min on 2 cores: "
+                    reason="a real `ray up` on namespace hosts takes 2-4 min on 2 cores: "
                            "PREFDIST_RAY_UP=1 runs it (deploy/README.md)")
 def test_ray_up_on_namespace_hosts_survives_a_lost_worker_host() -> None:
     nc = netns_cluster()
