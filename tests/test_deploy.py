@@ -195,6 +195,10 @@ def test_ray_version_is_the_tested_one() -> None:
         f"deploy/Dockerfile pins Ray {pinned} but the tests ran with Ray {ray.__version__}: "
         "update RAY_VERSION and the Ray versions in deploy/, or install that Ray")
     assert dependency("ray").specifier.contains(pinned)
+    # The extra that `ray up` and `ray job submit` need on the user's machine (read from
+    # pyproject.toml where tomllib is there to read it).
+    extras = project().get("optional-dependencies")
+    assert extras is None or extras["cluster"] == [f"ray[default]=={pinned}"]
     assert '"ray[default]==${RAY_VERSION}"' in DOCKERFILE.read_text()
     mentioned = set()
     for path in [*CONFIGS, README, DOCKERFILE]:
@@ -350,10 +354,12 @@ def find_commands(words: list[str], program: str) -> list[list[str]]:
 
 def commands(text: str, program: str) -> list[list[str]]:
     """``program`` command lines in the README's code blocks (continuations joined,
-    comments cut) and inline code spans, as argv lists."""
+    comments cut; ``text`` blocks are recorded output, not commands) and inline code
+    spans, as argv lists."""
     sources = []
-    for block in re.findall(r"```\w*\n(.*?)```", text, flags=re.S):
-        sources += re.sub(r"\\\n\s*", " ", block).splitlines()
+    for language, block in re.findall(r"```(\w*)\n(.*?)```", text, flags=re.S):
+        if language != "text":
+            sources += re.sub(r"\\\n\s*", " ", block).splitlines()
     prose = re.sub(r"```.*?```", "", text, flags=re.S).replace("\n", " ")
     sources += re.findall(r"`([^`]+)`", prose)
     return [argv for source in sources for argv in find_commands(shell_words(source), program)]
