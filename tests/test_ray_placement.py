@@ -54,8 +54,17 @@ def tiny(steps: int, **changes: Any) -> RunConfig:
 def ray_session() -> Iterator[Any]:
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False,
-             configure_logging=False)
+    try:
+        ray.init(num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    except Exception as e:
+        # Ray gives its raylet 30 s to register; on a loaded 2-core machine it once did not
+        # (a CI run, 2026-12-18: "The current node timed out during startup"). Once more.
+        if "timed out during startup" not in str(e):
+            raise
+        ray.shutdown()
+        ray.init(num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
     try:
         yield ray
     finally:
