@@ -3,13 +3,29 @@ in fakes.py)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def load_labeler_serve() -> ModuleType:
+    """``tools/labeler/serve.py`` (the web labeler, not a package module), executed afresh
+    and registered as ``labeler_serve``."""
+    spec = importlib.util.spec_from_file_location("labeler_serve",
+                                                  ROOT / "tools" / "labeler" / "serve.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def metrics_rows(run_dir: Path, *, missing_ok: bool = False) -> list[dict[str, Any]]:

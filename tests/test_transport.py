@@ -8,7 +8,6 @@ on starts that end before binding (an unreachable Ray cluster, an unusable store
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import signal
@@ -17,11 +16,10 @@ import sys
 import time
 import uuid
 from pathlib import Path
-from typing import Any
 
 import grpc
 import pytest
-from helpers import prefdist_command, self_signed
+from helpers import load_labeler_serve, prefdist_command, self_signed
 
 from prefdist.services.auth import Identity, Role, generate_tokens, metadata
 from prefdist.services.server import InsecureListen, ServerConfig, ServiceHost, is_loopback
@@ -33,17 +31,7 @@ TIMEOUT = 120
 BEYOND = ["0.0.0.0:0", "[::]:50051", "192.0.2.7:50051", "labels.example.org:443"]
 
 
-def _load_serve() -> Any:
-    spec = importlib.util.spec_from_file_location("labeler_serve",
-                                                  ROOT / "tools" / "labeler" / "serve.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-serve = _load_serve()
+serve = load_labeler_serve()
 
 
 def run(*argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:

@@ -11,12 +11,10 @@ browser. (``tools/labeler/screenshot.py`` makes the README's screenshot, from a 
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import shutil
 import ssl
 import subprocess
-import sys
 import threading
 import time
 import urllib.error
@@ -31,6 +29,7 @@ import cv2
 import numpy as np
 import pytest
 from fakes import fake_segment
+from helpers import load_labeler_serve
 
 from prefdist.core.types import WEBM_MEDIA_TYPES, Choice, ClipMeta, pair_key
 from prefdist.envs.instructions import instructions_for
@@ -57,17 +56,7 @@ GAP = 8  # a side-by-side composite's white gap between its halves (as the rende
 UNDO_S = 3  # the undo test's window: the module's server sends each label at once
 
 
-def _load_serve() -> Any:
-    spec = importlib.util.spec_from_file_location("labeler_serve",
-                                                  ROOT / "tools" / "labeler" / "serve.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-serve = _load_serve()
+serve = load_labeler_serve()
 
 
 # -- clips -------------------------------------------------------------------------------------
