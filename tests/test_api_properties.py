@@ -186,6 +186,14 @@ class LabelingMachine(RuleBasedStateMachine):
         items = [q for q in self.model.seen if q in pool]
         return items[index % len(items)] if items else None
 
+    def target(self, which: str, index: int) -> str | None:
+        """A query id to name in a call: one offered and unanswered, one answered, or one
+        never offered (None when the model has none of that kind yet)."""
+        m = self.model
+        if which == "unknown":
+            return f"q-{index}-{uuid.uuid4().hex}"
+        return self.pick(m.offered - m.done if which == "offered" else m.done, index)
+
     # -- rules --------------------------------------------------------------------------
     @rule(who=st.sampled_from(LABELERS))
     def lease(self, who: str) -> None:
@@ -208,9 +216,7 @@ class LabelingMachine(RuleBasedStateMachine):
           index=st.integers(0, 1000), choice=st.sampled_from(CHOICES))
     def submit(self, who: str, which: str, index: int, choice: int) -> None:
         m, now = self.model, self.clock.now
-        pools = {"offered": m.offered - m.done, "done": m.done}
-        qid = (self.pick(pools[which], index) if which != "unknown"
-               else f"q-{index}-{uuid.uuid4().hex}")
+        qid = self.target(which, index)
         if qid is None:
             return
         rid = uuid.uuid4().hex
@@ -277,9 +283,7 @@ class LabelingMachine(RuleBasedStateMachine):
           index=st.integers(0, 1000))
     def release(self, who: str, which: str, index: int) -> None:
         m, now = self.model, self.clock.now
-        pools = {"offered": m.offered - m.done, "done": m.done}
-        qid = (self.pick(pools[which], index) if which != "unknown"
-               else f"q-{uuid.uuid4().hex}")
+        qid = self.target(which, index)
         if qid is None:
             return
         reply, code = self.call("ReleaseLease", pb.ReleaseLeaseRequest(query_id=qid), who)
