@@ -477,7 +477,7 @@ class LabelStore:
             mu=mu,
         )
         with self._transaction() as conn:
-            return self._insert_comparison(conn, item, time.time())
+            return self._insert_comparison_batch(conn, [item], time.time())[0]
 
     def add_comparisons(
         self, items: Sequence[Mapping[str, Any]]
@@ -510,25 +510,22 @@ class LabelStore:
 
     def _insert_comparison_batch(self, conn: sqlite3.Connection, checked: list[_NewComparison],
                                  now: float) -> list[tuple[ComparisonRecord, bool]]:
-        # A few statements for the whole batch, not three lookups and an insert per item:
-        # each statement gives up the GIL and must win it back, which under a busy server
-        # costs far more than the statement. The write lock is held from BEGIN IMMEDIATE on,
-        # so what the lookups find stays true until COMMIT.
-        if not checked:
-            return []
-        stored = self._comparisons_by_request(conn, [item.request_id for item in checked])
-        missing = self._missing_segment_ids(
-            conn, [sid for item in checked for sid in (item.left_id, item.right_id)])
-        new: dict[str, int] = {}  # request id -> index in `checked` of its first use
+        # Insert first, look up only what was not new: in the common case the whole batch
+        # is one INSERT between BEGIN and COMMIT. Each statement gives up the GIL and must
+        # win it back, which under a busy server costs far more than the statement. The
+        # write lock is held from BEGIN IMMEDIATE on, so what the lookup finds stays true
+        # until COMMIT.
+        first: dict[str, int] = {}  # request id -> index in `checked` of its first use
         for i, item in enumerate(checked):
-            if item.request_id not in stored and item.request_id not in new:
-                with _item_context(i, item):
-                    _check_segments(item, missing)
-                new[item.request_id] = i
-        records = self._insert_new_comparisons(conn, [(i, checked[i]) for i in new.values()],
-                                               now)
-        stored.update((record.request_id, record) for record in records)
-        return [(stored[item.request_id], new.get(item.request_id) == i)
+            first.setdefault(item.request_id, i)
+        stored = self._insert_new_comparisons(conn, [(i, checked[i]) for i in first.values()],
+                                              now)
+        created = set(stored)
+        if len(stored) < len(first):  # some request ids were stored before: their originals
+            stored.update(self._comparisons_by_request(
+                conn, [rid for rid in first if rid not in created]))
+        return [(stored[item.request_id],
+                 item.request_id in created and first[item.request_id] == i)
                 for i, item in enumerate(checked)]
 
     @staticmethod
@@ -562,27 +559,18 @@ class LabelStore:
                 f"SELECT id FROM segments WHERE id IN ({','.join('?' * len(chunk))})", chunk))
         return set(unique) - present
 
-    def _insert_comparison(
-        self, conn: sqlite3.Connection, item: _NewComparison, now: float
-    ) -> tuple[ComparisonRecord, bool]:
-        existing = conn.execute(
-            f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE request_id = ?",
-            (item.request_id,),
-        ).fetchone()
-        if existing is not None:
-            return _record(existing), False
-        _check_segments(item, self._missing_segment_ids(conn, [item.left_id, item.right_id]))
-        return self._insert_new_comparisons(conn, [(None, item)], now)[0], True
-
     @staticmethod
     def _insert_new_comparisons(conn: sqlite3.Connection,
                                 items: Sequence[tuple[int | None, _NewComparison]],
-                                now: float) -> list[ComparisonRecord]:
-        """Insert ``items`` (each with its index in the caller's batch for error messages, or
-        None), whose request ids are new and whose segments are stored, in order: one statement
-        per chunk of rows. AUTOINCREMENT gives the rows of one statement consecutive ids in
-        order, and the write lock is ours, so the last id says every row's."""
-        records: list[ComparisonRecord] = []
+                                now: float) -> dict[str, ComparisonRecord]:
+        """Insert those of ``items`` (each with its index in the caller's batch for error
+        messages, or None; request ids unique among them) whose request id is not stored
+        yet: one statement per chunk of rows. Returns the inserted ones by request id.
+
+        A segment that is not stored is a KeyError naming the field (the foreign keys find
+        it, so a batch of stored segments costs no lookup), any other schema violation a
+        ValueError naming the item; either way the statement changed nothing."""
+        records: dict[str, ComparisonRecord] = {}
         for start in range(0, len(items), _INSERT_CHUNK):
             chunk = items[start:start + _INSERT_CHUNK]
             values: list[object] = []
@@ -591,38 +579,45 @@ class LabelStore:
                 values += (item.request_id, item.query_id, item.left_id, item.right_id,
                            int(item.choice), mu_left, mu_right, item.labeler, item.source, now)
             try:
-                cursor = conn.execute(
+                rows = conn.execute(
                     "INSERT INTO comparisons (request_id, query_id, left_id, right_id, choice,"
                     " mu_left, mu_right, labeller, source, created_at) VALUES "
-                    + ",".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(chunk)), values)
-            except sqlite3.IntegrityError as e:  # the checks before make this unreachable
-                if len(chunk) > 1:  # the statement changed nothing: find the row to blame
-                    for one in chunk:
-                        records += LabelStore._insert_new_comparisons(conn, [one], now)
-                    continue
-                index, item = chunk[0]
-                error = ValueError(
-                    f"comparison {item.request_id!r} violates the store's schema: {e}")
-                if index is None:
-                    raise error from None
-                with _item_context(index, item):
-                    raise error from None
-            last = cursor.lastrowid
-            assert last is not None
-            first = last - len(chunk) + 1
-            records += [ComparisonRecord(
-                seq=first + k,
-                request_id=item.request_id,
-                query_id=item.query_id,
-                left_id=item.left_id,
-                right_id=item.right_id,
-                choice=item.choice,
-                mu=item.mu,
-                labeler=item.labeler,
-                source=item.source,
-                created_at=now,
-            ) for k, (_, item) in enumerate(chunk)]
+                    + ",".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(chunk))
+                    + " ON CONFLICT (request_id) DO NOTHING RETURNING id, request_id",
+                    values).fetchall()
+            except sqlite3.IntegrityError as e:
+                LabelStore._blame(conn, chunk, e)
+                raise  # _blame always raises; this keeps type checkers informed
+            by_request = {item.request_id: item for _, item in chunk}
+            for seq, request_id in rows:
+                item = by_request[request_id]
+                records[request_id] = ComparisonRecord(
+                    seq=seq, request_id=request_id, query_id=item.query_id,
+                    left_id=item.left_id, right_id=item.right_id, choice=item.choice,
+                    mu=item.mu, labeler=item.labeler, source=item.source, created_at=now)
         return records
+
+    @staticmethod
+    def _blame(conn: sqlite3.Connection, chunk: Sequence[tuple[int | None, _NewComparison]],
+               error: sqlite3.IntegrityError) -> None:
+        """Raise the error naming the item of ``chunk`` whose insert failed with ``error``."""
+        stored = LabelStore._comparisons_by_request(conn, [item.request_id for _, item in chunk])
+        fresh = [(index, item) for index, item in chunk if item.request_id not in stored]
+        if len(fresh) > 1:  # try each row alone (the caller's rollback undoes those that fit)
+            for one in fresh:
+                LabelStore._insert_new_comparisons(conn, [one], 0.0)
+        for index, item in fresh:
+            try:
+                _check_segments(item, LabelStore._missing_segment_ids(
+                    conn, [item.left_id, item.right_id]))
+                raise ValueError(
+                    f"comparison {item.request_id!r} violates the store's schema: {error}")
+            except (KeyError, ValueError) as e:
+                if index is None:
+                    raise e from None
+                with _item_context(index, item):
+                    raise e from None
+        raise ValueError(f"a batch of comparisons violates the store's schema: {error}")
 
     def get_comparisons_by_request(self, request_ids: Sequence[str]) -> dict[str, ComparisonRecord]:
         """The stored labels among ``request_ids``, by request id (absent ones left out): one

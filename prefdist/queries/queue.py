@@ -589,9 +589,11 @@ class QueryQueue:
     def _commit(self, everything: list[_Submission | _Offer]) -> None:
         offers = [item for item in everything if isinstance(item, _Offer)]
         batch = [item for item in everything if isinstance(item, _Submission)]
-        originals = (self.store.get_comparisons_by_request([s.request_id for s in batch])
-                     if batch else {})
-        to_insert = [s for s in batch if s.accepted and s.request_id not in originals]
+        # An accepted label's insert finds its original itself; a refused one may be a
+        # retry of a label stored before (its query answered since): look that one up.
+        refused = [s.request_id for s in batch if not s.accepted]
+        originals = self.store.get_comparisons_by_request(refused) if refused else {}
+        to_insert = [s for s in batch if s.accepted]
         results: dict[int, tuple[ComparisonRecord, bool] | BaseException] = {}
         stored: dict[int, list[QueryRecord] | BaseException] = {}
         if to_insert or offers:
