@@ -583,8 +583,8 @@ class QueryQueue:
                 for item in batch:
                     if isinstance(item, _Offer):
                         self._finish_offer(item, e)
-                    else:
-                        self._finish(item, error=e)
+                self._finish([(item, None, e) for item in batch
+                              if isinstance(item, _Submission)])
 
     def _commit(self, everything: list[_Submission | _Offer]) -> None:
         offers = [item for item in everything if isinstance(item, _Offer)]
@@ -597,7 +597,7 @@ class QueryQueue:
         results: dict[int, tuple[ComparisonRecord, bool] | BaseException] = {}
         stored: dict[int, list[QueryRecord] | BaseException] = {}
         if to_insert or offers:
-            items = [self._item(s) for s in to_insert]
+            items = self._items(to_insert)
             try:  # offers and labels in one transaction
                 written = self.store.write(
                     segments=[e for offer in offers for e in offer.segments],
@@ -622,21 +622,21 @@ class QueryQueue:
                         results[id(sub)] = e
         for offer in offers:
             self._finish_offer(offer, stored[id(offer)])
+        outcomes: list[tuple[_Submission, Submitted | None, BaseException | None]] = []
         for sub in batch:
             if sub.request_id in originals:
-                self._finish(sub, submitted=Submitted(originals[sub.request_id], True),
-                             notify=False)
+                outcomes.append((sub, Submitted(originals[sub.request_id], True), None))
             elif id(sub) in results:
                 result = results[id(sub)]
                 if isinstance(result, BaseException):
-                    self._finish(sub, error=result, notify=False)
+                    outcomes.append((sub, None, result))
                 else:
                     record, created = result
-                    self._finish(sub, submitted=Submitted(record, not created), notify=False)
+                    outcomes.append((sub, Submitted(record, not created), None))
             else:
                 assert sub.refusal is not None
-                self._finish(sub, error=self._refine(sub), notify=False)
-        self._notify()  # once per batch, not once per label
+                outcomes.append((sub, None, self._refine(sub)))
+        self._finish(outcomes)
 
     def _finish_offer(self, offer: _Offer, result: list[QueryRecord] | BaseException) -> None:
         """Queue an offer's queries once they are durable (or hand the offerer the error)."""
@@ -651,16 +651,16 @@ class QueryQueue:
             self._last_seq = max(self._last_seq, *(r.seq for r in result))
         offer.future.set_result(offer.queries)
 
-    def _item(self, sub: _Submission) -> dict[str, object]:
-        query = self._pending_or_none(sub.query_id)
-        assert query is not None  # accepted queries stay pending until their commit ends
-        return {"left_id": query.left_id, "right_id": query.right_id, "choice": sub.choice,
-                "labeler": sub.labeler, "source": sub.source, "request_id": sub.request_id,
-                "query_id": sub.query_id}
-
-    def _pending_or_none(self, qid: str) -> Query | None:
+    def _items(self, subs: list[_Submission]) -> list[dict[str, object]]:
         with self._lock:
-            return self._pending.get(qid)
+            queries = [self._pending.get(sub.query_id) for sub in subs]
+        items = []
+        for sub, query in zip(subs, queries, strict=True):
+            assert query is not None  # accepted queries stay pending until their commit ends
+            items.append({"left_id": query.left_id, "right_id": query.right_id,
+                          "choice": sub.choice, "labeler": sub.labeler, "source": sub.source,
+                          "request_id": sub.request_id, "query_id": sub.query_id})
+        return items
 
     def _refine(self, sub: _Submission) -> QueueError:
         """A query that is not pending: answered already, or never offered?"""
@@ -672,42 +672,48 @@ class QueryQueue:
         assert refusal is not None
         return refusal
 
-    def _finish(self, sub: _Submission, submitted: Submitted | None = None,
-                error: BaseException | None = None, notify: bool = True) -> None:
-        created = submitted is not None and not submitted.duplicate
-        record = submitted.record if submitted is not None else None
+    def _finish(self, outcomes: list[tuple[_Submission, Submitted | None,
+                                           BaseException | None]]) -> None:
+        """Settle a batch of labels: each ``(submission, submitted, error)`` with one of the
+        two set. The bookkeeping is done under one hold of the lock, then the callers'
+        futures are resolved and subscribers notified once."""
+        handed: list[tuple[list[Future[Submitted]], Submitted | None, BaseException | None]] = []
         with self._lock:
-            self._inflight_requests.pop(sub.request_id, None)
-            if sub.accepted:
-                inflight = self._inflight.get(sub.query_id)
-                if inflight is not None:
-                    inflight.discard(sub.labeler)
-                    if not inflight:
-                        del self._inflight[sub.query_id]
-            if created and record is not None and record.query_id in self._pending:
-                self._count_label(record)
-            elif sub.accepted and sub.query_id in self._pending and \
-                    sub.query_id not in self._leases and not self._full(sub.query_id):
-                self._free[sub.query_id] = None  # its commit failed: leasable again
-            followers = list(sub.followers)
-            # Under the lock, so that whoever sees the query answered (pending() down)
-            # also finds the label handed on.
-            if created and record is not None and self.on_label is not None:
-                self.on_label(record)
-        for i, future in enumerate([sub.future, *followers]):
-            # A caller may have cancelled its future (a gRPC handler whose call was
-            # cancelled or ran past its deadline): setting a result on it would raise and
-            # kill the committer thread. A future already resolved (the commit loop's
-            # fallback after a failed batch) is left as it is.
-            if future.done() or not future.set_running_or_notify_cancel():
-                continue
-            if submitted is not None:
-                future.set_result(submitted if i == 0 else Submitted(submitted.record, True))
-            else:
-                assert error is not None
-                future.set_exception(error)
-        if notify:
-            self._notify()
+            for sub, submitted, error in outcomes:
+                created = submitted is not None and not submitted.duplicate
+                record = submitted.record if submitted is not None else None
+                self._inflight_requests.pop(sub.request_id, None)
+                if sub.accepted:
+                    inflight = self._inflight.get(sub.query_id)
+                    if inflight is not None:
+                        inflight.discard(sub.labeler)
+                        if not inflight:
+                            del self._inflight[sub.query_id]
+                if created and record is not None and record.query_id in self._pending:
+                    self._count_label(record)
+                elif sub.accepted and sub.query_id in self._pending and \
+                        sub.query_id not in self._leases and not self._full(sub.query_id):
+                    self._free[sub.query_id] = None  # its commit failed: leasable again
+                handed.append(([sub.future, *sub.followers], submitted, error))
+                # Under the lock, so that whoever sees the query answered (pending() down)
+                # also finds the label handed on.
+                if created and record is not None and self.on_label is not None:
+                    self.on_label(record)
+        for futures, submitted, error in handed:
+            for i, future in enumerate(futures):
+                # A caller may have cancelled its future (a gRPC handler whose call was
+                # cancelled or ran past its deadline): setting a result on it would raise
+                # and kill the committer thread. A future already resolved (the commit
+                # loop's fallback after a failed batch) is left as it is.
+                if future.done() or not future.set_running_or_notify_cancel():
+                    continue
+                if submitted is not None:
+                    future.set_result(submitted if i == 0
+                                      else Submitted(submitted.record, True))
+                else:
+                    assert error is not None
+                    future.set_exception(error)
+        self._notify()  # once per batch, not once per label
 
     def _count_label(self, record: ComparisonRecord) -> None:
         qid = record.query_id
