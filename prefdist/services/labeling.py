@@ -28,6 +28,7 @@ from prefdist.queries.queue import (
     AlreadyLabeled,
     Lease,
     LeasedToOther,
+    Query,
     QueryNotFound,
     QueryQueue,
     Submitted,
@@ -37,6 +38,7 @@ from prefdist.services.checks import INT64_MAX, brief, duration_seconds, scrub
 from prefdist.services.convert import duration, timestamp
 from prefdist.services.handlers import add_servicer
 from prefdist.services.server import ServerConfig
+from prefdist.services.team import LabelerTally, TeamTally
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
@@ -141,6 +143,8 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         self._outcomes: list[tuple[asyncio.Future[Submitted], Future[Submitted]]] = []
         self._outcomes_lock = threading.Lock()
         self._outcomes_scheduled = False
+        self.team = TeamTally(queue.store)
+        self._policy_clip: tuple[Query, ClipMeta] | None = None  # GetPolicyClip's last
 
     def add_to(self, server: grpc.aio.Server) -> None:
         add_servicer(server, self, pb.DESCRIPTOR.services_by_name["LabelingService"])
@@ -408,6 +412,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         stats = self.queue.statistics()
         counts = self.queue.counts()
         leases = self.queue.leases_by_labeler()
+        tallies = await asyncio.to_thread(self.team.refresh)
         names = set(stats.by_labeler) | set(leases)
         if identity.role != Role.ADMIN:
             names = {identity.labeler}
@@ -415,11 +420,25 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             pending=counts.pending, leased=counts.leased, labeled=stats.labeled,
             offered=stats.offered, labels_per_second=stats.labels_per_second,
             labels_per_query=self.queue.labels_per_query,
-            labelers=[pb.LabelerStatistics(labeler_id=n, labels=stats.by_labeler.get(n, 0),
-                                             leased=leases.get(n, 0)) for n in sorted(names)])
+            labelers=[self._labeler_statistics(n, stats.by_labeler.get(n, 0),
+                                               leases.get(n, 0), tallies.get(n))
+                      for n in sorted(names)])
         if math.isfinite(stats.agreement):  # NaN: no query has several labels (unset)
             response.agreement = stats.agreement
         return response
+
+    @staticmethod
+    def _labeler_statistics(name: str, labels: int, leased: int,
+                            tally: LabelerTally | None) -> pb.LabelerStatistics:
+        entry = pb.LabelerStatistics(labeler_id=name, labels=labels, leased=leased)
+        if tally is not None and tally.first_time is not None and tally.last_time is not None:
+            entry.first_label_time.CopyFrom(timestamp(tally.first_time))
+            entry.last_label_time.CopyFrom(timestamp(tally.last_time))
+            entry.labels_per_hour = tally.labels_per_hour
+            entry.compared = tally.compared
+            if tally.agreement is not None:
+                entry.agreement = tally.agreement
+        return entry
 
     @requires()
     async def GetIdentity(self, request: pb.GetIdentityRequest,
@@ -457,3 +476,36 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             lease_duration=duration(self.queue.lease_seconds),
             clip_chunk_bytes=CHUNK_BYTES, labels_per_query=self.queue.labels_per_query,
             clip_media_types=self.clip_media_types)
+
+    def _newest_rendered(self) -> tuple[Query, ClipMeta] | None:
+        """The newest pending query whose left clip is rendered, else the last one found
+        while its clip is still stored (the pool may be empty: everything answered)."""
+        assert self.clips is not None
+        for query in reversed(self.queue.pending_queries()):
+            meta = self.clips.clip_for(query.left_id)
+            if meta is not None:
+                self._policy_clip = (query, meta)
+                return self._policy_clip
+        last = self._policy_clip
+        if last is not None and self.clips.clip_for(last[0].left_id) == last[1]:
+            return last
+        return None
+
+    @requires()
+    async def GetPolicyClip(self, request: pb.GetPolicyClipRequest,
+                            context: grpc.aio.ServicerContext) -> pb.GetPolicyClipResponse:
+        if self.clips is None:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                f"clips are unavailable: {self.no_clips_reason}")
+        newest = await asyncio.to_thread(self._newest_rendered)
+        if newest is None:
+            await context.abort(grpc.StatusCode.NOT_FOUND,
+                                "no clip is rendered yet: the run has offered no query with "
+                                "rendered clips; ask again later")
+        query, meta = newest
+        clip = pb.Clip(clip_id=meta.clip_id, segment_id=meta.segment_id,
+                       media_type=meta.media_type, width=meta.width, height=meta.height,
+                       fps=meta.fps, frames=meta.frames, size_bytes=meta.size_bytes,
+                       sha256=meta.sha256, steps=query.steps)
+        return pb.GetPolicyClipResponse(clip=clip, query_id=query.id,
+                                        create_time=timestamp(query.created_at))

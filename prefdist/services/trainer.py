@@ -42,6 +42,9 @@ _FIGURES_NAN = ("true_return", "predicted_reward_mean", "reward_pearson", "heldo
 _FIGURES_ZERO = ("steps_per_second", "labels_per_second")
 _TIMES = ("start_time", "update_time")
 FIELDS = frozenset((*_STRINGS, *_COUNTS, *_FIGURES_NAN, *_FIGURES_ZERO, *_TIMES, "phase"))
+# GetRunHistory's points: these fields at each update, at most MAX_HISTORY of them.
+HISTORY_FIELDS = tuple(pb.RunHistoryPoint.DESCRIPTOR.fields_by_name)
+MAX_HISTORY = 1000
 
 
 def _check(name: str, value: Any) -> Any:
@@ -94,6 +97,9 @@ class RunStatusBoard:
             **dict.fromkeys(_FIGURES_NAN, math.nan), **dict.fromkeys(_FIGURES_ZERO, 0.0),
             "phase": None, "start_time": now, "update_time": now,
         }
+        self._history: list[dict[str, Any]] = []
+        self._stride = 1  # keep every _stride-th update once the history has filled
+        self._updates = 0
         if fields:
             self.update(**fields)
 
@@ -105,8 +111,26 @@ class RunStatusBoard:
                              f"{', '.join(sorted(FIELDS))}")
         checked = {name: _check(name, value) for name, value in fields.items()}
         checked.setdefault("update_time", time.time())
+        live = self._read_live()
         with self._lock:
             self._fields.update(checked)
+            self._record({**self._fields, **live})
+
+    def _record(self, fields: dict[str, Any]) -> None:
+        """Add an update to the history; past MAX_HISTORY points, thin it to every other
+        one (and keep only every other later update), so it always spans the whole run."""
+        self._updates += 1
+        if (self._updates - 1) % self._stride:
+            return
+        self._history.append({name: fields[name] for name in HISTORY_FIELDS})
+        if len(self._history) > MAX_HISTORY:
+            self._history = self._history[::2]
+            self._stride *= 2
+
+    def history(self) -> list[dict[str, Any]]:
+        """The recorded updates, oldest first (see GetRunHistory)."""
+        with self._lock:
+            return [dict(point) for point in self._history]
 
     def snapshot(self) -> dict[str, Any]:
         """All fields, as one consistent copy, with the live ones read now."""
@@ -154,3 +178,12 @@ class TrainerServicer(pb_grpc.TrainerServiceServicer):
     async def GetRunStatus(self, request: pb.GetRunStatusRequest,
                            context: grpc.aio.ServicerContext) -> pb.GetRunStatusResponse:
         return self.board.to_proto()
+
+    @requires()
+    async def GetRunHistory(self, request: pb.GetRunHistoryRequest,
+                            context: grpc.aio.ServicerContext) -> pb.GetRunHistoryResponse:
+        fields = self.board.snapshot()
+        points = [pb.RunHistoryPoint(update_time=timestamp(p.pop("update_time")), **p)
+                  for p in self.board.history()]
+        return pb.GetRunHistoryResponse(points=points, task=fields["task"],
+                                        feedback=fields["feedback"])

@@ -188,14 +188,24 @@ class GetStatisticsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class LabelerStatistics(_message.Message):
-    __slots__ = ("labeler_id", "labels", "leased")
+    __slots__ = ("labeler_id", "labels", "leased", "first_label_time", "last_label_time", "labels_per_hour", "compared", "agreement")
     LABELER_ID_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     LEASED_FIELD_NUMBER: _ClassVar[int]
+    FIRST_LABEL_TIME_FIELD_NUMBER: _ClassVar[int]
+    LAST_LABEL_TIME_FIELD_NUMBER: _ClassVar[int]
+    LABELS_PER_HOUR_FIELD_NUMBER: _ClassVar[int]
+    COMPARED_FIELD_NUMBER: _ClassVar[int]
+    AGREEMENT_FIELD_NUMBER: _ClassVar[int]
     labeler_id: str
     labels: int
     leased: int
-    def __init__(self, labeler_id: _Optional[str] = ..., labels: _Optional[int] = ..., leased: _Optional[int] = ...) -> None: ...
+    first_label_time: _timestamp_pb2.Timestamp
+    last_label_time: _timestamp_pb2.Timestamp
+    labels_per_hour: float
+    compared: int
+    agreement: float
+    def __init__(self, labeler_id: _Optional[str] = ..., labels: _Optional[int] = ..., leased: _Optional[int] = ..., first_label_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., last_label_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., labels_per_hour: _Optional[float] = ..., compared: _Optional[int] = ..., agreement: _Optional[float] = ...) -> None: ...
 
 class GetStatisticsResponse(_message.Message):
     __slots__ = ("pending", "leased", "labeled", "offered", "labels_per_second", "labels_per_query", "labelers", "agreement")
@@ -266,3 +276,17 @@ class GetServerInfoResponse(_message.Message):
     labels_per_query: int
     clip_media_types: _containers.RepeatedScalarFieldContainer[str]
     def __init__(self, max_message_bytes: _Optional[int] = ..., max_concurrent_rpcs: _Optional[int] = ..., per_token_concurrent_rpcs: _Optional[int] = ..., lease_duration: _Optional[_Union[datetime.timedelta, _duration_pb2.Duration, _Mapping]] = ..., clip_chunk_bytes: _Optional[int] = ..., labels_per_query: _Optional[int] = ..., clip_media_types: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class GetPolicyClipRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class GetPolicyClipResponse(_message.Message):
+    __slots__ = ("clip", "query_id", "create_time")
+    CLIP_FIELD_NUMBER: _ClassVar[int]
+    QUERY_ID_FIELD_NUMBER: _ClassVar[int]
+    CREATE_TIME_FIELD_NUMBER: _ClassVar[int]
+    clip: Clip
+    query_id: str
+    create_time: _timestamp_pb2.Timestamp
+    def __init__(self, clip: _Optional[_Union[Clip, _Mapping]] = ..., query_id: _Optional[str] = ..., create_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...

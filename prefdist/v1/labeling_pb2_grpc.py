@@ -80,6 +80,11 @@ class LabelingServiceStub:
                 request_serializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoRequest.SerializeToString,
                 response_deserializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoResponse.FromString,
                 _registered_method=True)
+        self.GetPolicyClip = channel.unary_unary(
+                '/prefdist.v1.LabelingService/GetPolicyClip',
+                request_serializer=prefdist_dot_v1_dot_labeling__pb2.GetPolicyClipRequest.SerializeToString,
+                response_deserializer=prefdist_dot_v1_dot_labeling__pb2.GetPolicyClipResponse.FromString,
+                _registered_method=True)
 
 
 class LabelingServiceServicer:
@@ -187,6 +192,18 @@ class LabelingServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetPolicyClip(self, request, context):
+        """The agent's latest behaviour, as a clip: the left clip of the most recently offered
+        query whose clips are rendered (queries are offered from the newest policy's segments),
+        so that people see what their labels are doing. Fetch its bytes with GetClip; ask again
+        for a newer one as the run trains. Any authenticated caller.
+        Errors: FAILED_PRECONDITION when this run renders no clips; NOT_FOUND while no query
+        has rendered clips yet (ask again later).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_LabelingServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -234,6 +251,11 @@ def add_LabelingServiceServicer_to_server(servicer, server):
                     servicer.GetServerInfo,
                     request_deserializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoRequest.FromString,
                     response_serializer=prefdist_dot_v1_dot_labeling__pb2.GetServerInfoResponse.SerializeToString,
+            ),
+            'GetPolicyClip': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetPolicyClip,
+                    request_deserializer=prefdist_dot_v1_dot_labeling__pb2.GetPolicyClipRequest.FromString,
+                    response_serializer=prefdist_dot_v1_dot_labeling__pb2.GetPolicyClipResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -480,6 +502,33 @@ class LabelingService:
             '/prefdist.v1.LabelingService/GetServerInfo',
             prefdist_dot_v1_dot_labeling__pb2.GetServerInfoRequest.SerializeToString,
             prefdist_dot_v1_dot_labeling__pb2.GetServerInfoResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetPolicyClip(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/prefdist.v1.LabelingService/GetPolicyClip',
+            prefdist_dot_v1_dot_labeling__pb2.GetPolicyClipRequest.SerializeToString,
+            prefdist_dot_v1_dot_labeling__pb2.GetPolicyClipResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19prefdist/v1/trainer.proto\x12\x0bprefdist.v1\x1a\x1fgoogle/protobuf/timestamp.proto\"\x15\n\x13GetRunStatusRequest\"\xc1\x04\n\x14GetRunStatusResponse\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x10\n\x08\x66\x65\x65\x64\x62\x61\x63k\x18\x02 \x01(\t\x12$\n\x05phase\x18\x03 \x01(\x0e\x32\x15.prefdist.v1.RunPhase\x12\x11\n\tenv_steps\x18\x04 \x01(\x04\x12\x13\n\x0btotal_steps\x18\x05 \x01(\x04\x12\x0e\n\x06labels\x18\x06 \x01(\x04\x12\x14\n\x0clabel_budget\x18\x07 \x01(\x04\x12\x13\n\x0btrue_return\x18\x08 \x01(\x01\x12\x1d\n\x15predicted_reward_mean\x18\t \x01(\x01\x12\x16\n\x0ereward_pearson\x18\n \x01(\x01\x12\x1c\n\x14reward_model_version\x18\x0b \x01(\x04\x12\x16\n\x0epolicy_version\x18\x0c \x01(\x04\x12\x18\n\x10heldout_accuracy\x18\r \x01(\x01\x12\x18\n\x10steps_per_second\x18\x0e \x01(\x01\x12\x19\n\x11labels_per_second\x18\x0f \x01(\x01\x12\x17\n\x0fqueries_pending\x18\x10 \x01(\x04\x12.\n\nstart_time\x18\x11 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12/\n\x0bupdate_time\x18\x12 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x16\n\x0einitial_labels\x18\x13 \x01(\x04\x12\x17\n\x0flabels_answered\x18\x14 \x01(\x04\x12\x19\n\x11next_label_target\x18\x15 \x01(\x04*p\n\x08RunPhase\x12\x19\n\x15RUN_PHASE_UNSPECIFIED\x10\x00\x12\x19\n\x15RUN_PHASE_PRETRAINING\x10\x01\x12\x16\n\x12RUN_PHASE_TRAINING\x10\x02\x12\x16\n\x12RUN_PHASE_FINISHED\x10\x03\x32\x65\n\x0eTrainerService\x12S\n\x0cGetRunStatus\x12 .prefdist.v1.GetRunStatusRequest\x1a!.prefdist.v1.GetRunStatusResponseB\\\n\x0eio.prefdist.v1P\x01Z:github.com/prefdist/prefdist/gen/go/prefdist/v1;prefdistv1\xaa\x02\x0bPrefdist.V1b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19prefdist/v1/trainer.proto\x12\x0bprefdist.v1\x1a\x1fgoogle/protobuf/timestamp.proto\"\x15\n\x13GetRunStatusRequest\"\xc1\x04\n\x14GetRunStatusResponse\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x10\n\x08\x66\x65\x65\x64\x62\x61\x63k\x18\x02 \x01(\t\x12$\n\x05phase\x18\x03 \x01(\x0e\x32\x15.prefdist.v1.RunPhase\x12\x11\n\tenv_steps\x18\x04 \x01(\x04\x12\x13\n\x0btotal_steps\x18\x05 \x01(\x04\x12\x0e\n\x06labels\x18\x06 \x01(\x04\x12\x14\n\x0clabel_budget\x18\x07 \x01(\x04\x12\x13\n\x0btrue_return\x18\x08 \x01(\x01\x12\x1d\n\x15predicted_reward_mean\x18\t \x01(\x01\x12\x16\n\x0ereward_pearson\x18\n \x01(\x01\x12\x1c\n\x14reward_model_version\x18\x0b \x01(\x04\x12\x16\n\x0epolicy_version\x18\x0c \x01(\x04\x12\x18\n\x10heldout_accuracy\x18\r \x01(\x01\x12\x18\n\x10steps_per_second\x18\x0e \x01(\x01\x12\x19\n\x11labels_per_second\x18\x0f \x01(\x01\x12\x17\n\x0fqueries_pending\x18\x10 \x01(\x04\x12.\n\nstart_time\x18\x11 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12/\n\x0bupdate_time\x18\x12 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x16\n\x0einitial_labels\x18\x13 \x01(\x04\x12\x17\n\x0flabels_answered\x18\x14 \x01(\x04\x12\x19\n\x11next_label_target\x18\x15 \x01(\x04\"\x16\n\x14GetRunHistoryRequest\"\xfc\x01\n\x0fRunHistoryPoint\x12/\n\x0bupdate_time\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x11\n\tenv_steps\x18\x02 \x01(\x04\x12\x0e\n\x06labels\x18\x03 \x01(\x04\x12\x17\n\x0flabels_answered\x18\x04 \x01(\x04\x12\x18\n\x10heldout_accuracy\x18\x05 \x01(\x01\x12\x1d\n\x15predicted_reward_mean\x18\x06 \x01(\x01\x12\x13\n\x0btrue_return\x18\x07 \x01(\x01\x12\x16\n\x0ereward_pearson\x18\x08 \x01(\x01\x12\x16\n\x0epolicy_version\x18\t \x01(\x04\"e\n\x15GetRunHistoryResponse\x12,\n\x06points\x18\x01 \x03(\x0b\x32\x1c.prefdist.v1.RunHistoryPoint\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\x10\n\x08\x66\x65\x65\x64\x62\x61\x63k\x18\x03 \x01(\t*p\n\x08RunPhase\x12\x19\n\x15RUN_PHASE_UNSPECIFIED\x10\x00\x12\x19\n\x15RUN_PHASE_PRETRAINING\x10\x01\x12\x16\n\x12RUN_PHASE_TRAINING\x10\x02\x12\x16\n\x12RUN_PHASE_FINISHED\x10\x03\x32\xbd\x01\n\x0eTrainerService\x12S\n\x0cGetRunStatus\x12 .prefdist.v1.GetRunStatusRequest\x1a!.prefdist.v1.GetRunStatusResponse\x12V\n\rGetRunHistory\x12!.prefdist.v1.GetRunHistoryRequest\x1a\".prefdist.v1.GetRunHistoryResponseB\\\n\x0eio.prefdist.v1P\x01Z:github.com/prefdist/prefdist/gen/go/prefdist/v1;prefdistv1\xaa\x02\x0bPrefdist.V1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,12 +33,18 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'prefdist.v1.trainer_pb2', _
 if not _descriptor._USE_C_DESCRIPTORS:
   _globals['DESCRIPTOR']._loaded_options = None
   _globals['DESCRIPTOR']._serialized_options = b'\n\016io.prefdist.v1P\001Z:github.com/prefdist/prefdist/gen/go/prefdist/v1;prefdistv1\252\002\013Prefdist.V1'
-  _globals['_RUNPHASE']._serialized_start=678
-  _globals['_RUNPHASE']._serialized_end=790
+  _globals['_RUNPHASE']._serialized_start=1060
+  _globals['_RUNPHASE']._serialized_end=1172
   _globals['_GETRUNSTATUSREQUEST']._serialized_start=75
   _globals['_GETRUNSTATUSREQUEST']._serialized_end=96
   _globals['_GETRUNSTATUSRESPONSE']._serialized_start=99
   _globals['_GETRUNSTATUSRESPONSE']._serialized_end=676
-  _globals['_TRAINERSERVICE']._serialized_start=792
-  _globals['_TRAINERSERVICE']._serialized_end=893
+  _globals['_GETRUNHISTORYREQUEST']._serialized_start=678
+  _globals['_GETRUNHISTORYREQUEST']._serialized_end=700
+  _globals['_RUNHISTORYPOINT']._serialized_start=703
+  _globals['_RUNHISTORYPOINT']._serialized_end=955
+  _globals['_GETRUNHISTORYRESPONSE']._serialized_start=957
+  _globals['_GETRUNHISTORYRESPONSE']._serialized_end=1058
+  _globals['_TRAINERSERVICE']._serialized_start=1175
+  _globals['_TRAINERSERVICE']._serialized_end=1364
 # @@protoc_insertion_point(module_scope)

@@ -1,10 +1,11 @@
 import datetime
 
 from google.protobuf import timestamp_pb2 as _timestamp_pb2
+from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
@@ -69,3 +70,39 @@ class GetRunStatusResponse(_message.Message):
     labels_answered: int
     next_label_target: int
     def __init__(self, task: _Optional[str] = ..., feedback: _Optional[str] = ..., phase: _Optional[_Union[RunPhase, str]] = ..., env_steps: _Optional[int] = ..., total_steps: _Optional[int] = ..., labels: _Optional[int] = ..., label_budget: _Optional[int] = ..., true_return: _Optional[float] = ..., predicted_reward_mean: _Optional[float] = ..., reward_pearson: _Optional[float] = ..., reward_model_version: _Optional[int] = ..., policy_version: _Optional[int] = ..., heldout_accuracy: _Optional[float] = ..., steps_per_second: _Optional[float] = ..., labels_per_second: _Optional[float] = ..., queries_pending: _Optional[int] = ..., start_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., update_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., initial_labels: _Optional[int] = ..., labels_answered: _Optional[int] = ..., next_label_target: _Optional[int] = ...) -> None: ...
+
+class GetRunHistoryRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class RunHistoryPoint(_message.Message):
+    __slots__ = ("update_time", "env_steps", "labels", "labels_answered", "heldout_accuracy", "predicted_reward_mean", "true_return", "reward_pearson", "policy_version")
+    UPDATE_TIME_FIELD_NUMBER: _ClassVar[int]
+    ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    LABELS_ANSWERED_FIELD_NUMBER: _ClassVar[int]
+    HELDOUT_ACCURACY_FIELD_NUMBER: _ClassVar[int]
+    PREDICTED_REWARD_MEAN_FIELD_NUMBER: _ClassVar[int]
+    TRUE_RETURN_FIELD_NUMBER: _ClassVar[int]
+    REWARD_PEARSON_FIELD_NUMBER: _ClassVar[int]
+    POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
+    update_time: _timestamp_pb2.Timestamp
+    env_steps: int
+    labels: int
+    labels_answered: int
+    heldout_accuracy: float
+    predicted_reward_mean: float
+    true_return: float
+    reward_pearson: float
+    policy_version: int
+    def __init__(self, update_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., env_steps: _Optional[int] = ..., labels: _Optional[int] = ..., labels_answered: _Optional[int] = ..., heldout_accuracy: _Optional[float] = ..., predicted_reward_mean: _Optional[float] = ..., true_return: _Optional[float] = ..., reward_pearson: _Optional[float] = ..., policy_version: _Optional[int] = ...) -> None: ...
+
+class GetRunHistoryResponse(_message.Message):
+    __slots__ = ("points", "task", "feedback")
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    FEEDBACK_FIELD_NUMBER: _ClassVar[int]
+    points: _containers.RepeatedCompositeFieldContainer[RunHistoryPoint]
+    task: str
+    feedback: str
+    def __init__(self, points: _Optional[_Iterable[_Union[RunHistoryPoint, _Mapping]]] = ..., task: _Optional[str] = ..., feedback: _Optional[str] = ...) -> None: ...

@@ -40,6 +40,11 @@ class TrainerServiceStub:
                 request_serializer=prefdist_dot_v1_dot_trainer__pb2.GetRunStatusRequest.SerializeToString,
                 response_deserializer=prefdist_dot_v1_dot_trainer__pb2.GetRunStatusResponse.FromString,
                 _registered_method=True)
+        self.GetRunHistory = channel.unary_unary(
+                '/prefdist.v1.TrainerService/GetRunHistory',
+                request_serializer=prefdist_dot_v1_dot_trainer__pb2.GetRunHistoryRequest.SerializeToString,
+                response_deserializer=prefdist_dot_v1_dot_trainer__pb2.GetRunHistoryResponse.FromString,
+                _registered_method=True)
 
 
 class TrainerServiceServicer:
@@ -57,6 +62,16 @@ class TrainerServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetRunHistory(self, request, context):
+        """The run's figures at each policy update since this process started (a resumed run's
+        earlier updates are in its metrics.jsonl), oldest first: what a dashboard plots. At
+        most 1000 points: past that, every other older point is dropped, so the history
+        spans the whole run at a coarser step. Never fails for an authenticated caller.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_TrainerServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -64,6 +79,11 @@ def add_TrainerServiceServicer_to_server(servicer, server):
                     servicer.GetRunStatus,
                     request_deserializer=prefdist_dot_v1_dot_trainer__pb2.GetRunStatusRequest.FromString,
                     response_serializer=prefdist_dot_v1_dot_trainer__pb2.GetRunStatusResponse.SerializeToString,
+            ),
+            'GetRunHistory': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetRunHistory,
+                    request_deserializer=prefdist_dot_v1_dot_trainer__pb2.GetRunHistoryRequest.FromString,
+                    response_serializer=prefdist_dot_v1_dot_trainer__pb2.GetRunHistoryResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -94,6 +114,33 @@ class TrainerService:
             '/prefdist.v1.TrainerService/GetRunStatus',
             prefdist_dot_v1_dot_trainer__pb2.GetRunStatusRequest.SerializeToString,
             prefdist_dot_v1_dot_trainer__pb2.GetRunStatusResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetRunHistory(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/prefdist.v1.TrainerService/GetRunHistory',
+            prefdist_dot_v1_dot_trainer__pb2.GetRunHistoryRequest.SerializeToString,
+            prefdist_dot_v1_dot_trainer__pb2.GetRunHistoryResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -51,6 +51,7 @@ import contextlib
 import hashlib
 import ipaddress
 import json
+import math
 import re
 import select
 import signal
@@ -70,16 +71,24 @@ from google.protobuf import duration_pb2
 try:
     from prefdist.v1 import labeling_pb2 as pb
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+    from prefdist.v1 import trainer_pb2 as trainer_pb
+    from prefdist.v1 import trainer_pb2_grpc as trainer_grpc
 except ImportError:  # run from a checkout without installing prefdist
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from prefdist.v1 import labeling_pb2 as pb
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+    from prefdist.v1 import trainer_pb2 as trainer_pb
+    from prefdist.v1 import trainer_pb2_grpc as trainer_grpc
 
 STATIC = Path(__file__).resolve().parent / "static"
 PAGES = {"/": ("index.html", "text/html; charset=utf-8"),
          "/index.html": ("index.html", "text/html; charset=utf-8"),
          "/static/app.js": ("app.js", "text/javascript; charset=utf-8"),
-         "/static/style.css": ("style.css", "text/css; charset=utf-8")}
+         "/static/style.css": ("style.css", "text/css; charset=utf-8"),
+         "/admin": ("admin.html", "text/html; charset=utf-8"),
+         "/static/admin.js": ("admin.js", "text/javascript; charset=utf-8"),
+         "/static/admin.css": ("admin.css", "text/css; charset=utf-8"),
+         "/static/runs.js": ("runs.js", "text/javascript; charset=utf-8")}
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024  # the service's own limit
 MAX_BODY_BYTES = 64 * 1024
 MAX_LEASE_WAIT_S = 25.0  # below the service's 30 s cap and most proxies' idle timeouts
@@ -123,7 +132,9 @@ HTTP_STATUS = {
 _PRINTABLE = re.compile(r"[\x20-\x7e]*")
 RPC_OF = {"/api/identity": "GetIdentity", "/api/lease": "LeaseQuery", "/api/clip": "GetClip",
           "/api/label": "SubmitLabel", "/api/release": "ReleaseLease",
-          "/api/stats": "GetStatistics"}
+          "/api/stats": "GetStatistics", "/api/admin/team": "GetStatistics",
+          "/api/admin/history": "GetRunHistory", "/api/policy_clip": "GetPolicyClip",
+          "/api/runs": "GetStatistics"}
 
 
 def brief(value: str, limit: int = 64) -> str:
@@ -203,6 +214,8 @@ class LabelerServer(ThreadingHTTPServer):
         self.target = target
         self.undo_seconds = undo_seconds
         self.stub = pb_grpc.LabelingServiceStub(channel)
+        self.trainer = trainer_grpc.TrainerServiceStub(channel)
+        self.runs: dict[str, RunView] = {}  # several runs (add_runs); empty: this one only
         self.ssl_context = ssl_context
         super().__init__(listen, handler or Handler)
 
@@ -229,6 +242,21 @@ class LabelerServer(ThreadingHTTPServer):
     def server_close(self) -> None:
         super().server_close()
         self.channel.close()
+        for run in self.runs.values():
+            run.channel.close()
+
+    def add_runs(self, targets: list[tuple[str, str]], tls_ca: str | None = None) -> None:
+        """Serve several runs, ``(name, HOST:PORT)`` each: each run's page and API under
+        ``/run/NAME/``, the run picker at ``/``. The server's own target is not one of them
+        unless listed."""
+        for name, target in targets:
+            if name in self.runs:
+                raise ValueError(f"two runs are named {name!r}: give each --target its own "
+                                 "NAME=HOST:PORT")
+            if not RUN_NAME.fullmatch(name):
+                raise ValueError(f"run name {brief(name)} must be 1-64 letters, digits, "
+                                 "'.', '_' or '-'")
+            self.runs[name] = RunView(self, name, target, open_channel(target, tls_ca))
 
 
 class Handler(BaseHTTPRequestHandler):
@@ -311,6 +339,8 @@ class Handler(BaseHTTPRequestHandler):
             return True
 
     def _dispatch(self, routes: dict[str, Callable[..., None]]) -> None:
+        if self.server.runs and not self._route_run():
+            return
         path = urlsplit(self.path).path
         try:
             if path in PAGES and self.command in ("GET", "HEAD"):
@@ -335,7 +365,10 @@ class Handler(BaseHTTPRequestHandler):
             self.close_connection = True
 
     def do_GET(self) -> None:
-        self._dispatch({"/api/identity": self.api_identity, "/api/stats": self.api_stats})
+        self._dispatch({"/api/identity": self.api_identity, "/api/stats": self.api_stats,
+                        "/api/admin/team": self.api_admin_team,
+                        "/api/admin/history": self.api_admin_history,
+                        "/api/policy_clip": self.api_policy_clip, "/api/runs": self.api_runs})
 
     def do_HEAD(self) -> None:
         self._dispatch({})
@@ -471,6 +504,207 @@ class Handler(BaseHTTPRequestHandler):
                                         "leased": x.leased} for x in s.labelers]})
 
 
+    # -- the team view (admin page) and several runs -----------------------------------------
+    def _route_run(self) -> bool:
+        """With several runs: whether to go on dispatching, for the run named by the
+        ``/run/NAME/`` prefix (``self.server`` becomes that run's view, ``self.path`` the
+        rest) or for what is served at the root (the run picker, static files, /api/runs);
+        False once this has answered (a redirect, an unknown run)."""
+        parts = urlsplit(self.path)
+        path = parts.path
+        if path in ("/", "/index.html"):
+            self._send(200, (STATIC / "runs.html").read_bytes(), "text/html; charset=utf-8")
+            return False
+        if path == "/api/runs" or (path.startswith("/static/") and path in PAGES):
+            return True
+        match = re.fullmatch(r"/run/([^/]+)(/.*)?", path)
+        names = ", ".join(self.server.runs)
+        if match is None:
+            self.close_connection = True
+            self._error(404, "NOT_FOUND", f"no {self.command} {brief(path)} here: this labeler "
+                        f"serves several runs ({names}); pick one at / or use /run/NAME/")
+            return False
+        run = self.server.runs.get(unquote(match[1]))
+        if run is None:
+            self.close_connection = True
+            self._error(404, "NOT_FOUND", f"no run named {brief(unquote(match[1]))} here; the "
+                        f"runs are {names}")
+            return False
+        if match[2] is None:
+            self._send(302, b"", "text/plain", {"Location": f"/run/{match[1]}/"})
+            return False
+        self.path = match[2] + (f"?{parts.query}" if parts.query else "")
+        self.server = run  # type: ignore[assignment]  # a LabelerServer for this request
+        return True
+
+    def _require_admin(self, md: tuple[tuple[str, str], ...]) -> None:
+        who = self.server.stub.GetIdentity(pb.GetIdentityRequest(), metadata=md,
+                                           timeout=CALL_TIMEOUT_S)
+        if who.role != pb.ROLE_ADMIN:
+            raise HttpError(403, "PERMISSION_DENIED",
+                            f"the admin page needs an admin-role token; {who.labeler_id!r} "
+                            f"has the {ROLE_NAMES.get(who.role, str(who.role))} role")
+
+    def api_admin_team(self) -> None:
+        md = self._metadata()
+        self._require_admin(md)
+        s = self.server.stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md,
+                                           timeout=CALL_TIMEOUT_S)
+        self._json(200, {
+            "pending": s.pending, "leased": s.leased, "labeled": s.labeled,
+            "offered": s.offered, "labels_per_second": s.labels_per_second,
+            "labels_per_query": s.labels_per_query,
+            "agreement": s.agreement if s.HasField("agreement") else None,
+            "labelers": [{
+                "labeler_id": x.labeler_id, "labels": x.labels, "leased": x.leased,
+                "first_label_time": _time(x, "first_label_time"),
+                "last_label_time": _time(x, "last_label_time"),
+                "labels_per_hour": x.labels_per_hour, "compared": x.compared,
+                "agreement": x.agreement if x.HasField("agreement") else None,
+            } for x in s.labelers]})
+
+    def api_admin_history(self) -> None:
+        md = self._metadata()
+        try:
+            h = self.server.trainer.GetRunHistory(trainer_pb.GetRunHistoryRequest(),
+                                                  metadata=md, timeout=CALL_TIMEOUT_S)
+        except grpc.RpcError as e:
+            if e.code() != grpc.StatusCode.UNIMPLEMENTED:
+                raise
+            # A server without TrainerService (the standalone one): no run to plot.
+            self._json(200, {"task": "", "feedback": "", "points": [],
+                             "unavailable": f"{self.server.target} serves no TrainerService "
+                             "(not a training run): nothing to plot"})
+            return
+        self._json(200, {"task": h.task, "feedback": h.feedback, "points": [{
+            "time": p.update_time.ToNanoseconds() / 1e9, "env_steps": p.env_steps,
+            "labels": p.labels, "labels_answered": p.labels_answered,
+            "heldout_accuracy": _finite(p.heldout_accuracy),
+            "predicted_reward_mean": _finite(p.predicted_reward_mean),
+            "true_return": _finite(p.true_return), "reward_pearson": _finite(p.reward_pearson),
+            "policy_version": p.policy_version} for p in h.points]})
+
+    def api_policy_clip(self) -> None:
+        r = self.server.stub.GetPolicyClip(pb.GetPolicyClipRequest(),
+                                           metadata=self._metadata(), timeout=CALL_TIMEOUT_S)
+        self._json(200, {"clip": clip_json(r.clip), "query_id": r.query_id,
+                         "create_time": r.create_time.ToNanoseconds() / 1e9})
+
+    def api_runs(self) -> None:
+        if not self.server.runs:
+            raise HttpError(404, "NOT_FOUND", "this labeler serves one run (one --target): "
+                            "there is no run to pick")
+        md = self._metadata()
+        runs = [self._run_summary(run, md) for run in self.server.runs.values()]
+        self._json(200, {"runs": runs, "suggested": most_in_need(runs)})
+
+    def _run_summary(self, run: RunView, md: tuple[tuple[str, str], ...]) -> dict[str, Any]:
+        """What the run picker shows of ``run`` for the caller; ``error`` where the run
+        cannot be asked (down, or the caller's token is not one of its tokens)."""
+        out: dict[str, Any] = {"name": run.name, "target": run.target}
+        try:
+            s = run.stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md,
+                                       timeout=RUNS_TIMEOUT_S)
+            out.update(pending=s.pending, labeled=s.labeled, offered=s.offered,
+                       labels_per_second=s.labels_per_second,
+                       mine=sum(x.labels for x in s.labelers))
+            out["available"] = _available(run.stub, md)
+        except grpc.RpcError as e:
+            code = e.code() if hasattr(e, "code") else grpc.StatusCode.UNKNOWN
+            out["error"] = {"code": code.name, "message": e.details() or "(no message)"}
+            return out
+        with contextlib.suppress(grpc.RpcError):  # no TrainerService: no task or phase
+            st = run.trainer.GetRunStatus(trainer_pb.GetRunStatusRequest(), metadata=md,
+                                          timeout=RUNS_TIMEOUT_S)
+            out.update(task=st.task, phase=trainer_pb.RunPhase.Name(st.phase)
+                       .removeprefix("RUN_PHASE_").lower())
+        return out
+
+
+RUN_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+RUNS_TIMEOUT_S = 5.0
+
+
+class RunView:
+    """One of several runs, standing in for the LabelerServer while a request for it is
+    handled (``Handler.server``): its own target, channel and stubs; the rest is the
+    server's."""
+
+    def __init__(self, server: LabelerServer, name: str, target: str,
+                 channel: grpc.Channel) -> None:
+        self._server = server
+        self.name, self.target, self.channel = name, target, channel
+        self.stub = pb_grpc.LabelingServiceStub(channel)
+        self.trainer = trainer_grpc.TrainerServiceStub(channel)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._server, name)
+
+
+def most_in_need(runs: list[dict[str, Any]]) -> str | None:
+    """The run that most needs the caller's labels: the most queries the caller could label
+    now (``available``), then the most waiting (``pending``); the first listed on a tie.
+    None when no run answered."""
+    best = None
+    for run in runs:
+        if "error" in run:
+            continue
+        key = (run.get("available") or 0, run.get("pending") or 0)
+        if best is None or key > best[0]:
+            best = (key, run["name"])
+    return None if best is None else best[1]
+
+
+def _available(stub: pb_grpc.LabelingServiceStub, md: tuple[tuple[str, str], ...]
+               ) -> int | None:
+    """WatchQueries' first count: what the caller could lease now (None: no clips)."""
+    watch = stub.WatchQueries(pb.WatchQueriesRequest(), metadata=md, timeout=RUNS_TIMEOUT_S)
+    try:
+        first = next(watch, None)
+        return None if first is None else first.available
+    except grpc.RpcError as e:
+        if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
+            raise
+        return None
+    finally:
+        watch.cancel()
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no NaN: a figure not measured yet is null."""
+    return x if math.isfinite(x) else None
+
+
+def _time(message: Any, field: str) -> float | None:
+    return getattr(message, field).ToNanoseconds() / 1e9 if message.HasField(field) else None
+
+
+def parse_targets(targets: list[str], targets_file: str | None = None) -> list[tuple[str, str]]:
+    """``[NAME=]HOST:PORT`` from ``--target`` (repeated) and the lines of ``--targets FILE``
+    (blank lines and ``#`` comments skipped), as ``(name, target)``; unnamed runs are
+    ``run1``, ``run2``, ... in order."""
+    specs = list(targets)
+    if targets_file is not None:
+        try:
+            lines = Path(targets_file).read_text().splitlines()
+        except OSError as e:
+            raise ValueError(f"cannot read --targets {targets_file}: {e}") from None
+        specs += [line.split("#", 1)[0].strip() for line in lines]
+        specs = [spec for spec in specs if spec]
+    out = []
+    for i, spec in enumerate(specs, 1):
+        name, sep, target = spec.rpartition("=")
+        if not sep:
+            name = f"run{i}"
+        host, colon, port = target.rpartition(":")
+        if not (colon and host and port.isdigit()):
+            raise ValueError(f"a target must be [NAME=]HOST:PORT, got {spec!r}")
+        out.append((name, target))
+    if not out:
+        raise ValueError("give at least one --target HOST:PORT (or --targets FILE)")
+    return out
+
+
 def is_loopback(host: str) -> bool:
     """Whether ``host`` reaches only this machine (``localhost``, 127.0.0.0/8, ::1); any other
     name counts as beyond loopback. (As prefdist.services.server.is_loopback, which this
@@ -545,8 +779,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description="Serve the web labeler: a page where people compare pairs of clips, "
                     "backed by a run's LabelingService (gRPC).")
-    p.add_argument("--target", required=True,
-                   help="HOST:PORT of the run's LabelingService, e.g. 127.0.0.1:50051")
+    p.add_argument("--target", action="append", default=[], metavar="[NAME=]HOST:PORT",
+                   help="HOST:PORT of the run's LabelingService, e.g. 127.0.0.1:50051; "
+                        "repeat it (optionally as NAME=HOST:PORT) to serve several runs, "
+                        "each under /run/NAME/, with a run picker at /")
+    p.add_argument("--targets", metavar="FILE",
+                   help="several runs, one [NAME=]HOST:PORT a line (# comments)")
     p.add_argument("--listen", default="127.0.0.1:8080",
                    help="HOST:PORT for the page (default 127.0.0.1:8080; port 0: any)")
     p.add_argument("--tls-ca", help="PEM CA certificate: talk TLS to the service, checked "
@@ -562,13 +800,19 @@ def main(argv: list[str] | None = None) -> int:
                         "once, no undo)")
     args = p.parse_args(argv)
     try:
-        server = make_server(args.target, args.listen, args.tls_ca, args.tls_cert,
+        targets = parse_targets(args.target, args.targets)
+        several = len(targets) > 1 or args.targets is not None or "=" in args.target[0]
+        server = make_server(targets[0][1], args.listen, args.tls_ca, args.tls_cert,
                              args.tls_key, undo_seconds=args.undo_seconds,
                              insecure=args.insecure)
+        if several:
+            server.add_runs(targets, args.tls_ca)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for warning in plaintext_warnings(args.target, args.listen, args.tls_ca, args.tls_cert):
+    for warning in {w for _, target in targets
+                    for w in plaintext_warnings(target, args.listen, args.tls_ca,
+                                                args.tls_cert)}:
         print(warning, file=sys.stderr, flush=True)
     stop = threading.Event()
 
@@ -579,8 +823,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    print(f"web labeler on {server.url} for the LabelingService at {args.target}; "
-          "sign in with your labeler token", flush=True)
+    print(f"web labeler on {server.url} for the LabelingService at "
+          f"{', '.join(f'{n}={t}' if several else t for n, t in targets)}; sign in with your "
+          f"labeler token (the team view, for admin tokens: {server.url}"
+          f"{'run/NAME/' if several else ''}admin)", flush=True)
     while not stop.wait(1.0):
         pass
     server.shutdown()

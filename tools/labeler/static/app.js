@@ -22,6 +22,8 @@
   };
   const UNDO_META = document.querySelector('meta[name="prefdist-undo-seconds"]');
   const UNDO_S = Math.max(0, Number(UNDO_META && UNDO_META.content) || 0); // 0: no undo
+  // Served for one of several runs (serve.py with several --target): its API is under /run/NAME.
+  const BASE = (location.pathname.match(/^\/run\/[^/]+/) || [''])[0];
 
   const $ = (id) => document.getElementById(id);
   const videos = [$('left-video'), $('right-video')]; // a query's two clips, played in step
@@ -71,7 +73,7 @@
     }
     let resp;
     try {
-      resp = await fetch(path, init);
+      resp = await fetch(BASE + path, init);
     } catch (e) {
       if (e.name === 'AbortError') throw e;
       throw new ApiError(0, 'NETWORK', `no answer from the labeler server (${e.message})`);
