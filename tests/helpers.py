@@ -74,3 +74,35 @@ def self_signed(directory: Path, name: str = "server") -> tuple[Path, Path]:
          "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
         check=True, capture_output=True, timeout=30)
     return cert, key
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+
+
+def chromium_driver(window_size: str = "1280,960") -> Any:
+    """Debian's headless chromium under Selenium, pointed at /usr/bin/chromium and
+    /usr/bin/chromedriver (never Selenium Manager's download); skips the test without them."""
+    import pytest
+
+    if not (CHROMIUM.is_file() and CHROMEDRIVER.is_file()):
+        pytest.skip(f"the browser tests need Debian's chromium: {CHROMIUM} or {CHROMEDRIVER} "
+                    "is missing (apt-get install chromium chromium-driver)")
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.options import Options
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        pytest.skip("the browser tests need selenium (pip install selenium)")
+    options = Options()
+    options.binary_location = str(CHROMIUM)
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                "--autoplay-policy=no-user-gesture-required", "--mute-audio",
+                f"--window-size={window_size}", "--no-first-run", "--disable-extensions",
+                "--disable-background-networking", "--disable-component-update",
+                "--disable-sync", "--disable-default-apps",
+                "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+                "--disable-backgrounding-occluded-windows"):
+        options.add_argument(arg)
+    service = Service(executable_path=str(CHROMEDRIVER), log_output=subprocess.DEVNULL)
+    return webdriver.Chrome(service=service, options=options)

@@ -80,6 +80,7 @@ DOCUMENTED = {
     "GetIdentity": COMMON,
     "ListLabels": COMMON,
     "GetServerInfo": COMMON,
+    "GetPolicyClip": COMMON | {grpc.StatusCode.NOT_FOUND, grpc.StatusCode.FAILED_PRECONDITION},
 }
 SERVICE = pb.DESCRIPTOR.services_by_name["LabelingService"]
 assert set(DOCUMENTED) == set(SERVICE.methods_by_name), "a new RPC needs its codes here"

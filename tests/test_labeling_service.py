@@ -210,6 +210,8 @@ ALL_CALLS: dict[str, Callable[[pb_grpc.LabelingServiceStub, Any], Any]] = {
                                             timeout=TIMEOUT),
     "GetServerInfo": lambda s, m: s.GetServerInfo(pb.GetServerInfoRequest(), metadata=m,
                                                   timeout=TIMEOUT),
+    "GetPolicyClip": lambda s, m: s.GetPolicyClip(pb.GetPolicyClipRequest(), metadata=m,
+                                                  timeout=TIMEOUT),
 }
 
 BAD_METADATA = {

@@ -197,6 +197,7 @@
 
   // -- loops -----------------------------------------------------------------------------
   let lastTeam = null;
+  let lastHistory = null;
 
   async function every(ms, gen, fn) {
     while (gen === generation) {
@@ -219,11 +220,16 @@
     $('who').textContent = `Signed in as ${who.labeler_id} (admin)`;
     every(TEAM_EVERY_MS, gen, async () => {
       const t = await api('/api/admin/team');
-      if (gen === generation) { lastTeam = t; showTeam(t); }
+      if (gen !== generation) return;
+      lastTeam = t;
+      showTeam(t);
+      if (lastHistory) showHistory(lastHistory, t); // the live label count, plotted
     });
     every(HISTORY_EVERY_MS, gen, async () => {
       const h = await api('/api/admin/history');
-      if (gen === generation) showHistory(h, lastTeam);
+      if (gen !== generation) return;
+      lastHistory = h;
+      showHistory(h, lastTeam);
     });
     every(CLIP_EVERY_MS, gen, refreshClip);
   }
