@@ -23,12 +23,11 @@ from typing import Protocol
 import grpc
 
 from prefdist.core.types import WEBM_MEDIA_TYPES, Choice, ClipMeta, pair_key
-from prefdist.labels.store import ComparisonRecord
+from prefdist.labels.store import ComparisonRecord, QueryRecord
 from prefdist.queries.queue import (
     AlreadyLabeled,
     Lease,
     LeasedToOther,
-    Query,
     QueryNotFound,
     QueryQueue,
     Submitted,
@@ -47,6 +46,7 @@ MAX_REQUEST_ID = 128
 MAX_LEASE_WAIT_S = 30.0
 MAX_PAGE = 1000
 DEFAULT_PAGE = 100
+POLICY_CLIP_LOOKBACK = 50  # GetPolicyClip looks at this many of the newest queries
 _RETRY_AFTER_S = 1.0  # retry_after when no lease's end bounds the wait
 _PAGE_TOKEN_PREFIX = "seq:"
 _WATCH_COALESCE_S = 0.05
@@ -144,7 +144,6 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         self._outcomes_lock = threading.Lock()
         self._outcomes_scheduled = False
         self.team = TeamTally(queue.store)
-        self._policy_clip: tuple[Query, ClipMeta] | None = None  # GetPolicyClip's last
 
     def add_to(self, server: grpc.aio.Server) -> None:
         add_servicer(server, self, pb.DESCRIPTOR.services_by_name["LabelingService"])
@@ -477,18 +476,16 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             clip_chunk_bytes=CHUNK_BYTES, labels_per_query=self.queue.labels_per_query,
             clip_media_types=self.clip_media_types)
 
-    def _newest_rendered(self) -> tuple[Query, ClipMeta] | None:
-        """The newest pending query whose left clip is rendered, else the last one found
-        while its clip is still stored (the pool may be empty: everything answered)."""
+    def _newest_rendered(self) -> tuple[QueryRecord, ClipMeta] | None:
+        """The newest of the last POLICY_CLIP_LOOKBACK stored queries (answered or not) whose
+        left clip is rendered and still stored."""
         assert self.clips is not None
-        for query in reversed(self.queue.pending_queries()):
+        store = self.queue.store
+        recent = store.queries(since_seq=max(0, store.last_query_seq() - POLICY_CLIP_LOOKBACK))
+        for query in reversed(recent):
             meta = self.clips.clip_for(query.left_id)
             if meta is not None:
-                self._policy_clip = (query, meta)
-                return self._policy_clip
-        last = self._policy_clip
-        if last is not None and self.clips.clip_for(last[0].left_id) == last[1]:
-            return last
+                return query, meta
         return None
 
     @requires()

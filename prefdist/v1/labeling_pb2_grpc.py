@@ -194,7 +194,8 @@ class LabelingServiceServicer:
 
     def GetPolicyClip(self, request, context):
         """The agent's latest behaviour, as a clip: the left clip of the most recently offered
-        query whose clips are rendered (queries are offered from the newest policy's segments),
+        query (answered or not, among the last 50) whose left clip is rendered and still stored
+        (queries are offered from the newest policy's segments),
         so that people see what their labels are doing. Fetch its bytes with GetClip; ask again
         for a newer one as the run trains. Any authenticated caller.
         Errors: FAILED_PRECONDITION when this run renders no clips; NOT_FOUND while no query

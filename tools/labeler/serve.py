@@ -5,6 +5,7 @@
     python tools/labeler/serve.py --target HOST:PORT [--listen 127.0.0.1:8080] \\
         [--tls-ca CA.pem] [--tls-cert CERT.pem --tls-key KEY.pem] [--undo-seconds 5] \\
         [--insecure]
+    python tools/labeler/serve.py --target a=HOST:PORT --target b=HOST:PORT ...  # several
 
 The page is served over plain HTTP only on loopback; beyond it, HTTPS (``--tls-cert``,
 ``--tls-key``) or ``--insecure``, which warns at every start, as does a plaintext
@@ -32,7 +33,18 @@ Endpoints (all but the static files need the header):
 ``POST /api/release``    ReleaseLease        body ``{"query_id"}``
 ``GET /api/stats``       GetStatistics and   counts of the pool and of the caller's labels;
                          WatchQueries        ``available``: what the caller could lease now
+``GET /admin``                                the team view (admin tokens): ``static/admin.*``
+``GET /api/admin/team``  GetStatistics       every labeler's counts, rate and agreement
+                                             (admin tokens only: 403 otherwise)
+``GET /api/admin/history`` GetRunHistory     TrainerService's figures per policy update
+``GET /api/policy_clip`` GetPolicyClip       the newest rendered clip of the agent
+``GET /api/runs``        (each run)          several runs: what each has to label, and the
+                                             one that most needs the caller's labels
 =======================  ==================  =================================================
+
+With several targets (``--target NAME=HOST:PORT`` repeated, or ``--targets FILE``) each
+run's page and endpoints are under ``/run/NAME/`` and ``/`` is the run picker
+(``static/runs.html``); one ``--target HOST:PORT`` serves as above.
 
 A label is held on the page for ``--undo-seconds`` (default 5) before it is sent, so that
 the labeler can take it back (Backspace): the service has no RPC to withdraw a stored label.
@@ -810,9 +822,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for warning in {w for _, target in targets
-                    for w in plaintext_warnings(target, args.listen, args.tls_ca,
-                                                args.tls_cert)}:
+    for warning in dict.fromkeys(w for _, target in targets
+                                 for w in plaintext_warnings(target, args.listen,
+                                                             args.tls_ca, args.tls_cert)):
         print(warning, file=sys.stderr, flush=True)
     stop = threading.Event()
 
