@@ -7,9 +7,10 @@ headless chromium, over a real training run.
 
 Starts ``prefdist train PRESET --feedback human --set labels_per_query=2`` (in a temporary
 directory, with tokens of its own) and the labeler's HTTP server on loopback. Two scripted
-stand-ins for people, "ana" and "ben", answer over gRPC with oracle-role tokens: ana by the
-true return, ben the same but with every fifth answer flipped, so their agreement is
-visibly below 100%. Once the run has reported a few policy updates, an admin token signs in
+stand-ins for people answer over gRPC: "ana" (an oracle-role token) answers every pair by
+the true return, and "ben" (a labeler-role token, so offered rendered pairs only, as a person
+is) answers at random, so the page shows what a careless labeller's agreement looks like
+(about 50%). Once the run has reported a few policy updates, an admin token signs in
 to the page and the screenshot is saved. Needs ``/usr/bin/chromium``,
 ``/usr/bin/chromedriver`` and selenium, as the browser tests do.
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import secrets
 import subprocess
 import sys
@@ -46,13 +48,13 @@ def wait_until(condition: Callable[[], object], timeout: float, what: str) -> No
         time.sleep(0.5)
 
 
-def stand_in(address: str, token: str, flip_every: int, stop: threading.Event) -> None:
-    """A scripted labeller: answers only pairs whose clips are rendered (as people can),
-    preferring the clip with the higher true return, flipping every ``flip_every``-th
-    answer (0: never)."""
+def stand_in(address: str, token: str, by_return: bool, stop: threading.Event) -> None:
+    """A scripted labeller. ``by_return`` (an oracle-role token): answers every pair, the
+    clip with the higher true return being better. Otherwise (a labeler-role token, offered
+    only rendered pairs, as a person is): answers at random (seeded)."""
     stub = pb_grpc.LabelingServiceStub(grpc.insecure_channel(address))
     md = (("authorization", f"Bearer {token}"),)
-    n = 0
+    rng = random.Random(0)
     while not stop.is_set():
         try:
             r = stub.LeaseQuery(pb.LeaseQueryRequest(wait={"seconds": 2}), metadata=md,
@@ -60,19 +62,12 @@ def stand_in(address: str, token: str, flip_every: int, stop: threading.Event) -
             if not r.HasField("query"):
                 continue
             q = r.query
-            if not (q.left.clip_id and q.right.clip_id):  # as a person: only rendered pairs
-                stub.ReleaseLease(pb.ReleaseLeaseRequest(query_id=q.query_id), metadata=md,
-                                  timeout=10)
-                time.sleep(0.5)
-                continue
-            left = q.left.true_return > q.right.true_return
-            n += 1
-            if flip_every and n % flip_every == 0:
-                left = not left
+            left = (q.left.true_return > q.right.true_return if by_return
+                    else rng.random() < 0.5)
             stub.SubmitLabel(pb.SubmitLabelRequest(
                 query_id=q.query_id, choice=pb.CHOICE_LEFT if left else pb.CHOICE_RIGHT,
                 request_id=secrets.token_hex(8)), metadata=md, timeout=10)
-            time.sleep(0.3)  # a person's pace, roughly
+            time.sleep(0.2)
         except grpc.RpcError:
             time.sleep(0.5)
 
@@ -95,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     (work / "tokens.json").write_text(json.dumps({"tokens": [
         {"token": tokens["lead"], "labeler": "lead", "role": "admin"},
         {"token": tokens["ana"], "labeler": "ana", "role": "oracle"},
-        {"token": tokens["ben"], "labeler": "ben", "role": "oracle"}]}))
+        {"token": tokens["ben"], "labeler": "ben", "role": "labeler"}]}))
     run_dir = work / "run"
     with open(work / "train.log", "w") as log:
         train = subprocess.Popen(
@@ -112,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         if train.poll() is not None:
             raise SystemExit(f"screenshot: the run exited; see {work / 'train.log'}")
         address = json.loads((run_dir / "services.json").read_text())["address"]
-        for name, flip in (("ana", 0), ("ben", 5)):
-            threading.Thread(target=stand_in, args=(address, tokens[name], flip, stop),
+        for name, by_return in (("ana", True), ("ben", False)):
+            threading.Thread(target=stand_in, args=(address, tokens[name], by_return, stop),
                              daemon=True).start()
         trainer = trainer_pb2_grpc.TrainerServiceStub(grpc.insecure_channel(address))
         admin = (("authorization", f"Bearer {tokens['lead']}"),)
