@@ -176,8 +176,9 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
                                  metadata=md(token), timeout=TIMEOUT)
     a.offer("q5")  # the newest rendered query: GetPolicyClip's
     assert a.board is not None
-    for i, (accuracy, true_return) in enumerate([(0.6, math.nan), (0.7, -900.0),
-                                                  (0.8, -400.0)], 1):
+    # A narrow true-return range (as Pendulum's): its ticks must still read apart.
+    for i, (accuracy, true_return) in enumerate([(0.6, math.nan), (0.7, -1262.0),
+                                                  (0.8, -1221.0)], 1):
         a.board.update(env_steps=1000 * i, labels=3 * i, labels_answered=3 * i,
                        heldout_accuracy=accuracy, predicted_reward_mean=0.1 * i,
                        true_return=true_return, policy_version=i)
@@ -292,7 +293,7 @@ def test_run_history_lists_each_update_and_stays_bounded(env: Env) -> None:
     # The board's first point (the run's start), then the three updates.
     assert [p.env_steps for p in h.points] == [0, 1000, 2000, 3000]
     assert [round(p.heldout_accuracy, 3) for p in h.points[1:]] == [0.6, 0.7, 0.8]
-    assert math.isnan(h.points[1].true_return) and h.points[3].true_return == -400.0
+    assert math.isnan(h.points[1].true_return) and h.points[3].true_return == -1221.0
     times = [p.update_time.ToNanoseconds() for p in h.points]
     assert times == sorted(times)
     with pytest.raises(grpc.RpcError) as e:
@@ -424,6 +425,45 @@ def test_admin_page_shows_the_team_the_plots_and_the_agent(env: Env, driver: Any
     wait_for(lambda: js("const v = document.getElementById('policy-video'); "
                         "return v.dataset.clipId === arguments[0] && v.readyState >= 2", clip),
              what="the agent's latest clip to load")
+    # At 1280x720 (the page redraws its plots to the new size) everything fits unscrolled,
+    # each plot's labels within it, and no two ticks of a plot read alike.
+    driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", {
+        "width": 1280, "height": 720, "deviceScaleFactor": 1, "mobile": False})
+    try:
+        wait_for(lambda: js("return innerWidth === 1280 && innerHeight === 720 && "
+                            "document.getElementById('plot-true').viewBox.baseVal.width === "
+                            "document.getElementById('plot-true').clientWidth"),
+                 what="the plots redrawn at 1280x720")
+        layout = js("""
+            const box = (e) => { const r = e.getBoundingClientRect();
+              return [r.left, r.top, r.right, r.bottom]; };
+            const root = document.documentElement;
+            return {scroll: [root.scrollWidth, root.scrollHeight],
+              boxes: [...document.querySelectorAll('#team, #policy-video, #plot-grid svg')]
+                .map((e) => [e.id, box(e)]),
+              plots: [...document.querySelectorAll('#plot-grid svg')].map((s) => ({
+                id: s.id, box: box(s),
+                texts: [...s.querySelectorAll('text')].map((t) => [t.textContent, box(t)]),
+                ticks: [...s.querySelectorAll('text.tick.y')].map((t) => t.textContent),
+                ends: [...s.querySelectorAll('text.tick.x')].map((t) => t.textContent)}))};""")
+    finally:
+        driver.execute_cdp_cmd("Emulation.clearDeviceMetricsOverride", {})
+    assert layout["scroll"][0] <= 1280 and layout["scroll"][1] <= 720, layout["scroll"]
+    def inside(box: list[float], outer: tuple[float, float, float, float]) -> bool:
+        return outer[0] <= box[0] and outer[1] <= box[1] and box[2] <= outer[2] and \
+            box[3] <= outer[3]
+
+    for name, box in layout["boxes"]:
+        assert inside(box, (0, 0, 1280, 720)), (name, box)
+    for plot in layout["plots"]:
+        for text, box in plot["texts"]:
+            assert inside(box, tuple(plot["box"])), (plot["id"], text, box, plot["box"])
+        assert len(plot["ticks"]) >= 3 and len(set(plot["ticks"])) == len(plot["ticks"]), plot
+        assert len(plot["ends"]) == 2 and plot["ends"][0] != plot["ends"][1], plot
+    ticks = {plot["id"]: plot["ticks"] for plot in layout["plots"]}
+    # Round steps, with the decimals they need: -1262 to -1221 in steps of 10.
+    assert ticks["plot-true"] == ["-1.27k", "-1.26k", "-1.25k", "-1.24k", "-1.23k", "-1.22k"]
+    assert ticks["plot-accuracy"] == ["0.60", "0.65", "0.70", "0.75", "0.80"]
 
 
 def test_run_picker_sends_a_labeller_where_labels_are_needed(env: Env, driver: Any) -> None:

@@ -114,14 +114,42 @@
     return e;
   }
 
-  const tick = (v) => (Math.abs(v) >= 1000 ? `${(v / 1000).toFixed(Math.abs(v) >= 1e4 ? 0 : 1)}k`
-    : Math.abs(v) >= 10 || v === 0 ? v.toFixed(0) : v.toFixed(2));
+  // Round tick steps: 1, 2 or 5 times a power of ten, about `count` of them over [lo, hi].
+  // Returns the ticks, from the first at or below lo to the first at or above hi.
+  function niceTicks(lo, hi, count = 5) {
+    const raw = (hi - lo) / count;
+    const p = 10 ** Math.floor(Math.log10(raw));
+    const step = [1, 2, 5, 10].map((f) => f * p).find((s) => s >= raw * (1 - 1e-9));
+    const first = Math.floor(lo / step + 1e-9);
+    const last = Math.ceil(hi / step - 1e-9);
+    const ticks = [];
+    for (let i = first; i <= last; i++) ticks.push(i * step);
+    return {ticks, step};
+  }
 
-  // A line plot of points [{x, y}] (y null: no figure then, skipped) into the <svg>.
+  // Labels for values `step` apart, with as many decimals as the step needs (and more while
+  // two labels would read alike); in thousands (k) or millions (M) where no value but 0 is
+  // smaller and the step is not below a thousandth of the unit.
+  function tickLabels(values, step) {
+    const small = Math.min(...values.filter((v) => v !== 0).map(Math.abs));
+    const [unit, suffix] = [[1e6, 'M'], [1e3, 'k'], [1, '']].find(
+      ([u]) => u === 1 || (small >= u && step * 1000 >= u));
+    let digits = Math.max(0, Math.ceil(-Math.log10(step / unit) - 1e-9));
+    const label = (v) => {
+      const t = (v / unit).toFixed(digits);
+      if (Number(t) === 0) return suffix ? '0' : t.replace(/^-/, '');
+      return t + suffix;
+    };
+    while (digits < 12 && new Set(values.map(label)).size < new Set(values).size) digits++;
+    return values.map(label);
+  }
+
+  // A line plot of points [{x, y}] (y null: no figure then, skipped) into the <svg>: y from
+  // the round tick below the lowest point to the one above the highest, x over the points.
   function plot(svg, points, xLabel) {
     const W = svg.clientWidth || 280;
     const H = svg.clientHeight || 150;
-    const m = {l: 38, r: 8, t: 6, b: 22};
+    const m = {l: 38, r: 8, t: 9, b: 22};
     svg.setAttribute('viewBox', `0 0 ${W} ${H}`);
     svg.replaceChildren();
     const pts = points.filter((p) => p.y !== null && Number.isFinite(p.y));
@@ -133,18 +161,32 @@
     let [x0, x1] = [Math.min(...pts.map((p) => p.x)), Math.max(...pts.map((p) => p.x))];
     let [y0, y1] = [Math.min(...pts.map((p) => p.y)), Math.max(...pts.map((p) => p.y))];
     if (x1 === x0) x1 = x0 + 1;
-    if (y1 === y0) { y0 -= 0.5; y1 += 0.5; }
-    const X = (x) => m.l + ((x - x0) / (x1 - x0)) * (W - m.l - m.r);
-    const Y = (y) => H - m.b - ((y - y0) / (y1 - y0)) * (H - m.t - m.b);
-    for (const f of [0, 0.5, 1]) {
-      const y = y0 + f * (y1 - y0);
-      el('line', {class: 'grid', x1: m.l, x2: W - m.r, y1: Y(y), y2: Y(y)}, svg);
-      el('text', {x: m.l - 4, y: Y(y) + 3, 'text-anchor': 'end'}, svg).textContent = tick(y);
+    if (y1 === y0) {
+      const pad = Math.abs(y0) / 100 || 0.5;
+      [y0, y1] = [y0 - pad, y1 + pad];
     }
+    const {ticks, step} = niceTicks(y0, y1);
+    [y0, y1] = [ticks[0], ticks[ticks.length - 1]];
+    const Y = (y) => H - m.b - ((y - y0) / (y1 - y0)) * (H - m.t - m.b);
+    // The y labels first, so that the left margin fits the widest.
+    const yTexts = tickLabels(ticks, step).map((text, i) => {
+      const t = el('text', {class: 'tick y', y: Y(ticks[i]) + 3, 'text-anchor': 'end'}, svg);
+      t.textContent = text;
+      return t;
+    });
+    m.l = Math.max(m.l, 8 + Math.max(...yTexts.map((t) => t.getComputedTextLength())));
+    const X = (x) => m.l + ((x - x0) / (x1 - x0)) * (W - m.l - m.r);
+    yTexts.forEach((t, i) => {
+      t.setAttribute('x', m.l - 4);
+      svg.insertBefore(el('line', {class: 'grid', x1: m.l, x2: W - m.r, y1: Y(ticks[i]),
+        y2: Y(ticks[i])}), svg.firstChild);
+    });
     el('line', {class: 'axis', x1: m.l, x2: W - m.r, y1: H - m.b, y2: H - m.b}, svg);
-    el('text', {x: m.l, y: H - 6}, svg).textContent = tick(x0);
-    el('text', {x: W - m.r, y: H - 6, 'text-anchor': 'end'}, svg).textContent = tick(x1);
-    el('text', {x: (m.l + W - m.r) / 2, y: H - 6, 'text-anchor': 'middle'}, svg).textContent = xLabel;
+    const [left, right] = tickLabels([x0, x1], niceTicks(x0, x1, 10).step);
+    el('text', {class: 'tick x', x: m.l, y: H - 6}, svg).textContent = left;
+    el('text', {class: 'tick x', x: W - m.r, y: H - 6, 'text-anchor': 'end'}, svg).textContent = right;
+    el('text', {class: 'xlabel', x: (m.l + W - m.r) / 2, y: H - 6, 'text-anchor': 'middle'}, svg)
+      .textContent = xLabel;
     el('polyline', {class: 'line', points: pts.map((p) => `${X(p.x).toFixed(1)},${Y(p.y).toFixed(1)}`).join(' ')}, svg);
     const last = pts[pts.length - 1];
     el('circle', {class: 'dot', cx: X(last.x), cy: Y(last.y), r: 2.5}, svg);
@@ -276,5 +318,7 @@
     $('run-name').textContent = `· ${decodeURIComponent(BASE.slice(5))}`;
     $('runs-link').hidden = false;
   }
+  // The plots are drawn to their <svg>'s size: again when the window changes.
+  window.addEventListener('resize', () => lastHistory && showHistory(lastHistory, lastTeam));
   if (token) signIn(token);
 })();
