@@ -33,11 +33,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+import cv2  # noqa: E402
 import grpc  # noqa: E402
 
 from prefdist.v1 import labeling_pb2 as pb  # noqa: E402
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc  # noqa: E402
 from prefdist.v1 import trainer_pb2, trainer_pb2_grpc  # noqa: E402
+
+WIDTH, HEIGHT = 1280, 720  # the screenshot size
 
 
 def wait_until(condition: Callable[[], object], timeout: float, what: str) -> None:
@@ -126,11 +129,14 @@ def main(argv: list[str] | None = None) -> int:
         options.binary_location = "/usr/bin/chromium"  # never Selenium Manager's download
         for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
                     "--disable-gpu", "--autoplay-policy=no-user-gesture-required",
-                    "--mute-audio", "--window-size=1280,720", "--hide-scrollbars"):
+                    "--mute-audio", f"--window-size={WIDTH},{HEIGHT}", "--hide-scrollbars"):
             options.add_argument(arg)
         driver = webdriver.Chrome(service=Service(executable_path="/usr/bin/chromedriver"),
                                   options=options)
-        driver.set_window_size(1280, 720)
+        # The window's size is not the page's (headless chromium keeps some for its own
+        # frame): set the viewport itself.
+        driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", {
+            "width": WIDTH, "height": HEIGHT, "deviceScaleFactor": 1, "mobile": False})
         url = f"http://127.0.0.1:{args.port}/admin"
         for _ in range(50):  # the page server may still be starting
             try:
@@ -148,8 +154,16 @@ def main(argv: list[str] | None = None) -> int:
             "document.getElementById('plot-accuracy').dataset.points > 0"), 60,
             "the team, the plots and the clip")
         time.sleep(1.0)
+        size = driver.execute_script("const e = document.documentElement; "
+                                     "return [e.scrollWidth, e.scrollHeight]")
+        if size[0] > WIDTH or size[1] > HEIGHT:
+            raise SystemExit(f"screenshot: the page is {size[0]}x{size[1]}, more than "
+                             f"{WIDTH}x{HEIGHT}: part of it would be cut off")
         driver.save_screenshot(args.out)
-        print(f"saved {args.out}")
+        height, width = cv2.imread(args.out).shape[:2]
+        if (width, height) != (WIDTH, HEIGHT):
+            raise SystemExit(f"screenshot: {args.out} is {width}x{height}, not {WIDTH}x{HEIGHT}")
+        print(f"saved {args.out} ({WIDTH}x{HEIGHT})")
     finally:
         stop.set()
         if driver is not None:

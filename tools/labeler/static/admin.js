@@ -148,7 +148,7 @@
   // the round tick below the lowest point to the one above the highest, x over the points.
   function plot(svg, points, xLabel) {
     const W = svg.clientWidth || 280;
-    const H = svg.clientHeight || 150;
+    const H = svg.clientHeight || 190;
     const m = {l: 38, r: 8, t: 9, b: 22};
     svg.setAttribute('viewBox', `0 0 ${W} ${H}`);
     svg.replaceChildren();
