@@ -1,23 +1,25 @@
-"""Browser-playable WebM clips from RGB frames, with OpenCV's bundled FFmpeg.
+"""Browser-playable WebM clips from RGB frames, with the FFmpeg that PyAV's wheels bundle.
 
-OpenCV's wheels ship FFmpeg with libvpx but not an H.264 encoder, and every current browser
-plays VP9 and VP8 in WebM, so clips are VP9, or VP8 where the VP9 writer cannot be opened.
+Every current browser plays VP8 and VP9 in WebM (Safari since 14.1), so clips are VP8 by
+default, encoded by libvpx in its realtime mode (see :class:`WebmWriter`); OpenCV's writer,
+used before, has no speed setting and took ~9x longer. (H.264 in MP4, libx264 ``ultrafast``,
+is ~2x faster again but a new media type for every client, for ~30 ms of a ~400 ms clip.)
 A simulator often steps faster than a display needs (Hopper: 125 steps/s), so a clip shows
 every n-th step at ``step_rate / n`` frames per second and still plays in real time.
 """
 
 from __future__ import annotations
 
-import contextlib
+import io
 import math
 import os
-import sys
-import tempfile
-import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
+from typing import BinaryIO
 
+import av
 import cv2
 import numpy as np
 
@@ -25,8 +27,19 @@ from prefdist.core.types import WEBM_MEDIA_TYPES
 
 # The bare type; a clip's media_type also names its codec (WEBM_MEDIA_TYPES[codec]).
 WEBM_MEDIA_TYPE = "video/webm"
-# In order of preference; OpenCV's FFmpeg build may lack VP9.
-WEBM_FOURCCS = ("VP90", "VP80")
+# In order of preference: VP8 encodes ~2.5x faster than VP9 at the same settings.
+WEBM_FOURCCS = ("VP80", "VP90")
+# libvpx's realtime mode at speed 8: "good" or "best" spend 10-20x longer for ~0.2 dB at
+# this bitrate; VP8's faster steps (up to 16) lose 3 dB for a few ms.
+_ENCODERS: dict[str, tuple[str, dict[str, str]]] = {
+    "VP80": ("libvpx", {"deadline": "realtime", "cpu-used": "8"}),
+    "VP90": ("libvpx-vp9", {"deadline": "realtime", "cpu-used": "8"}),
+}
+# The default bitrate, per pixel shown: 320x240 at 20 fps gets 600 kbit/s, ~38 dB PSNR on
+# MuJoCo clips (what OpenCV's writer gave at twice the bytes); at least MIN_BITRATE, which
+# small clips (Atari's 160x210 at 15 fps) get, and which costs nothing to speak of.
+DEFAULT_BITS_PER_PIXEL = 0.4
+MIN_BITRATE = 200_000
 DEFAULT_DISPLAY_FPS = 30.0
 # Between the two clips of a side-by-side composite, so the eye sees two scenes.
 SIDE_BY_SIDE_GAP = 8
@@ -39,7 +52,7 @@ class EncodedClip:
     height: int
     fps: float
     frames: int
-    codec: str  # the fourcc that wrote it: "VP90" or "VP80"
+    codec: str  # the codec that wrote it: "VP80" or "VP90" (a key of WEBM_MEDIA_TYPES)
     media_type: str = WEBM_MEDIA_TYPE  # with its codec, e.g. 'video/webm; codecs="vp8"'
 
 
@@ -104,113 +117,122 @@ def _even(frames: np.ndarray) -> np.ndarray:
     return frames
 
 
-_stderr_lock = threading.Lock()
-
-
-@contextlib.contextmanager
-def _quiet_opencv() -> Iterator[None]:
-    """Opening a VP8/VP9 WebM writer prints "tag ... is not supported with codec id ..." and
-    then encodes fine; a renderer would print it once per clip. OpenCV writes it with a bare
-    fprintf (its log level does not apply), so fd 2 points at /dev/null while the writer
-    opens: a few milliseconds in which other threads' stderr is dropped too."""
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
-    with _stderr_lock:
-        saved = None
-        try:
-            sys.stderr.flush()
-            saved = os.dup(2)
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, 2)
-            os.close(devnull)
-        except OSError:  # no fd 2 to redirect (embedded interpreters): just be noisy
-            pass
-        try:
-            yield
-        finally:
-            if saved is not None:
-                os.dup2(saved, 2)
-                os.close(saved)
-            cv2.utils.logging.setLogLevel(level)
-
-
 class WebmWriter:
-    """Frames to a WebM file, one at a time (VP9, else VP8)."""
+    """Frames to a WebM file or file object, one at a time, with the first of ``codecs``
+    (``"VP80"``, ``"VP90"``) that this FFmpeg has (PyAV's wheels bundle both).
 
-    def __init__(self, path: str | os.PathLike[str], fps: float, size: tuple[int, int],
-                 codecs: Sequence[str] = WEBM_FOURCCS, bitrate: int | None = None) -> None:
-        if not fps > 0:
+    libvpx encodes in its realtime mode at its fastest setting (``cpu-used``): a 1.5 s
+    HalfCheetah clip in ~60 ms of one core instead of ~550 ms in its default mode, at the
+    same quality for the bitrate. The bitrate is ``bitrate`` (bits/s), or by default
+    DEFAULT_BITS_PER_PIXEL of every pixel shown, at least MIN_BITRATE (~38 dB PSNR on
+    MuJoCo clips).
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | BinaryIO, fps: float,
+                 size: tuple[int, int], codecs: Sequence[str] = WEBM_FOURCCS,
+                 bitrate: int | None = None) -> None:
+        if not fps > 0 or not math.isfinite(fps):
             raise ValueError(f"fps must be positive, got {fps}")
-        self.path = Path(path)
-        self.size = size
+        width, height = size
+        if width < 2 or height < 2 or width % 2 or height % 2:
+            raise ValueError(f"a WebM clip's width and height must be even and >= 2 (4:2:0 "
+                             f"chroma), got {width}x{height}")
+        if bitrate is not None and bitrate < 1:
+            raise ValueError(f"bitrate must be positive bits/s, got {bitrate}")
+        unknown = [c for c in codecs if c not in _ENCODERS]
+        if unknown or not codecs:
+            raise ValueError(f"codecs must be some of {sorted(_ENCODERS)}, got {list(codecs)}")
+        self.size = (width, height)
         self.fps = float(fps)
         self.frames = 0
-        self.codec = ""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        params: list[int] = []
-        if bitrate is not None:
-            prop = getattr(cv2, "VIDEOWRITER_PROP_BITRATE", None)  # OpenCV >= 4.11
-            if prop is None:
-                raise ValueError("this OpenCV cannot set a WebM bitrate; leave bitrate unset")
-            params = [prop, int(bitrate)]
-        with _quiet_opencv():
-            for code in codecs:
-                writer = cv2.VideoWriter(str(self.path), cv2.CAP_FFMPEG,
-                                         cv2.VideoWriter_fourcc(*code), self.fps, size, params)
-                if writer.isOpened():
-                    self._writer, self.codec = writer, code
-                    break
-                writer.release()
-            else:
-                raise RuntimeError(f"OpenCV cannot write WebM ({'/'.join(codecs)}) here; its "
-                                   "FFmpeg build lacks libvpx")
+        self.codec = next((c for c in codecs if _has_encoder(_ENCODERS[c][0])), "")
+        if not self.codec:
+            raise RuntimeError(f"this FFmpeg (PyAV {av.__version__}) has no encoder for "
+                               f"{'/'.join(codecs)}: it lacks libvpx")
+        if not isinstance(path, (str, os.PathLike)):
+            target: str | BinaryIO = path
+        else:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            target = os.fspath(path)
+        if bitrate is None:
+            bitrate = max(MIN_BITRATE, round(DEFAULT_BITS_PER_PIXEL * width * height * self.fps))
+        encoder, options = _ENCODERS[self.codec]
+        self._container: av.container.OutputContainer | None = av.open(target, "w",
+                                                                       format="webm")
+        try:
+            # WebM's time base is a millisecond; the frame rate is stored as it is.
+            rate = Fraction(self.fps).limit_denominator(1001)
+            self._stream = self._container.add_stream(encoder, rate=rate,
+                                                      options=dict(options))
+            self._stream.width, self._stream.height = width, height
+            self._stream.pix_fmt = "yuv420p"
+            self._stream.bit_rate = int(bitrate)
+            # One thread: clips are small, and a renderer's budget is one core.
+            self._stream.thread_count = 1
+        except BaseException:
+            self._container.close()
+            raise
 
     def write(self, rgb: np.ndarray) -> None:
-        frame = np.ascontiguousarray(rgb[..., :3][..., ::-1])  # RGB -> OpenCV's BGR
+        frame = np.ascontiguousarray(rgb[..., :3])
+        if frame.dtype != np.uint8 or frame.ndim != 3:
+            raise ValueError(f"a frame must be (height, width, 3) uint8 RGB, got "
+                             f"{frame.shape} {frame.dtype}")
         if (frame.shape[1], frame.shape[0]) != self.size:
             raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]}, this clip is "
                              f"{self.size[0]}x{self.size[1]}")
-        self._writer.write(frame)
+        if self._container is None:
+            raise ValueError(f"{self!r} is closed")
+        video = av.VideoFrame.from_ndarray(frame, format="rgb24")
+        video.pts = self.frames
+        self._container.mux(self._stream.encode(video))
         self.frames += 1
 
-    def close(self) -> None:
-        self._writer.release()
+    def close(self, flush: bool = True) -> None:
+        """Finish the file (``flush``: with the frames the encoder still holds)."""
+        if self._container is None:
+            return
+        try:
+            if flush:
+                self._container.mux(self._stream.encode(None))
+        finally:
+            self._container.close()
+            self._container = None
 
     def __enter__(self) -> WebmWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        self.close(flush=exc_type is None)
+
+
+def _has_encoder(name: str) -> bool:
+    try:
+        av.codec.Codec(name, "w")
+    except av.codec.codec.UnknownCodecError:
+        return False
+    return True
 
 
 def encode_webm(frames: np.ndarray | Sequence[np.ndarray], fps: float, *,
                 size: tuple[int, int] | None = None,
                 codecs: Sequence[str] = WEBM_FOURCCS, bitrate: int | None = None) -> EncodedClip:
-    """WebM bytes of ``frames`` (RGB uint8) at ``fps``; ``size`` (width, height) resizes.
-
-    ``bitrate`` (bits/s) caps the size; FFmpeg's default gives ~38 dB PSNR on MuJoCo clips
-    (~160 kB for 1.5 s of HalfCheetah at 320x240 in VP9), 600_000 ~36 dB at 40% of it.
-    """
+    """WebM bytes of ``frames`` (RGB uint8) at ``fps``; ``size`` (width, height) resizes;
+    ``bitrate`` (bits/s) overrides the default (see :class:`WebmWriter`)."""
     arr = _as_frames(frames)
     if size is not None:
         arr = resize_frames(arr, *size)
     arr = _even(arr)
     height, width = arr.shape[1:3]
-    # VideoWriter only writes files: a private temporary one, read back and removed.
-    fd, name = tempfile.mkstemp(suffix=".webm", prefix="prefdist-clip-")
-    os.close(fd)
-    try:
-        with WebmWriter(name, fps, (width, height), codecs, bitrate) as writer:
-            for frame in arr:
-                writer.write(frame)
-        data = Path(name).read_bytes()
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(name)
+    buf = io.BytesIO()
+    with WebmWriter(buf, fps, (width, height), codecs, bitrate) as writer:
+        for frame in arr:
+            writer.write(frame)
+    data = buf.getvalue()
     if not data:
-        raise RuntimeError("OpenCV wrote an empty WebM file")
+        raise RuntimeError("FFmpeg wrote an empty WebM file")
     return EncodedClip(data, width, height, float(fps), len(arr), writer.codec,
-                       WEBM_MEDIA_TYPES.get(writer.codec, WEBM_MEDIA_TYPE))
+                       WEBM_MEDIA_TYPES[writer.codec])
 
 
 def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = SIDE_BY_SIDE_GAP,
@@ -247,28 +269,17 @@ def encode_side_by_side(left: np.ndarray, right: np.ndarray, fps: float, *,
 
 def decode_webm(data: bytes) -> DecodedClip:
     """Every frame of a WebM clip (RGB), its frame rate and size: for tests and benchmarks."""
-    fd, name = tempfile.mkstemp(suffix=".webm", prefix="prefdist-clip-")
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        cap = cv2.VideoCapture(name)
-        try:
-            if not cap.isOpened():
-                raise ValueError("OpenCV cannot open these bytes as a video")
-            fps = float(cap.get(cv2.CAP_PROP_FPS))
-            width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-            height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-            frames = []
-            while True:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                frames.append(frame[..., ::-1])
-        finally:
-            cap.release()
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(name)
+        container = av.open(io.BytesIO(data), "r")
+    except av.error.FFmpegError as e:
+        raise ValueError(f"FFmpeg cannot open these bytes as a video: {e}") from None
+    with container:
+        if not container.streams.video:
+            raise ValueError("these bytes hold no video stream")
+        stream = container.streams.video[0]
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+        rate = stream.average_rate or stream.guessed_rate
+        width, height = stream.codec_context.width, stream.codec_context.height
     stacked = (np.stack(frames) if frames
                else np.zeros((0, height, width, 3), dtype=np.uint8))
-    return DecodedClip(stacked, fps, width, height)
+    return DecodedClip(stacked, float(rate) if rate else 0.0, width, height)

@@ -46,15 +46,18 @@ class RenderSettings:
     ``width`` x ``height`` is a MuJoCo frame's size, and the box other frames are fitted into
     (keeping their aspect; recorded frames are only enlarged by whole factors, so Atari's
     160x210 stays 160x210 in the default box). 320x240 keeps two clips side by side within
-    a laptop screen and costs ~30-40 ms per frame with software GL on one core.
+    a laptop screen and costs ~10 ms per frame (HalfCheetah) with software GL on one core.
 
     ``camera`` names a model camera to film with when the model has one: MuJoCo's locomotion
     models define a ``track`` camera that follows the body, whereas Gymnasium's default free
     camera stays where the body started (a running cheetah leaves it within a clip).
 
-    ``shadow_size`` and ``multisamples`` set MuJoCo's shadow map resolution and MSAA: the
-    model defaults (4096, 4x) make a software-rendered frame 4-5x slower than 1024 and none,
-    which look much the same at this size; raise them when rendering on a GPU.
+    ``shadow_size``, ``multisamples`` and ``reflection`` set MuJoCo's shadow map resolution,
+    MSAA and the floor's mirror image: the model defaults (4096, 4x, reflective floors) make
+    a software-rendered frame ~6x slower than 512, none and no reflection, which look much
+    the same at this size (the shadows that show contact with the ground stay, a little
+    softer; the floor's faint mirror image of the body, a second drawing of the scene, goes).
+    Raise them when rendering on a GPU.
 
     ``mask_top_rows`` blanks the top rows of recorded frames with ``mask_value`` (Atari
     scores; the row count is per game and set with the Atari tasks).
@@ -63,8 +66,9 @@ class RenderSettings:
     width: int = 320
     height: int = 240
     camera: str | None = "track"
-    shadow_size: int = 1024
+    shadow_size: int = 512
     multisamples: int = 0
+    reflection: bool = False
     mask_top_rows: int = 0
     mask_value: int = 0
 
@@ -149,6 +153,8 @@ def make_render_env(spec: TaskSpec, settings: RenderSettings = DEFAULT_RENDER_SE
         # Read when the GL context is made, on the first render: set them before it.
         quality.shadowsize = settings.shadow_size
         quality.offsamples = settings.multisamples
+        if not settings.reflection:
+            env.unwrapped.model.mat_reflectance[:] = 0  # type: ignore[attr-defined]
     env.reset(seed=_RESET_SEED)
     return env
 
