@@ -16,6 +16,10 @@ or a caller with its own loop). The drawing itself happens on render workers, ha
 process otherwise, called on the renderer's thread): the missing clips of a query go to
 different workers at once. Given none, the renderer makes one in this process.
 
+While a pass draws, :attr:`ClipRenderer.owes_clips` is true: the continuous fitter, which
+shares the reward model's process and its cores, rests before its next round until the
+clips are drawn (:meth:`prefdist.runtime.continuous_fitter.ContinuousFitter.yield_while`).
+
 If rendering cannot work here (no headless GL for a MuJoCo task) the renderer does not raise
 into the run: it records the reason in :attr:`ClipRenderer.error` and
 :attr:`ClipRenderer.state` becomes ``"failed"``, for the labeling service to show;
@@ -39,7 +43,7 @@ from prefdist.render.gl import GLUnavailable
 from prefdist.render.worker import RenderWorker
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Iterator, Sequence
 
     from prefdist.core.types import Segment
     from prefdist.envs.tasks import TaskSpec
@@ -125,6 +129,7 @@ class ClipRenderer:
         self._rendered = 0
         self._render_seconds = 0.0
         self._wake = threading.Event()
+        self._drawing = threading.Event()  # a pass is drawing clips (owes_clips)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         clips.add_listener(self._on_corrupt)
@@ -137,6 +142,12 @@ class ClipRenderer:
     @property
     def error(self) -> str | None:
         return self._error
+
+    @property
+    def owes_clips(self) -> bool:
+        """Whether clips are being drawn for offered queries right now (labelers may be
+        waiting for them): others sharing this process's cores may hold back meanwhile."""
+        return self._drawing.is_set()
 
     @property
     def available(self) -> bool:
@@ -190,7 +201,7 @@ class ClipRenderer:
         raises for rendering problems: see :attr:`state` and :attr:`error`."""
         if not self.check():
             return 0
-        with self._pass_lock:
+        with self._pass_lock, self._owing():
             pending = self.queue.pending_queries()
             self._settle(pending)
             self._repair()
@@ -210,6 +221,14 @@ class ClipRenderer:
                     made_ready += 1
                     budget -= 1
             return made_ready
+
+    @contextlib.contextmanager
+    def _owing(self) -> Iterator[None]:
+        self._drawing.set()
+        try:
+            yield
+        finally:
+            self._drawing.clear()
 
     def _settle(self, pending: list[Query]) -> None:
         """Tell the clip store which clips are needed, and which queries were answered."""

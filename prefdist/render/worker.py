@@ -5,14 +5,24 @@ GPU where the run asks for one: MuJoCo's EGL then draws on the card), and the cl
 in the reward model's process hands it the render state of each clip it needs; the clips of
 one query are drawn on different workers at once. In one process the render workers are
 objects of the reward model's process, called on the clip renderer's thread.
+
+There they share the GIL with env stepping, the policy update and the reward fitter, which
+run Python for long stretches. Drawing a frame is a handful of MuJoCo and GL calls that
+each let go of the GIL and then wait to take it back, by default up to 5 ms each time
+(``sys.getswitchinterval``) while another thread holds it: a 0.4 s clip took 1.3-5 s beside
+one busy fitting thread. So while a worker draws, the interpreter's switch interval is 1 ms
+(:func:`gil_priority`), which brought it back to 0.4 s; in a Ray actor, alone in its
+process, that changes nothing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
+import sys
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -22,6 +32,31 @@ from prefdist.render.frames import DEFAULT_RENDER_SETTINGS, FrameRenderer, Rende
 
 if TYPE_CHECKING:
     from prefdist.envs.tasks import TaskSpec
+
+# The switch interval while clips are drawn (see the module docstring).
+DRAWING_SWITCH_INTERVAL = 0.001
+_drawing_lock = threading.Lock()
+_drawing = 0  # calls inside gil_priority, any thread
+_saved_interval = 0.0
+
+
+@contextlib.contextmanager
+def gil_priority() -> Iterator[None]:
+    """The interpreter's switch interval at DRAWING_SWITCH_INTERVAL for the block (nested
+    and concurrent blocks too), and what it was afterwards."""
+    global _drawing, _saved_interval
+    with _drawing_lock:
+        if _drawing == 0:
+            _saved_interval = sys.getswitchinterval()
+            sys.setswitchinterval(min(_saved_interval, DRAWING_SWITCH_INTERVAL))
+        _drawing += 1
+    try:
+        yield
+    finally:
+        with _drawing_lock:
+            _drawing -= 1
+            if _drawing == 0:
+                sys.setswitchinterval(_saved_interval)
 
 
 def draw_clip(renderer: FrameRenderer, render_state: Mapping[str, np.ndarray],
@@ -69,14 +104,14 @@ class RenderWorker:
 
     def render(self, render_state: Mapping[str, np.ndarray], steps: Sequence[int],
                fps: float, codecs: Sequence[str] = WEBM_FOURCCS) -> EncodedClip:
-        with self._lock:
+        with self._lock, gil_priority():
             return draw_clip(self._frame_renderer(), render_state, steps, fps, codecs)
 
     def render_pair(self, left: Mapping[str, np.ndarray], right: Mapping[str, np.ndarray],
                     steps: tuple[Sequence[int], Sequence[int]], fps: float,
                     codecs: Sequence[str] = WEBM_FOURCCS
                     ) -> tuple[EncodedClip, EncodedClip, EncodedClip]:
-        with self._lock:
+        with self._lock, gil_priority():
             return draw_pair(self._frame_renderer(), left, right, steps, fps, codecs)
 
     def _frame_renderer(self) -> FrameRenderer:

@@ -26,6 +26,9 @@ from prefdist.reward.model import RewardModel
 
 # The continuous fitter's rounds aim at this length (see ContinuousFitter.start).
 MAX_ROUND_SECONDS = 0.5
+# The longest a round waits for work it yields to (see ContinuousFitter.yield_while), so
+# the fitter keeps fitting however busy the others are.
+MAX_YIELD_SECONDS = 2.0
 
 # (weights, labels trained on, held-out accuracy) after each round.
 Publisher = Callable[[dict[str, Any], int, float], None]
@@ -55,6 +58,7 @@ class ContinuousFitter:
         # which stored labels arrived after its checkpoint.
         self._label_seqs: set[int] = set()
         self._publishers: list[Publisher] = []
+        self._yield_to: list[Callable[[], bool]] = []
         # The latest weights, readable without waiting for a fit round (which holds _lock
         # and, for the Atari CNN, may take seconds): env workers must not stall on it.
         self._snapshot_lock = threading.Lock()
@@ -142,16 +146,29 @@ class ContinuousFitter:
                 "val_train_loss_ratio": _mean(fit.loss_ratio) if fit else math.nan,
                 "l2": _mean(fit.l2) if fit else math.nan}
 
+    def yield_while(self, busy: Callable[[], bool]) -> None:
+        """Rounds on :meth:`start`'s thread wait to begin while ``busy()`` is true (the clip
+        renderer drawing clips that labelers wait for), for at most MAX_YIELD_SECONDS each."""
+        self._yield_to.append(busy)
+
+    def _yield(self) -> None:
+        deadline = time.monotonic() + MAX_YIELD_SECONDS
+        while (any(busy() for busy in self._yield_to) and time.monotonic() < deadline
+               and not self._stop.is_set()):
+            self._stop.wait(0.02)
+
     def start(self, duty_cycle: float = 0.5) -> None:
         """Fit round after round on a background thread, resting between rounds so that
         fitting takes at most ``duty_cycle`` of the wall clock: Python-side work holds the
-        GIL, and on two cores an unthrottled fitter would starve env stepping."""
+        GIL, and on two cores an unthrottled fitter would starve env stepping. Before each
+        round it yields to :meth:`yield_while`'s work."""
         if self._thread is not None:
             return
 
         def loop() -> None:
             epochs = 1.0
             while not self._stop.is_set():
+                self._yield()
                 started = time.perf_counter()
                 if self.fit_round(epochs) is None:
                     self._stop.wait(0.05)

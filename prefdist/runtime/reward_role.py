@@ -106,6 +106,7 @@ class RewardModelRole(RoleIdentity):
                                    render_workers, live=self.live_status)
             self.report(run_status)  # this role's figures too, before anyone can ask
             self.fitting.add_publisher(self.serving.publish)
+            self.fitting.yield_while(self.serving.clips_owed)  # clips first: people wait
         return self.serving.start()
 
     def update_tokens(self, tokens: TokenTable) -> TokenChanges:

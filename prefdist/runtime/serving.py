@@ -119,6 +119,11 @@ class Serving:
         """The run's figures for TrainerService."""
         self.board.update(**run_status)
 
+    def clips_owed(self) -> bool:
+        """Whether the clip renderer is drawing clips for offered queries right now."""
+        renderer = self.renderer
+        return renderer is not None and renderer.owes_clips
+
     def renderer_status(self) -> dict[str, Any]:
         if self.renderer is None:
             return {}

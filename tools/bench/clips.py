@@ -9,11 +9,15 @@ then a pacing run: a scripted labeler against a training run that renders its ow
   (25, the paper's Atari clip) random steps with ``env.render()`` after each -- Atari clips
   are recorded frames, so ALE's render is the drawing cost -- then the same encode path.
 
-Each figure is the mean over ``--clips`` clips after one warm-up clip (which makes the env
-and GL context; reported as ``*_first_clip_ms``). Everything runs on one thread, as the clip
-renderer does (Mesa's llvmpipe may add its own threads). ``*_ms_per_clip`` is wall time and
-``*_cpu_ms_per_clip`` this process's CPU time: on a shared machine other people's work
-inflates the first but hardly the second, so the load average is printed too.
+Both paths are measured side by side, clip for clip: *before* (until issue 17: a 1024
+shadow map and the floor's reflection, OpenCV's VideoWriter) and *now* (RenderSettings'
+defaults, :func:`prefdist.render.encode.encode_webm`: libvpx realtime through PyAV). Each
+figure is the mean over ``--clips`` clips after one warm-up clip (which makes the envs and
+GL contexts), with the size and the PSNR of the decoded clip against its frames.
+Everything runs on one thread, as a render worker does (Mesa's llvmpipe may add its own
+threads). ``*_ms_per_clip`` is wall time and ``*_cpu_ms_per_clip`` this process's CPU
+time: on a shared machine other people's work inflates the first but hardly the second,
+so the load average is printed too.
 
 * Pacing (``--pacing-preset``, default half-cheetah): ``prefdist train PRESET --feedback
   human`` in a subprocess for ``--pacing-seconds`` (300), with a labeler that answers a pair
@@ -49,45 +53,116 @@ def _collect_mujoco(task: str, n: int, seed: int) -> tuple[Any, list[Any]]:
     return spec, random_policy_segments(spec, n, seed, max_segments_per_episode=4)
 
 
+def encode_opencv(frames: np.ndarray, fps: float) -> bytes:
+    """The encoder clips had before PyAV, for comparison: OpenCV's VideoWriter (its bundled
+    FFmpeg's libvpx in its default, "good" mode), VP8 in WebM through a temporary file."""
+    import tempfile
+
+    import cv2
+
+    height, width = frames.shape[1:3]
+    with tempfile.TemporaryDirectory(prefix="bench-clips-") as tmp:
+        path = os.path.join(tmp, "clip.webm")
+        writer = cv2.VideoWriter(path, cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"VP80"), fps,
+                                 (width, height))
+        if not writer.isOpened():
+            raise RuntimeError("OpenCV cannot write VP8 WebM here")
+        for frame in frames:
+            writer.write(np.ascontiguousarray(frame[..., ::-1]))
+        writer.release()
+        with open(path, "rb") as f:
+            return f.read()
+
+
+def _psnr(data: bytes, frames: np.ndarray) -> float:
+    from prefdist.render.encode import decode_webm
+
+    decoded = decode_webm(data).frames
+    if decoded.shape != frames.shape:
+        raise RuntimeError(f"decoded {decoded.shape}, encoded {frames.shape}")
+    mse = float(np.mean((decoded.astype(np.float64) - frames) ** 2))
+    return 10 * np.log10(255**2 / mse) if mse else float("inf")
+
+
+@dataclass
+class Sample:
+    """Per-clip figures of one path (before or after), averaged over the measured clips."""
+
+    render_ms: list[float] = field(default_factory=list)
+    encode_ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)
+    kb: list[float] = field(default_factory=list)
+    psnr: list[float] = field(default_factory=list)
+
+    def add(self, render: tuple[float, float], encode: tuple[float, float], data: bytes,
+            frames: np.ndarray) -> None:
+        """``render``, ``encode``: (wall, CPU) seconds."""
+        self.render_ms.append(render[0] * 1000)
+        self.encode_ms.append(encode[0] * 1000)
+        self.cpu_ms.append((render[1] + encode[1]) * 1000)
+        self.kb.append(len(data) / 1000)
+        self.psnr.append(_psnr(data, frames))
+
+    def figures(self, prefix: str) -> dict[str, float]:
+        render, encode = statistics.mean(self.render_ms), statistics.mean(self.encode_ms)
+        return {f"{prefix}_render_ms": round(render, 1), f"{prefix}_encode_ms": round(encode, 1),
+                f"{prefix}_ms_per_clip": round(render + encode, 1),
+                f"{prefix}_cpu_ms_per_clip": round(statistics.mean(self.cpu_ms), 1),
+                f"{prefix}_kb_per_clip": round(statistics.mean(self.kb), 1),
+                f"{prefix}_psnr_db": round(statistics.mean(self.psnr), 1)}
+
+    def line(self, name: str) -> str:
+        f = self.figures("x")
+        return (f"  {name}: render {f['x_render_ms']:.0f} ms + encode {f['x_encode_ms']:.0f} ms "
+                f"= {f['x_ms_per_clip']:.0f} ms/clip (CPU {f['x_cpu_ms_per_clip']:.0f} ms), "
+                f"{f['x_kb_per_clip']:.0f} kB, "
+                f"{f['x_psnr_db']:.1f} dB PSNR")
+
+
+def _timed(fn: Any, *args: Any) -> tuple[Any, tuple[float, float]]:
+    """``fn(*args)`` and the (wall, CPU) seconds it took."""
+    c, t = time.process_time(), time.perf_counter()
+    out = fn(*args)
+    return out, (time.perf_counter() - t, time.process_time() - c)
+
+
 def bench_mujoco(args: argparse.Namespace) -> dict[str, Any]:
+    """Each segment drawn and encoded both ways, in turn: before (the render settings and
+    OpenCV writer clips had until issue 17: a 1024 shadow map and the floor's reflection)
+    and now (RenderSettings' defaults, :func:`encode_webm`)."""
     from prefdist.render.encode import encode_webm, plan_steps
     from prefdist.render.frames import FrameRenderer, RenderSettings
 
     spec, segments = _collect_mujoco(args.mujoco_task, args.clips + 1, args.seed)
-    settings = RenderSettings(width=args.width, height=args.height)
+    now = RenderSettings(width=args.width, height=args.height)
+    before = RenderSettings(width=args.width, height=args.height, shadow_size=1024,
+                            reflection=True)
     steps, fps = plan_steps(spec.segment_length, 1.0 / spec.dt, args.display_fps)
-    render_ms, encode_ms, cpu_ms, sizes = [], [], [], []
-    first = 0.0
-    with FrameRenderer(spec, settings) as renderer:
+    old, new = Sample(), Sample()
+    with FrameRenderer(spec, before) as r_old, FrameRenderer(spec, now) as r_new:
         for i, seg in enumerate(segments):
-            c0, t0 = time.process_time(), time.perf_counter()
-            frames = renderer.frames(seg.truth.render_state, steps)
-            t1 = time.perf_counter()
-            clip = encode_webm(frames, fps, codecs=(args.codec,))
-            t2, c2 = time.perf_counter(), time.process_time()
-            if i == 0:
-                first = (t2 - t0) * 1000
+            state = seg.truth.render_state
+            old_frames, old_render = _timed(r_old.frames, state, steps)
+            old_data, old_encode = _timed(encode_opencv, old_frames, fps)
+            new_frames, new_render = _timed(r_new.frames, state, steps)
+            clip, new_encode = _timed(encode_webm, new_frames, fps)
+            if i == 0:  # makes the envs and GL contexts
                 continue
-            render_ms.append((t1 - t0) * 1000)
-            encode_ms.append((t2 - t1) * 1000)
-            cpu_ms.append((c2 - c0) * 1000)
-            sizes.append(len(clip.data))
-    render, encode = statistics.mean(render_ms), statistics.mean(encode_ms)
+            old.add(old_render, old_encode, old_data, old_frames)
+            new.add(new_render, new_encode, clip.data, new_frames)
     print(f"mujoco {spec.name}: {spec.segment_length} steps (dt {spec.dt:g} s) -> "
-          f"{len(steps)} frames at {fps:g} fps, {clip.width}x{clip.height} {clip.codec}; "
-          f"render {render:.0f} ms ({render / len(steps):.1f} ms/frame), encode {encode:.0f} ms"
-          f" ({encode / len(steps):.1f} ms/frame), {statistics.mean(sizes) / 1000:.0f} kB/clip;"
-          f" CPU {statistics.mean(cpu_ms):.0f} ms/clip; first clip {first:.0f} ms")
-    return {"mujoco_task": spec.name, "mujoco_steps": spec.segment_length,
-            "mujoco_frames": len(steps), "mujoco_fps": round(fps, 3),
-            "mujoco_render_ms": round(render, 1), "mujoco_encode_ms": round(encode, 1),
-            "mujoco_ms_per_clip": round(render + encode, 1),
-            "mujoco_cpu_ms_per_clip": round(statistics.mean(cpu_ms), 1),
-            "mujoco_first_clip_ms": round(first, 1),
-            "mujoco_kb_per_clip": round(statistics.mean(sizes) / 1000, 1)}
+          f"{len(steps)} frames at {fps:g} fps, {clip.width}x{clip.height}, mean of "
+          f"{args.clips} clips")
+    print(old.line("before (shadow 1024 + reflection, OpenCV VP8)"))
+    print(new.line(f"now    (shadow {now.shadow_size}, no reflection, PyAV {clip.codec} "
+                   "realtime)"))
+    return {"mujoco_task": spec.name, "mujoco_frames": len(steps), "mujoco_fps": round(fps, 3),
+            **old.figures("mujoco_before"), **new.figures("mujoco")}
 
 
 def bench_atari(args: argparse.Namespace) -> dict[str, Any]:
+    """Atari clips are recorded frames (ALE's render is the drawing cost), shown as they
+    are; encoded both ways, OpenCV's writer before and :func:`encode_webm` now."""
     import ale_py
     import gymnasium as gym
 
@@ -100,44 +175,31 @@ def bench_atari(args: argparse.Namespace) -> dict[str, Any]:
     env.action_space.seed(args.seed)
     env.reset(seed=args.seed)
     renderer = FrameRenderer(None, RenderSettings(width=args.width, height=args.height))
-    record_ms, prepare_ms, encode_ms, cpu_ms, sizes = [], [], [], [], []
-    first = 0.0
+    old, new = Sample(), Sample()
     for i in range(args.clips + 1):
-        frames, drawing, drawing_cpu = [], 0.0, 0.0
+        frames, drawing = [], np.zeros(2)
         for _ in range(args.atari_steps):
             _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            c, t = time.process_time(), time.perf_counter()
-            frames.append(env.render())
-            drawing += time.perf_counter() - t
-            drawing_cpu += time.process_time() - c
+            frame, took = _timed(env.render)
+            frames.append(frame)
+            drawing += took
             if terminated or truncated:
                 env.reset()
-        c0, t0 = time.process_time(), time.perf_counter()
-        shown = renderer.frames({"frames": np.stack(frames)})
-        t1 = time.perf_counter()
-        clip = encode_webm(shown, DEFAULT_STEP_RATE, codecs=(args.codec,))
-        t2, c2 = time.perf_counter(), time.process_time()
+        shown, prepare = _timed(renderer.frames, {"frames": np.stack(frames)})
+        old_data, old_encode = _timed(encode_opencv, shown, DEFAULT_STEP_RATE)
+        clip, new_encode = _timed(encode_webm, shown, DEFAULT_STEP_RATE)
         if i == 0:
-            first = drawing * 1000 + (t2 - t0) * 1000
             continue
-        record_ms.append(drawing * 1000)
-        prepare_ms.append((t1 - t0) * 1000)
-        encode_ms.append((t2 - t1) * 1000)
-        cpu_ms.append((drawing_cpu + c2 - c0) * 1000)
-        sizes.append(len(clip.data))
+        render = (drawing[0] + prepare[0], drawing[1] + prepare[1])
+        old.add(render, old_encode, old_data, shown)
+        new.add(render, new_encode, clip.data, shown)
     env.close()
-    record, prepare, encode = (statistics.mean(x) for x in (record_ms, prepare_ms, encode_ms))
-    total = record + prepare + encode
     print(f"atari {args.atari_env}: {args.atari_steps} frames at {DEFAULT_STEP_RATE:g} fps, "
-          f"{clip.width}x{clip.height} {clip.codec}; ALE render {record:.1f} ms, prepare "
-          f"{prepare:.1f} ms, encode {encode:.0f} ms, {statistics.mean(sizes) / 1000:.0f} "
-          f"kB/clip; CPU {statistics.mean(cpu_ms):.0f} ms/clip; first clip {first:.0f} ms")
+          f"{clip.width}x{clip.height}, mean of {args.clips} clips (render: ALE's, as recorded)")
+    print(old.line("before (OpenCV VP8)"))
+    print(new.line(f"now    (PyAV {clip.codec} realtime)"))
     return {"atari_env": args.atari_env, "atari_frames": args.atari_steps,
-            "atari_render_ms": round(record + prepare, 1), "atari_encode_ms": round(encode, 1),
-            "atari_ms_per_clip": round(total, 1),
-            "atari_cpu_ms_per_clip": round(statistics.mean(cpu_ms), 1),
-            "atari_first_clip_ms": round(first, 1),
-            "atari_kb_per_clip": round(statistics.mean(sizes) / 1000, 1)}
+            **old.figures("atari_before"), **new.figures("atari")}
 
 
 def _labeler_token(path: str) -> str:
@@ -300,8 +362,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--display-fps", type=float, default=30.0)
-    p.add_argument("--codec", default="VP80", choices=["VP80", "VP90"],
-                   help="VP80 is what runs render with (VP90 where VP8 is missing)")
     p.add_argument("--skip", choices=["mujoco", "atari", "pacing"], action="append",
                    default=[])
     p.add_argument("--pacing-preset", default="half-cheetah")
@@ -320,8 +380,7 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     print(f"GL: {choice.describe()}; {os.cpu_count()} CPUs, load average {load[0]:.2f}; "
           f"python {sys.version.split()[0]}")
-    results: dict[str, Any] = {"gl": choice.backend, "codec": args.codec,
-                               "size": f"{args.width}x{args.height}"}
+    results: dict[str, Any] = {"gl": choice.backend, "size": f"{args.width}x{args.height}"}
     if "mujoco" not in args.skip:
         results.update(bench_mujoco(args))
     if "atari" not in args.skip:
