@@ -235,18 +235,67 @@ def test_webm_decodes_with_frames_size_and_fps() -> None:
     frames = _moving_square(12)
     clip = encode_webm(frames, 31.25)
     assert clip.data[:4] == b"\x1a\x45\xdf\xa3"  # EBML: a Matroska/WebM file
-    assert clip.codec in ("VP90", "VP80") and clip.media_type == {
-        "VP90": 'video/webm; codecs="vp9"', "VP80": 'video/webm; codecs="vp8"'}[clip.codec]
+    assert (clip.codec, clip.media_type) == ("VP80", 'video/webm; codecs="vp8"')  # the default
     decoded = decode_webm(clip.data)
     assert len(decoded.frames) == clip.frames == 12
     assert (decoded.width, decoded.height) == (clip.width, clip.height) == (96, 64)
     assert decoded.fps == pytest.approx(31.25, rel=1e-3)
     assert np.abs(decoded.frames.astype(float) - frames).mean() < 4
 
-    vp8_clip = encode_webm(frames[:, :63, :95], 20.0, codecs=("VP80",))
-    assert (vp8_clip.codec, vp8_clip.media_type) == ("VP80", 'video/webm; codecs="vp8"')
-    vp8 = decode_webm(vp8_clip.data)
-    assert (vp8.width, vp8.height, len(vp8.frames)) == (96, 64, 12)  # odd size padded
+    vp9_clip = encode_webm(frames[:, :63, :95], 20.0, codecs=("VP90",))
+    assert (vp9_clip.codec, vp9_clip.media_type) == ("VP90", 'video/webm; codecs="vp9"')
+    vp9 = decode_webm(vp9_clip.data)
+    assert (vp9.width, vp9.height, len(vp9.frames)) == (96, 64, 12)  # odd size padded
+    assert vp9.fps == pytest.approx(20.0)
+    assert np.abs(vp9.frames[:, :63, :95].astype(float) - frames[:, :63, :95]).mean() < 4
+
+
+def test_webm_plays_in_another_decoder_and_writes_files(tmp_path: Path) -> None:
+    import cv2
+
+    from prefdist.render.encode import WebmWriter
+
+    frames = _moving_square(15, w=160, h=120)
+    path = tmp_path / "sub" / "clip.webm"
+    with WebmWriter(path, 15.0, (160, 120)) as writer:  # prefdist eval --video writes so
+        for frame in frames:
+            writer.write(frame)
+    # The same video as encode_webm's (bar the muxer's random segment id).
+    np.testing.assert_array_equal(decode_webm(path.read_bytes()).frames,
+                                  decode_webm(encode_webm(frames, 15.0).data).frames)
+    # OpenCV's own FFmpeg build reads it: frame count, size and rate as written.
+    cap = cv2.VideoCapture(str(path))
+    try:
+        assert cap.isOpened()
+        assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(15.0)
+        read = []
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            read.append(bgr[..., ::-1])
+    finally:
+        cap.release()
+    assert np.stack(read).shape == frames.shape
+    assert np.abs(np.stack(read).astype(float) - frames).mean() < 4
+
+    with WebmWriter(tmp_path / "odd.webm", 15.0, (95, 63)) as writer:
+        writer.write(frames[0, :63, :95])
+    odd = decode_webm((tmp_path / "odd.webm").read_bytes())
+    assert (odd.width, odd.height, len(odd.frames)) == (96, 64, 1)  # padded, as encode_webm
+    with pytest.raises(ValueError, match="codecs must be some of"):
+        encode_webm(frames, 15.0, codecs=("H264",))
+    with pytest.raises(ValueError, match="bitrate"):
+        encode_webm(frames, 15.0, bitrate=0)
+    with pytest.raises(ValueError, match="fps"):
+        encode_webm(frames, 0.0)
+    with WebmWriter(tmp_path / "w.webm", 15.0, (160, 120)) as writer, \
+            pytest.raises(ValueError, match="160x120"):
+        writer.write(frames[0, :60])
+    # A bigger bitrate buys a closer picture: the option reaches the encoder.
+    noise = np.random.default_rng(0).integers(0, 255, (6, 64, 96, 3), dtype=np.uint8)
+    small, large = (encode_webm(noise, 15.0, bitrate=b) for b in (100_000, 2_000_000))
+    assert len(large.data) > 2 * len(small.data)
 
 
 def test_side_by_side_plays_in_lockstep() -> None:

@@ -119,7 +119,8 @@ def _even(frames: np.ndarray) -> np.ndarray:
 
 class WebmWriter:
     """Frames to a WebM file or file object, one at a time, with the first of ``codecs``
-    (``"VP80"``, ``"VP90"``) that this FFmpeg has (PyAV's wheels bundle both).
+    (``"VP80"``, ``"VP90"``) that this FFmpeg has (PyAV's wheels bundle both). ``size`` is
+    the frames' (width, height); an odd one is padded to even (see :func:`_even`).
 
     libvpx encodes in its realtime mode at its fastest setting (``cpu-used``): a 1.5 s
     HalfCheetah clip in ~60 ms of one core instead of ~550 ms in its default mode, at the
@@ -134,15 +135,15 @@ class WebmWriter:
         if not fps > 0 or not math.isfinite(fps):
             raise ValueError(f"fps must be positive, got {fps}")
         width, height = size
-        if width < 2 or height < 2 or width % 2 or height % 2:
-            raise ValueError(f"a WebM clip's width and height must be even and >= 2 (4:2:0 "
-                             f"chroma), got {width}x{height}")
+        if width < 1 or height < 1:
+            raise ValueError(f"a clip's frames must be at least 1x1, got {width}x{height}")
         if bitrate is not None and bitrate < 1:
             raise ValueError(f"bitrate must be positive bits/s, got {bitrate}")
         unknown = [c for c in codecs if c not in _ENCODERS]
         if unknown or not codecs:
             raise ValueError(f"codecs must be some of {sorted(_ENCODERS)}, got {list(codecs)}")
-        self.size = (width, height)
+        self.size = (width, height)  # the frames'; the video's is even (see _even)
+        width, height = width + width % 2, height + height % 2
         self.fps = float(fps)
         self.frames = 0
         self.codec = next((c for c in codecs if _has_encoder(_ENCODERS[c][0])), "")
@@ -183,7 +184,7 @@ class WebmWriter:
                              f"{self.size[0]}x{self.size[1]}")
         if self._container is None:
             raise ValueError(f"{self!r} is closed")
-        video = av.VideoFrame.from_ndarray(frame, format="rgb24")
+        video = av.VideoFrame.from_ndarray(_even(frame[None])[0], format="rgb24")
         video.pts = self.frames
         self._container.mux(self._stream.encode(video))
         self.frames += 1

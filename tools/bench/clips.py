@@ -223,6 +223,13 @@ class Pace:
     agent_wait: float = 0.0  # no query offered that the labeler could have
     fetch: float = 0.0  # GetClip of both clips
     waits: list[float] = field(default_factory=list)  # per pair after the first, for clips
+    # Whether, when the labeler asked for that pair, a query was already on offer and
+    # unleased (a backlog: render-ahead should have it ready), or none was (the labeler
+    # then waits for the agent to offer one, and for that query's clips to be drawn).
+    backlog: list[bool] = field(default_factory=list)
+
+    def split(self, backlog: bool) -> list[float]:
+        return [w for w, b in zip(self.waits, self.backlog, strict=True) if b == backlog]
 
 
 def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, began: float,
@@ -238,6 +245,8 @@ def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, bega
     poll = duration_pb2.Duration(nanos=500_000_000)
     while time.monotonic() - began < args.pacing_seconds and proc.poll() is None:
         asked = time.monotonic()
+        stats = stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md, timeout=10)
+        backlog = stats.pending > stats.leased
         for_clip = for_agent = 0.0
         while True:
             t = time.monotonic()
@@ -265,6 +274,7 @@ def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, bega
             pace.agent_wait += for_agent
             pace.fetch += fetch
             pace.waits.append(for_clip)
+            pace.backlog.append(backlog)
         time.sleep(args.label_every)
         choice = rng.choice((pb.CHOICE_LEFT, pb.CHOICE_RIGHT))
         stub.SubmitLabel(pb.SubmitLabelRequest(query_id=r.query.query_id, choice=choice,
@@ -285,7 +295,10 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
     The time from one answer until the next pair is leased is waiting, split by what the
     labeler waited for: *a clip* (``wait_seconds``: queries were pending but none was
     ready, i.e. rendered) or *the agent* (``agent_wait_seconds``: every pending query leased
-    or none offered; the label schedule owed nothing). Fetching the two clips is timed apart
+    or none offered; the label schedule owed nothing). Clip waits are split again by
+    whether a query was on offer when the labeler asked (``backlog_*``: render-ahead's
+    job) or not (``dry_*``: the agent offered one afterwards, and its clips are drawn while
+    the labeler waits; only faster drawing shortens that). Fetching the two clips is timed apart
     (``fetch_ms``, per pair); the first query's wait (run start, renderer warm-up) too.
     """
     import json
@@ -342,14 +355,23 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
     slow = sum(1 for w in pace.waits if w > 0.1)
     longest = max(pace.waits, default=0.0)
     fetch_ms = 1000 * pace.fetch / max(1, len(pace.waits))
+    ahead, dry = pace.split(True), pace.split(False)
     print(f"pacing {args.pacing_preset}: {pace.labels} labels in {ran:.0f} s at one per "
           f"{args.label_every:g} s; first query after {pace.first_wait:.1f} s; afterwards "
           f"waited {pace.clip_wait:.1f} s for clips ({slow} of {len(pace.waits)} pairs over "
           f"0.1 s, longest {longest:.2f} s) and {pace.agent_wait:.1f} s for the agent to "
           f"offer queries; fetching a pair took {fetch_ms:.0f} ms; log {log_path}")
+    print(f"  with a backlog (a query on offer when asked): {len(ahead)} pairs, "
+          f"{sum(ahead):.1f} s waited for clips, longest {max(ahead, default=0):.2f} s; "
+          f"without (the agent offered it afterwards): {len(dry)} pairs, {sum(dry):.1f} s "
+          f"waited for their clips, longest {max(dry, default=0):.2f} s")
     return {"pacing_preset": args.pacing_preset, "pacing_labels": pace.labels,
             "pacing_seconds": round(ran, 1), "first_query_seconds": round(pace.first_wait, 1),
             "wait_seconds": round(pace.clip_wait, 1), "max_wait_seconds": round(longest, 2),
+            "backlog_pairs": len(ahead), "backlog_wait_seconds": round(sum(ahead), 1),
+            "backlog_max_wait_seconds": round(max(ahead, default=0.0), 2),
+            "dry_pairs": len(dry), "dry_wait_seconds": round(sum(dry), 1),
+            "dry_max_wait_seconds": round(max(dry, default=0.0), 2),
             "agent_wait_seconds": round(pace.agent_wait, 1), "fetch_ms": round(fetch_ms, 1)}
 
 
