@@ -118,7 +118,7 @@ def validate_mu(mu: tuple[float, float] | list[float]) -> tuple[float, float]:
 
 # --- clips -------------------------------------------------------------------------------
 
-# A clip's media type names its codec (RFC 6381), by the OpenCV fourcc that encoded it, so
+# A clip's media type names its codec (RFC 6381), by the key of the codec that encoded it, so
 # that a player can ask whether it plays it (MediaSource.isTypeSupported, canPlayType).
 WEBM_MEDIA_TYPES: dict[str, str] = {
     "VP80": 'video/webm; codecs="vp8"',

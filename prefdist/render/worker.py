@@ -9,10 +9,10 @@ objects of the reward model's process, called on the clip renderer's thread.
 There they share the GIL with env stepping, the policy update and the reward fitter, which
 run Python for long stretches. Drawing a frame is a handful of MuJoCo and GL calls that
 each let go of the GIL and then wait to take it back, by default up to 5 ms each time
-(``sys.getswitchinterval``) while another thread holds it: a 0.4 s clip took 1.3-5 s beside
-one busy fitting thread. So while a worker draws, the interpreter's switch interval is 1 ms
-(:func:`gil_priority`), which brought it back to 0.4 s; in a Ray actor, alone in its
-process, that changes nothing.
+(``sys.getswitchinterval``) while another thread holds it. So while a worker draws, the
+interpreter's switch interval is 1 ms (:func:`gil_priority`): beside one busy torch thread
+a HalfCheetah clip took 818 ms at 5 ms and 671 ms at 1 ms (mean of 9, 520 ms alone; load
+~5). In a Ray actor, alone in its process, it changes nothing.
 """
 
 from __future__ import annotations

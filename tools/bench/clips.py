@@ -319,6 +319,8 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
            "human", "--listen", "127.0.0.1:0", "--tokens", tokens, "--run-dir", run_dir,
            "--steps", str(args.pacing_steps), "--labels", str(args.pacing_labels),
            "--seed", str(args.seed)]
+    for setting in args.pacing_set:
+        cmd += ["--set", setting]
     print("pacing: " + " ".join(cmd[2:]), flush=True)
     log_path = os.path.join(workdir, "train.log")
     with open(log_path, "w") as log:
@@ -392,6 +394,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="the training run's env steps (its label schedule spreads the "
                    "online labels over them)")
     p.add_argument("--pacing-labels", type=int, default=150)
+    p.add_argument("--pacing-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a run setting for the training run (prefdist train --set), e.g. "
+                   "initial_labels=38 with a larger --pacing-labels, so that the schedule "
+                   "owes labels faster than the labeler answers (a backlog)")
     p.add_argument("--label-every", type=float, default=3.0,
                    help="seconds the scripted labeler looks at each pair")
     p.add_argument("--seed", type=int, default=0)
