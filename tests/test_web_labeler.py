@@ -38,6 +38,7 @@ from prefdist.queries.queue import QueryQueue, QueueCounts
 from prefdist.services.auth import Identity, Role, TokenTable
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.server import ServerConfig, ServiceHost
+from prefdist.services.trainer import RunStatusBoard, TrainerServicer
 
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = Path("/usr/bin/chromium")
@@ -45,15 +46,17 @@ CHROMEDRIVER = Path("/usr/bin/chromedriver")
 ALICE = "alice-web-token-0123456789"
 BOB = "bob-web-token-0123456789ab"
 ORACLE = "oracle-web-token-012345678"
+CAROL = "carol-web-token-0123456789a"
 TOKENS = TokenTable({ALICE: Identity("alice", Role.LABELER),
                      BOB: Identity("bob", Role.LABELER),
+                     CAROL: Identity("carol", Role.LABELER),
                      ORACLE: Identity("oracle", Role.ORACLE)})
 TASK = TaskDescription("pendulum", "Pendulum-v1", instructions_for("Pendulum-v1"))
 FPS = 20.0
-FRAMES = (30, 40)  # left and right: 1.5 s and 2 s, so the pair restarts when the right ends
+FRAMES = (16, 20)  # left and right: 0.8 s and 1 s, so the pair restarts when the right ends
 WIDTH, HEIGHT = 160, 120
 GAP = 8  # a side-by-side composite's white gap between its halves (as the renderer's)
-UNDO_S = 3  # the undo test's window: the module's server sends each label at once
+UNDO_S = 4  # the undo test's window: the module's server sends each label at once
 
 
 serve = load_labeler_serve()
@@ -171,6 +174,16 @@ class QuietHandler(serve.Handler):
         super().api_label()
 
 
+class Clock:
+    """The queue's clock: monotonic time, which a test may move on (to end leases)."""
+
+    def __init__(self) -> None:
+        self.offset = 0.0
+
+    def __call__(self) -> float:
+        return time.monotonic() + self.offset
+
+
 @dataclass
 class Env:
     store: LabelStore
@@ -178,6 +191,8 @@ class Env:
     clips: WebmClips
     host: ServiceHost
     web: Any
+    board: RunStatusBoard
+    clock: Clock
     n: int = 0
     offered: list[str] = field(default_factory=list)
 
@@ -235,14 +250,21 @@ def wait_for(condition: Callable[[], Any], timeout: float = 10.0, what: str = "i
 def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     tmp = tmp_path_factory.mktemp("web_labeler")
     store = LabelStore(tmp / "labels.sqlite")
-    queue = QueryQueue(store, lease_seconds=60.0)
+    clock = Clock()
+    queue = QueryQueue(store, lease_seconds=60.0, clock=clock)
     clips = WebmClips(tmp)
     servicer = LabelingServicer(queue, TOKENS, TASK, clips)
-    host = ServiceHost([servicer], ServerConfig(listen="127.0.0.1:0"))
+    # The run's progress, as `prefdist train` serves it beside the LabelingService.
+    board = RunStatusBoard(lambda: {"labels_answered": queue.statistics().labeled,
+                                    "queries_pending": queue.pending()},
+                           task="pendulum", feedback="human", phase="training",
+                           env_steps=1000, total_steps=100_000, label_budget=500)
+    host = ServiceHost([servicer, TrainerServicer(board, TOKENS)],
+                       ServerConfig(listen="127.0.0.1:0"))
     web = serve.make_server(host.address, "127.0.0.1:0", handler=QuietHandler, undo_seconds=0)
     thread = threading.Thread(target=web.serve_forever, daemon=True)
     thread.start()
-    yield Env(store, queue, clips, host, web)
+    yield Env(store, queue, clips, host, web, board, clock)
     web.shutdown()
     web.server_close()
     host.stop(grace=0.5)
@@ -310,6 +332,12 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
     stats = json.loads(body)
     assert status == 200 and stats["available"] == 0
     assert stats["labelers"] == [{"labeler_id": "alice", "labels": 0, "leased": 0}]
+    status, _, body = http(base + "/api/run", token=ALICE)
+    run = json.loads(body)
+    assert status == 200 and (run["phase"], run["env_steps"], run["total_steps"]) == (
+        "training", 1000, 100_000)
+    assert run["labels_answered"] == 0 and run["queries_pending"] == 0
+    assert error_of(http(base + "/api/run"))[:2] == (401, "UNAUTHENTICATED")
 
     # The whole cycle over HTTP, and a retried label with the same request id.
     (qid,) = env.offer(1)
@@ -355,6 +383,7 @@ def test_http_api_forwards_the_token_and_maps_status_codes(env: Env) -> None:
     try:
         status, code, message = error_of(http(dead.url + "api/identity", token=ALICE))
         assert (status, code) == (503, "UNAVAILABLE") and "127.0.0.1:1" in message
+        assert error_of(http(dead.url + "api/run", token=ALICE))[:2] == (503, "UNAVAILABLE")
     finally:
         dead.shutdown()
         dead.server_close()
@@ -465,9 +494,10 @@ class Page:
         return self.js("return document.body.dataset.state")
 
     def ready_query(self) -> str | None:
-        """The query shown with both clips loaded, or None."""
-        q = self.js("return document.body.dataset.state === 'ready' ? "
-                    "document.body.dataset.queryId : null")
+        """The query shown with both clips loaded and played through (so that an answer
+        counts), or None."""
+        q = self.js("return document.body.dataset.state === 'ready' && "
+                    "document.body.dataset.armed === '1' ? document.body.dataset.queryId : null")
         if q and q not in self.shown:
             self.shown.append(q)
         return q
@@ -503,6 +533,10 @@ class Page:
             return all(len(s) >= 4 and max(s) > 0.2 for s in seen)
 
         wait_for(advanced, timeout, "the videos to play")
+
+    def log(self) -> str:
+        """The Details panel's log: the service's codes and messages."""
+        return self.text("tech-log")
 
     def loops(self) -> int:
         return int(self.js("return document.body.dataset.loops") or 0)
@@ -560,8 +594,10 @@ def signed_in(page: Page, token: str, name: str) -> Page:
 def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
     alice.sign_in("not-a-token-of-this-run")
     wait_for(lambda: alice.visible("signin-error"), 10, "the sign-in error")
-    assert "UNAUTHENTICATED" in alice.text("signin-error")
-    assert "unknown token" in alice.text("signin-error")
+    assert "doesn't accept that token" in alice.text("signin-error")
+    assert "UNAUTHENTICATED" not in alice.text("signin-error")  # the service's words: in its title
+    detail = alice.js("return document.getElementById('signin-error').dataset.detail")
+    assert "UNAUTHENTICATED" in detail and "unknown token" in detail
     alice.sign_in(ORACLE)
     wait_for(lambda: "oracle-role" in alice.text("signin-error"), 10, "the oracle refusal")
 
@@ -573,8 +609,15 @@ def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
     for i, (key, choice) in enumerate(keys().values()):
         qid = alice.wait_query()
         assert qid == offered[i]  # oldest first
-        assert alice.text("task-text") == TASK.instructions
+        # The task's criterion first, in view; the general text below it, folded after the
+        # first answer.
+        general, criterion = TASK.instructions.rsplit("\n\n", 1)
+        assert alice.text("criterion-text") == criterion and alice.visible("criterion-text")
+        assert criterion.startswith("Pendulum:")
+        assert alice.text("task-text") == general
+        assert alice.js("return document.getElementById('instructions').open") is (i == 0)
         assert "pendulum" in alice.text("task-name")
+        assert qid not in alice.driver.find_element("tag name", "main").text  # no ids shown
         alice.assert_playing()
         if i == 0:
             # Both start together and restart together once the longer clip has ended.
@@ -620,7 +663,21 @@ def test_waiting_state_clears_by_itself_when_a_query_is_offered(env: Env, alice:
     signed_in(alice, ALICE, "alice")
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
     assert alice.visible("waiting") and not alice.visible("pair")
-    assert "waiting for the agent" in alice.text("waiting")
+    wait_for(lambda: alice.js("return document.body.dataset.wait") == "busy", 5, "busy")
+    assert "busy practising" in alice.text("waiting")
+    # A query whose clips are still being rendered: the page says so.
+    left, right = f"R-L{env.n}", f"R-R{env.n}"
+    rendering = env.queue.offer(fake_segment(left, 0.5), fake_segment(right, -0.5))
+    wait_for(lambda: alice.js("return document.body.dataset.wait") == "rendering", 5,
+             "the rendering notice")
+    assert "1 pair is being made into videos" in alice.text("waiting")
+    env.clips.render(left, FRAMES[0])
+    env.clips.render(right, FRAMES[1])
+    env.queue.mark_ready(rendering.id)
+    assert alice.wait_query(timeout=5) == rendering.id
+    alice.press(keys()["up"][0])
+    env.wait_labeled([rendering.id])
+    wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
     alice.js("window.__noReload = true")
     time.sleep(0.5)
     assert alice.state == "waiting"
@@ -697,9 +754,10 @@ def test_a_clip_that_cannot_be_fetched_is_shown_released_and_skipped(env: Env, a
     # Offered while the page waits: the page leases the broken one (the oldest) first.
     composite = which == "side_by_side"
     broken, clip_ids = env.offer_one(side_by_side=composite, broken=which)
-    wait_for(lambda: broken[:12] in alice.text("error"), 10, "the clip error")
-    assert "NOT_FOUND" in alice.text("error") and "does not exist" in alice.text("error")
-    assert f"the {which.replace('_', '-')} clip" in alice.text("error")
+    wait_for(lambda: broken in alice.log(), 10, "the clip error")
+    assert alice.text("error") == "A clip of this pair is missing: skipped that pair for now."
+    assert "NOT_FOUND" in alice.log() and "does not exist" in alice.log()
+    assert f"the {which.replace('_', '-')} clip" in alice.log()
     (good,) = env.offer(1)
     assert alice.wait_query(timeout=15) == good
     assert alice.layout == "separate"
@@ -837,11 +895,15 @@ def test_a_label_waits_out_its_undo_window(env: Env, alice: Page,
         page.press(k["down"][0])
         assert env.wait_labeled([third], timeout=UNDO_S)[third].choice == Choice.LEFT
         wait_for(lambda: held() == fourth, 5, "the fourth label to be held")
+        wait_for(lambda: page.text("session-count") == "3", 5, "three labels counted")
         page.driver.refresh()
         assert env.wait_labeled([fourth], timeout=UNDO_S)[fourth].choice == Choice.INCOMPARABLE
         assert time.monotonic() - chosen < UNDO_S
         wait_for(lambda: "bob" in page.text("who") and page.state == "waiting", 10,
                  "the reloaded page to wait")
+        # ...and counts it: sent again with its request id, it is stored once.
+        wait_for(lambda: page.text("session-count") == "4", 5, "the reloaded count")
+        assert page.text("hour-count") == "4"
         assert env.queue.counts().leased == 0
 
         # So does a sign-out.
@@ -881,9 +943,11 @@ def test_a_run_that_cannot_render_says_why_and_keeps_asking(tmp_path: Path,
         queue.offer(fake_segment("A", 1.0), fake_segment("B", 0.0))
         page = Page(browsers(), web.url)
         page.sign_in(ALICE)
-        wait_for(lambda: "libosmesa6" in page.text("error"), 15, "the renderer's error")
-        assert "FAILED_PRECONDITION" in page.text("error") and "Trying again" in page.text(
-            "error")
+        wait_for(lambda: "libosmesa6" in page.log(), 15, "the renderer's error")
+        assert "FAILED_PRECONDITION" in page.log()
+        assert page.js("return document.body.dataset.wait") == "norender"
+        assert "can't make videos" in page.text("waiting")
+        assert "Trying again" in page.text("waiting") and "try 2 of 8" in page.text("waiting")
         assert "alice" in page.text("who") and not page.visible("signin")
         assert queue.counts().leased == 0  # nothing was handed out without clips
         page.park()
@@ -893,3 +957,130 @@ def test_a_run_that_cannot_render_says_why_and_keeps_asking(tmp_path: Path,
         host.stop(grace=0.5)
         queue.close()
         store.close()
+
+
+def in_view(page: Page) -> list[str]:
+    """What of the pair and the answer buttons lies outside the window (empty: all in view,
+    none of it scrolled away or cut)."""
+    return page.js("""const out = [];
+        const ids = [...document.querySelectorAll('#pair video, #controls button')]
+            .filter((e) => e.checkVisibility());
+        for (const e of ids) {
+            const r = e.getBoundingClientRect();
+            if (r.top < 0 || r.left < 0 || r.bottom > innerHeight || r.right > innerWidth
+                || r.height < 30) out.push(`${e.id || e.textContent} ${JSON.stringify(r)}`);
+        }
+        if (document.scrollingElement.scrollHeight > innerHeight + 1) out.push('page scrolls');
+        return out;""")
+
+
+def view(page: Page, width: int, height: int, mobile: bool = False) -> None:
+    page.driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", {
+        "width": width, "height": height, "deviceScaleFactor": 1, "mobile": mobile})
+
+
+def test_a_long_session_by_keyboard(env: Env, alice: Page) -> None:
+    """Thirty answers by keyboard in a 1280x720 window, undo on: no pair twice, not even
+    after a lease ran out; the buttons always in view; answers before a pair has played
+    ignored; playback speed changes both clips together; the progress line rises to the
+    initial-label target; and the finished run says so."""
+    alice.park()
+    web = serve.make_server(env.host.address, "127.0.0.1:0", handler=QuietHandler,
+                            undo_seconds=1)
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    page = Page(alice.driver, web.url)
+    n = 30
+    answered = env.queue.statistics().labeled
+    env.board.update(phase="pretraining", env_steps=0, initial_labels=answered + n,
+                     next_label_target=answered + n)
+    view(page, 1280, 720)
+    try:
+        offered = env.offer(n + 1)
+        signed_in(page, CAROL, "carol")
+        k = keys()
+        order = [k[name][0] for name in ("left", "right", "up", "down")]
+        shown: list[str] = []
+        progress: list[int] = []
+        for i in range(n):
+            # Not yet played through: the answer is ignored, the buttons disabled.
+            q = wait_for(lambda: page.state == "ready" and page.js(
+                "return document.body.dataset.queryId"), 20, "a pair")
+            if i == 0:
+                assert page.js("return [document.body.dataset.armed, [...document.querySelectorAll("
+                               "'#controls button')].map((b) => b.disabled)]") == ["", [True] * 4]
+                page.press(order[i % 4])
+                time.sleep(0.2)
+                assert page.js("return document.body.dataset.heldQuery || null") is None
+                assert page.js("return document.body.dataset.queryId") == q
+            qid = page.wait_query()
+            assert qid == q and qid not in shown, (qid, shown)
+            shown.append(qid)
+            assert not in_view(page), in_view(page)
+            if i == 0:
+                # Speed: both clips together, in step; kept for the pairs after.
+                scrub = page.js("return document.getElementById('scrubber').max")
+                assert abs(float(scrub) - max(FRAMES) / FPS) < 0.06, scrub  # the longer clip
+                page.press("[")
+                rates = page.js("return [...document.querySelectorAll('#pair video')]"
+                                ".map((v) => v.playbackRate)")
+                assert rates == [0.5, 0.5, 0.5], rates
+                wait_for(lambda: 0.05 < max(page.times()) < 0.7, 5, "the pair mid-way")
+                t = page.times()
+                assert abs(t[0] - t[1]) < 0.1, t
+                page.press("]")
+                page.press("]")
+                assert page.js("return document.body.dataset.speed") == "2"
+                # A frame step pauses both and moves both by one frame.
+                page.press(".")
+                assert page.js("return document.body.dataset.paused") == "1"
+                t0 = page.times()
+                page.press(".")
+                t1 = page.times()
+                ends = [f / FPS for f in FRAMES]  # the shorter holds its last frame
+                want = [min(max(t0) + 1 / FPS, end) for end in ends]
+                assert all(abs(b - w) < 0.01 for b, w in zip(t1, want, strict=True)), (t0, t1)
+                page.press(" ")
+                assert page.js("return document.body.dataset.paused") == ""
+            if i == 5:
+                # Its lease runs out while it is open; the answer, held for undo, is not
+                # offered back (nor is it refused).
+                env.clock.offset += 61
+            page.press(order[i % 4])
+            if i == 7:
+                # A double tap: the second press finds the next pair unseen, and is ignored;
+                # the first answer can still be undone.
+                time.sleep(0.35)
+                page.press(order[i % 4])
+                time.sleep(0.2)
+                assert page.js("return document.body.dataset.heldQuery") == qid
+            progress.append(int(page.text("progress-main").split(" / ")[0].replace(",", "")))
+        labels = env.wait_labeled(shown, timeout=10)
+        assert {r.labeler for r in labels.values()} == {"carol"}
+        assert set(shown) <= set(offered) and len(set(shown)) == n
+        assert "ALREADY_EXISTS" not in page.log() and not page.visible("error")
+        wait_for(lambda: page.text("progress-main") == f"{answered + n} / {answered + n} "
+                 "until training starts", 5, "the progress at its target")
+        assert progress == sorted(progress) and progress[-1] > progress[0], progress
+        assert page.text("session-count") == str(n) and page.text("hour-count") == str(n)
+
+        # On a phone held sideways, the pair and the buttons fit too.
+        qid = page.wait_query()
+        view(page, 844, 390, mobile=True)
+        time.sleep(0.3)
+        assert not in_view(page), in_view(page)
+        view(page, 1280, 720)
+        page.press(k["left"][0])
+        env.wait_labeled([qid], timeout=5)
+
+        # The run finishes: the page says so, and stops asking.
+        env.board.update(phase="finished", env_steps=100_000)
+        wait_for(lambda: page.js("return document.body.dataset.wait") == "finished", 10,
+                 "the finished screen")
+        assert "This run has finished" in page.text("waiting") and page.visible("waiting")
+        assert f"You gave {n + 1} labels" in page.text("waiting")
+    finally:
+        env.board.update(phase="training", env_steps=1000, initial_labels=0)
+        page.driver.execute_cdp_cmd("Emulation.clearDeviceMetricsOverride", {})
+        page.park()
+        web.shutdown()
+        web.server_close()

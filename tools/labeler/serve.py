@@ -32,6 +32,8 @@ Endpoints (all but the static files need the header):
 ``POST /api/release``    ReleaseLease        body ``{"query_id"}``
 ``GET /api/stats``       GetStatistics and   counts of the pool and of the caller's labels;
                          WatchQueries        ``available``: what the caller could lease now
+``GET /api/run``         GetRunStatus        the run's progress (TrainerService; 501 where
+                                             the target serves none)
 =======================  ==================  =================================================
 
 A label is held on the page for ``--undo-seconds`` (default 5) before it is sent, so that
@@ -70,10 +72,12 @@ from google.protobuf import duration_pb2
 try:
     from prefdist.v1 import labeling_pb2 as pb
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+    from prefdist.v1 import trainer_pb2, trainer_pb2_grpc
 except ImportError:  # run from a checkout without installing prefdist
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from prefdist.v1 import labeling_pb2 as pb
     from prefdist.v1 import labeling_pb2_grpc as pb_grpc
+    from prefdist.v1 import trainer_pb2, trainer_pb2_grpc
 
 STATIC = Path(__file__).resolve().parent / "static"
 PAGES = {"/": ("index.html", "text/html; charset=utf-8"),
@@ -123,7 +127,7 @@ HTTP_STATUS = {
 _PRINTABLE = re.compile(r"[\x20-\x7e]*")
 RPC_OF = {"/api/identity": "GetIdentity", "/api/lease": "LeaseQuery", "/api/clip": "GetClip",
           "/api/label": "SubmitLabel", "/api/release": "ReleaseLease",
-          "/api/stats": "GetStatistics"}
+          "/api/stats": "GetStatistics", "/api/run": "GetRunStatus"}
 
 
 def brief(value: str, limit: int = 64) -> str:
@@ -335,7 +339,8 @@ class Handler(BaseHTTPRequestHandler):
             self.close_connection = True
 
     def do_GET(self) -> None:
-        self._dispatch({"/api/identity": self.api_identity, "/api/stats": self.api_stats})
+        self._dispatch({"/api/identity": self.api_identity, "/api/stats": self.api_stats,
+                        "/api/run": self.api_run})
 
     def do_HEAD(self) -> None:
         self._dispatch({})
@@ -469,6 +474,27 @@ class Handler(BaseHTTPRequestHandler):
                          "available": available,
                          "labelers": [{"labeler_id": x.labeler_id, "labels": x.labels,
                                         "leased": x.leased} for x in s.labelers]})
+
+    def api_run(self) -> None:
+        """The run's progress (TrainerService.GetRunStatus, served beside the
+        LabelingService by ``prefdist train``): what the page's progress line shows. A
+        standalone LabelingService has none: UNIMPLEMENTED, as 501."""
+        r = trainer_pb2_grpc.TrainerServiceStub(self.server.channel).GetRunStatus(
+            trainer_pb2.GetRunStatusRequest(), metadata=self._metadata(), timeout=CALL_TIMEOUT_S)
+        self._json(200, run_json(r))
+
+
+RUN_PHASES = {trainer_pb2.RUN_PHASE_PRETRAINING: "pretraining",
+              trainer_pb2.RUN_PHASE_TRAINING: "training",
+              trainer_pb2.RUN_PHASE_FINISHED: "finished"}
+
+
+def run_json(r: trainer_pb2.GetRunStatusResponse) -> dict[str, Any]:
+    """The counts of GetRunStatus a labeler's page shows; ``phase`` null when unreported."""
+    return {"task": r.task, "phase": RUN_PHASES.get(r.phase),
+            **{name: getattr(r, name) for name in (
+                "env_steps", "total_steps", "labels", "labels_answered", "label_budget",
+                "initial_labels", "next_label_target", "queries_pending")}}
 
 
 def is_loopback(host: str) -> bool:
