@@ -1,14 +1,16 @@
-"""Remake ``docs/labeler.png``: the page, in Debian's headless chromium, labeling the clips a
-real training run renders.
+"""Remake ``docs/labeler.png`` and ``docs/labeler-waiting.png``: the page at 1280x720, in
+Debian's headless chromium, labeling the clips a real training run renders.
 
 ::
 
     MUJOCO_GL=egl python tools/labeler/screenshot.py [--preset P] [--out docs/labeler.png]
 
 Starts ``prefdist train PRESET --feedback human`` (in a temporary directory, with a labeler
-token of its own) and the labeler's HTTP server on loopback, signs in, answers one pair (so
-the confirmation and the counters show) and saves the page once the next pair plays. Needs
-``/usr/bin/chromium``, ``/usr/bin/chromedriver`` and selenium, as the browser tests do.
+token of its own) and the labeler's HTTP server on loopback, and signs in at once: while the
+run renders its first clips the page waits, and says why (saved as ``--waiting-out``). Then
+it answers one pair (so the confirmation and the counters show) and saves the page once the
+next pair plays (``--out``). Needs ``/usr/bin/chromium``, ``/usr/bin/chromedriver`` and
+selenium, as the browser tests do.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="half-cheetah")
     p.add_argument("--out", default=str(ROOT / "docs" / "labeler.png"))
+    p.add_argument("--waiting-out", default=str(ROOT / "docs" / "labeler-waiting.png"))
     p.add_argument("--port", type=int, default=8093, help="the labeler page's port")
     args = p.parse_args(argv)
 
@@ -73,10 +76,12 @@ def main(argv: list[str] | None = None) -> int:
         options.binary_location = "/usr/bin/chromium"  # never Selenium Manager's download
         for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
                     "--disable-gpu", "--autoplay-policy=no-user-gesture-required",
-                    "--mute-audio", "--window-size=1280,1000"):
+                    "--mute-audio", "--window-size=1280,720"):
             options.add_argument(arg)
         driver = webdriver.Chrome(service=Service(executable_path="/usr/bin/chromedriver"),
                                   options=options)
+        driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", {
+            "width": 1280, "height": 720, "deviceScaleFactor": 1, "mobile": False})
         url = f"http://127.0.0.1:{args.port}/"
         for _ in range(50):  # the page server may still be starting
             try:
@@ -90,9 +95,24 @@ def main(argv: list[str] | None = None) -> int:
         driver.find_element("id", "signin-button").click()
 
         def ready() -> bool:
-            return driver.execute_script("return document.body.dataset.state") == "ready"
+            return driver.execute_script("return document.body.dataset.state === 'ready' && "
+                                         "document.body.dataset.armed === '1'")
 
-        wait_until(ready, 60, "the first pair")
+        def waiting() -> bool:  # and saying why, with the run's progress
+            return driver.execute_script(
+                "return document.body.dataset.state === 'waiting' && "
+                "['rendering', 'busy'].includes(document.body.dataset.wait) && "
+                "document.getElementById('progress-main').textContent !== ''")
+
+        wait_until(lambda: waiting() or ready(), 60, "the waiting screen")
+        if waiting():
+            time.sleep(0.5)
+            driver.save_screenshot(args.waiting_out)
+            print(f"saved {args.waiting_out}")
+        else:
+            print("screenshot: the first pair came before the waiting screen could be saved",
+                  file=sys.stderr)
+        wait_until(ready, 120, "the first pair")
         ActionChains(driver).send_keys(Keys.ARROW_LEFT).perform()
         wait_until(lambda: not driver.execute_script(
             "return document.body.dataset.heldQuery"), 20, "the label to be sent")

@@ -230,7 +230,8 @@
     } else {
       const run = lastRun && lastRun.phase === 'training'
         ? ` (it is at ${fmt(lastRun.env_steps)} of ${fmt(lastRun.total_steps)} steps)` : '';
-      showWait('busy', 'The agent is busy practising',
+      const first = lastRun && lastRun.phase === 'pretraining';
+      showWait('busy', first ? 'The agent is recording its first clips' : 'The agent is busy practising',
         `New pairs appear here by themselves as soon as it has behaviour to show you${run}; `
         + 'keep this page open.');
     }
@@ -273,8 +274,9 @@
       main = `${fmt(s.labeled)} labels so far`;
     }
     if (run && run.phase) {
-      detail = `Agent: ${fmt(run.env_steps)} / ${fmt(run.total_steps)} steps · `
-        + `${fmt(run.labels_answered)} labels so far · next target ${fmt(run.next_label_target)}`;
+      const n = run.labels_answered;
+      detail = `Run: ${fmt(run.env_steps)} / ${fmt(run.total_steps)} steps · `
+        + `${fmt(n)} ${n === 1 ? 'label' : 'labels'} so far · next target ${fmt(run.next_label_target)}`;
     }
     $('progress-main').textContent = main;
     $('run-progress').textContent = detail;
