@@ -220,11 +220,13 @@
   function explainWait() {
     if (body.dataset.state !== 'waiting' || ['unreachable', 'norender', 'finished'].includes(body.dataset.wait)) return;
     const s = lastStats;
-    if (s && s.pending > 0 && !s.available && s.pending > s.leased) {
+    const mine = s && (s.labelers || []).find((l) => me && l.labeler_id === me.labeler_id);
+    const others = s ? s.leased - (mine ? mine.leased : 0) : 0; // ours: answers in their undo window
+    if (s && !s.available && s.pending > s.leased) {
       const n = s.pending - s.leased;
       showWait('rendering', `${n} ${n === 1 ? 'pair is' : 'pairs are'} being made into videos`,
         'They appear here by themselves in a moment.');
-    } else if (s && s.pending > 0 && !s.available) {
+    } else if (s && !s.available && others > 0) {
       showWait('others', 'Every waiting pair is with another labeler right now',
         'If one is given back or runs out of time, it comes here by itself.');
     } else {
