@@ -950,6 +950,12 @@ def test_a_run_that_cannot_render_says_why_and_keeps_asking(tmp_path: Path,
         assert "Trying again" in page.text("waiting") and "try 2 of 8" in page.text("waiting")
         assert "alice" in page.text("who") and not page.visible("signin")
         assert queue.counts().leased == 0  # nothing was handed out without clips
+        # The run goes away: the page says it is not answering, in plain words.
+        host.stop(grace=0.5)
+        wait_for(lambda: page.js("return document.body.dataset.wait") == "unreachable", 15,
+                 "the unreachable notice")
+        assert "The run isn't answering" in page.text("waiting")
+        assert "UNAVAILABLE" not in page.el("app").text and "UNAVAILABLE" in page.log()
         page.park()
     finally:
         web.shutdown()
@@ -1001,6 +1007,7 @@ def test_a_long_session_by_keyboard(env: Env, alice: Page) -> None:
         order = [k[name][0] for name in ("left", "right", "up", "down")]
         shown: list[str] = []
         progress: list[int] = []
+        tops: set[float] = set()
         for i in range(n):
             # Not yet played through: the answer is ignored, the buttons disabled.
             q = wait_for(lambda: page.state == "ready" and page.js(
@@ -1016,6 +1023,10 @@ def test_a_long_session_by_keyboard(env: Env, alice: Page) -> None:
             assert qid == q and qid not in shown, (qid, shown)
             shown.append(qid)
             assert not in_view(page), in_view(page)
+            # ...and never moved by a notice coming or going, or the instructions folding.
+            tops.add(page.js("return document.getElementById('controls')"
+                             ".getBoundingClientRect().top"))
+            assert len(tops) == 1, tops
             if i == 0:
                 # Speed: both clips together, in step; kept for the pairs after.
                 scrub = page.js("return document.getElementById('scrubber').max")
