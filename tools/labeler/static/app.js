@@ -273,7 +273,7 @@
     } else if (run && run.phase === 'training') {
       main = 'Training';
     } else if (s) {
-      main = `${fmt(s.labeled)} labels so far`;
+      main = `${fmt(s.labeled)} ${s.labeled === 1 ? 'label' : 'labels'} so far`;
     }
     if (run && run.phase) {
       const n = run.labels_answered;
