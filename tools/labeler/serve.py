@@ -40,6 +40,8 @@ Endpoints (all but the static files need the header):
 ``GET /api/policy_clip`` GetPolicyClip       the newest rendered clip of the agent
 ``GET /api/runs``        (each run)          several runs: what each has to label, and the
                                              one that most needs the caller's labels
+``GET /api/run``         GetRunStatus        the run's progress (TrainerService; 501 where
+                                             the target serves none)
 =======================  ==================  =================================================
 
 With several targets (``--target NAME=HOST:PORT`` repeated, or ``--targets FILE``) each
@@ -146,7 +148,8 @@ RPC_OF = {"/api/identity": "GetIdentity", "/api/lease": "LeaseQuery", "/api/clip
           "/api/label": "SubmitLabel", "/api/release": "ReleaseLease",
           "/api/stats": "GetStatistics", "/api/admin/team": "GetStatistics",
           "/api/admin/history": "GetRunHistory", "/api/policy_clip": "GetPolicyClip",
-          "/api/runs": "GetStatistics"}
+          "/api/runs": "GetStatistics",
+          "/api/run": "GetRunStatus"}
 
 
 def brief(value: str, limit: int = 64) -> str:
@@ -380,7 +383,8 @@ class Handler(BaseHTTPRequestHandler):
         self._dispatch({"/api/identity": self.api_identity, "/api/stats": self.api_stats,
                         "/api/admin/team": self.api_admin_team,
                         "/api/admin/history": self.api_admin_history,
-                        "/api/policy_clip": self.api_policy_clip, "/api/runs": self.api_runs})
+                        "/api/policy_clip": self.api_policy_clip, "/api/runs": self.api_runs,
+                        "/api/run": self.api_run})
 
     def do_HEAD(self) -> None:
         self._dispatch({})
@@ -515,6 +519,13 @@ class Handler(BaseHTTPRequestHandler):
                          "labelers": [{"labeler_id": x.labeler_id, "labels": x.labels,
                                         "leased": x.leased} for x in s.labelers]})
 
+    def api_run(self) -> None:
+        """The run's progress (TrainerService.GetRunStatus, served beside the
+        LabelingService by ``prefdist train``): what the page's progress line shows. A
+        standalone LabelingService has none: UNIMPLEMENTED, as 501."""
+        r = trainer_grpc.TrainerServiceStub(self.server.channel).GetRunStatus(
+            trainer_pb.GetRunStatusRequest(), metadata=self._metadata(), timeout=CALL_TIMEOUT_S)
+        self._json(200, run_json(r))
 
     # -- the team view (admin page) and several runs -----------------------------------------
     def _route_run(self) -> bool:
@@ -635,6 +646,19 @@ class Handler(BaseHTTPRequestHandler):
 
 RUN_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
 RUNS_TIMEOUT_S = 5.0
+
+
+RUN_PHASES = {trainer_pb.RUN_PHASE_PRETRAINING: "pretraining",
+              trainer_pb.RUN_PHASE_TRAINING: "training",
+              trainer_pb.RUN_PHASE_FINISHED: "finished"}
+
+
+def run_json(r: trainer_pb.GetRunStatusResponse) -> dict[str, Any]:
+    """The counts of GetRunStatus a labeler's page shows; ``phase`` null when unreported."""
+    return {"task": r.task, "phase": RUN_PHASES.get(r.phase),
+            **{name: getattr(r, name) for name in (
+                "env_steps", "total_steps", "labels", "labels_answered", "label_budget",
+                "initial_labels", "next_label_target", "queries_pending")}}
 
 
 class RunView:
