@@ -894,6 +894,7 @@
     sessionStorage.setItem(TOKEN_KEY, t);
     generation += 1;
     $('who').textContent = `Signed in as ${who.labeler_id}`;
+    $('team-link').hidden = who.role !== 'admin';
     $('signin').hidden = true;
     $('account').hidden = false;
     $('progress').hidden = false;
