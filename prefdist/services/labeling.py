@@ -23,7 +23,7 @@ from typing import Protocol
 import grpc
 
 from prefdist.core.types import WEBM_MEDIA_TYPES, Choice, ClipMeta, pair_key
-from prefdist.labels.store import ComparisonRecord
+from prefdist.labels.store import ComparisonRecord, QueryRecord
 from prefdist.queries.queue import (
     AlreadyLabeled,
     Lease,
@@ -37,6 +37,7 @@ from prefdist.services.checks import INT64_MAX, brief, duration_seconds, scrub
 from prefdist.services.convert import duration, timestamp
 from prefdist.services.handlers import add_servicer
 from prefdist.services.server import ServerConfig
+from prefdist.services.team import LabelerTally, TeamTally
 from prefdist.v1 import labeling_pb2 as pb
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc
 
@@ -45,6 +46,7 @@ MAX_REQUEST_ID = 128
 MAX_LEASE_WAIT_S = 30.0
 MAX_PAGE = 1000
 DEFAULT_PAGE = 100
+POLICY_CLIP_LOOKBACK = 50  # GetPolicyClip looks at this many of the newest queries
 _RETRY_AFTER_S = 1.0  # retry_after when no lease's end bounds the wait
 _PAGE_TOKEN_PREFIX = "seq:"
 _WATCH_COALESCE_S = 0.05
@@ -141,6 +143,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         self._outcomes: list[tuple[asyncio.Future[Submitted], Future[Submitted]]] = []
         self._outcomes_lock = threading.Lock()
         self._outcomes_scheduled = False
+        self.team = TeamTally(queue.store)
 
     def add_to(self, server: grpc.aio.Server) -> None:
         add_servicer(server, self, pb.DESCRIPTOR.services_by_name["LabelingService"])
@@ -408,6 +411,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         stats = self.queue.statistics()
         counts = self.queue.counts()
         leases = self.queue.leases_by_labeler()
+        tallies = await asyncio.to_thread(self.team.refresh)
         names = set(stats.by_labeler) | set(leases)
         if identity.role != Role.ADMIN:
             names = {identity.labeler}
@@ -415,11 +419,25 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             pending=counts.pending, leased=counts.leased, labeled=stats.labeled,
             offered=stats.offered, labels_per_second=stats.labels_per_second,
             labels_per_query=self.queue.labels_per_query,
-            labelers=[pb.LabelerStatistics(labeler_id=n, labels=stats.by_labeler.get(n, 0),
-                                             leased=leases.get(n, 0)) for n in sorted(names)])
+            labelers=[self._labeler_statistics(n, stats.by_labeler.get(n, 0),
+                                               leases.get(n, 0), tallies.get(n))
+                      for n in sorted(names)])
         if math.isfinite(stats.agreement):  # NaN: no query has several labels (unset)
             response.agreement = stats.agreement
         return response
+
+    @staticmethod
+    def _labeler_statistics(name: str, labels: int, leased: int,
+                            tally: LabelerTally | None) -> pb.LabelerStatistics:
+        entry = pb.LabelerStatistics(labeler_id=name, labels=labels, leased=leased)
+        if tally is not None and tally.first_time is not None and tally.last_time is not None:
+            entry.first_label_time.CopyFrom(timestamp(tally.first_time))
+            entry.last_label_time.CopyFrom(timestamp(tally.last_time))
+            entry.labels_per_hour = tally.labels_per_hour
+            entry.compared = tally.compared
+            if tally.agreement is not None:
+                entry.agreement = tally.agreement
+        return entry
 
     @requires()
     async def GetIdentity(self, request: pb.GetIdentityRequest,
@@ -457,3 +475,34 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             lease_duration=duration(self.queue.lease_seconds),
             clip_chunk_bytes=CHUNK_BYTES, labels_per_query=self.queue.labels_per_query,
             clip_media_types=self.clip_media_types)
+
+    def _newest_rendered(self) -> tuple[QueryRecord, ClipMeta] | None:
+        """The newest of the last POLICY_CLIP_LOOKBACK stored queries (answered or not) whose
+        left clip is rendered and still stored."""
+        assert self.clips is not None
+        store = self.queue.store
+        recent = store.queries(since_seq=max(0, store.last_query_seq() - POLICY_CLIP_LOOKBACK))
+        for query in reversed(recent):
+            meta = self.clips.clip_for(query.left_id)
+            if meta is not None:
+                return query, meta
+        return None
+
+    @requires()
+    async def GetPolicyClip(self, request: pb.GetPolicyClipRequest,
+                            context: grpc.aio.ServicerContext) -> pb.GetPolicyClipResponse:
+        if self.clips is None:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                f"clips are unavailable: {self.no_clips_reason}")
+        newest = await asyncio.to_thread(self._newest_rendered)
+        if newest is None:
+            await context.abort(grpc.StatusCode.NOT_FOUND,
+                                "no clip is rendered yet: the run has offered no query with "
+                                "rendered clips; ask again later")
+        query, meta = newest
+        clip = pb.Clip(clip_id=meta.clip_id, segment_id=meta.segment_id,
+                       media_type=meta.media_type, width=meta.width, height=meta.height,
+                       fps=meta.fps, frames=meta.frames, size_bytes=meta.size_bytes,
+                       sha256=meta.sha256, steps=query.steps)
+        return pb.GetPolicyClipResponse(clip=clip, query_id=query.id,
+                                        create_time=timestamp(query.created_at))
