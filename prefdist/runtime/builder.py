@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 from typing import Any
 
 from prefdist.core.calls import Handle, WorkerLost, gather
@@ -188,7 +190,7 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
     if "labeler" in generated:
         lines.append(f"  a labeler token: {generated['labeler']}")
     if config.feedback == "human":
-        lines.append(f"  label it yourself: python tools/labeler/serve.py --target "
+        lines.append(f"  label it yourself: {_labeler_command()} --target "
                      f"{address}, then open http://127.0.0.1:8080/ and sign in with "
                      + ("the labeler token" if "labeler" in generated else
                         "a labeler or admin token"))
@@ -207,3 +209,15 @@ def learner_preset(config: RunConfig, task: TaskSpec) -> RLPreset:
     """The learner's collection shape and settings for the run (``envs_per_worker``)."""
     rl = rl_preset_for(task)
     return replace(rl, n_envs=config.envs_per_worker) if config.envs_per_worker else rl
+
+
+def _labeler_command() -> str:
+    """How to start the web labeler from here: this interpreter (the venv prefdist runs in)
+    and the checkout's tools/labeler/serve.py (relative to the working directory where it
+    lies below it)."""
+    script = Path(__file__).resolve().parents[2] / "tools" / "labeler" / "serve.py"
+    if not script.exists():  # an installed prefdist: the labeler is in the source tree
+        return f"{sys.executable} tools/labeler/serve.py (from a prefdist checkout)"
+    with contextlib.suppress(ValueError):
+        script = script.relative_to(Path.cwd())
+    return f"{sys.executable} {script}"
