@@ -24,6 +24,7 @@ from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.registry import RLPreset
 from prefdist.runtime.config import RunConfig, rl_preset_for
 from prefdist.runtime.placement import Devices, Kind, LocalPlacement, Placement, RayPlacement
+from prefdist.runtime.query_source import QUERY_RESERVE
 from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
@@ -111,7 +112,8 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
             fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
             buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
             selection=config.selection, lease_seconds=config.lease_seconds,
-            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp)
+            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
+            reserve=query_reserve(config))
         oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
         reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
                                  str(run_dir.labels), config.seed, oracle)
@@ -124,6 +126,15 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     identities = dict(zip(named, gather([h.call(RoleIdentity.identity)
                                          for h in named.values()]), strict=True))
     return Roles(group, learner, reward, schedule, identities)
+
+
+def query_reserve(config: RunConfig) -> int:
+    """Queries the run keeps on offer ahead of its label schedule (see
+    :mod:`prefdist.runtime.query_source`): :data:`QUERY_RESERVE` where labels come from
+    outside the process, so that labelers find clips drawn before they ask; 0 with the
+    in-process oracle (the paper's schedule exactly) and with ``await_labels`` (each update
+    waits for every query offered, so its labels keep the schedule's timing too)."""
+    return QUERY_RESERVE if config.feedback == "human" and not config.await_labels else 0
 
 
 def run_tokens(config: RunConfig, run_dir: RunDir, tokens: TokenTable | None
