@@ -15,7 +15,7 @@ from prefdist.labels.oracle import SyntheticOracle
 from prefdist.queries.schedule import LabelSchedule
 from prefdist.reward.model import RewardNetSpec
 from prefdist.runtime.builder import query_reserve
-from prefdist.runtime.query_source import QUERY_RESERVE, RewardRoleConfig
+from prefdist.runtime.query_source import RewardRoleConfig
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.run import RunConfig
 
@@ -44,7 +44,8 @@ def _answer(role: RewardModelRole, n: int, tag: str) -> None:
 
 
 def test_the_run_keeps_a_reserve_only_for_labels_from_outside_the_process() -> None:
-    assert query_reserve(RunConfig(feedback="human")) == QUERY_RESERVE > 0
+    assert query_reserve(RunConfig(feedback="human")) == RunConfig().render_depth > 0
+    assert query_reserve(RunConfig(feedback="human", render_depth=7)) == 7
     assert query_reserve(RunConfig(feedback="oracle")) == 0
     assert query_reserve(RunConfig(feedback="human", await_labels=True)) == 0
     with pytest.raises(ValueError, match="reserve"):

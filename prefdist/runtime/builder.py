@@ -24,7 +24,6 @@ from prefdist.reward.model import RewardNetSpec
 from prefdist.rl.registry import RLPreset
 from prefdist.runtime.config import RunConfig, rl_preset_for
 from prefdist.runtime.placement import Devices, Kind, LocalPlacement, Placement, RayPlacement
-from prefdist.runtime.query_source import QUERY_RESERVE
 from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
@@ -130,11 +129,14 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
 
 def query_reserve(config: RunConfig) -> int:
     """Queries the run keeps on offer ahead of its label schedule (see
-    :mod:`prefdist.runtime.query_source`): :data:`QUERY_RESERVE` where labels come from
-    outside the process, so that labelers find clips drawn before they ask; 0 with the
-    in-process oracle (the paper's schedule exactly) and with ``await_labels`` (each update
-    waits for every query offered, so its labels keep the schedule's timing too)."""
-    return QUERY_RESERVE if config.feedback == "human" and not config.await_labels else 0
+    :mod:`prefdist.runtime.query_source`) where labels come from outside the process: its
+    ``render_depth``, so that the renderer has that many to draw before anyone asks. One is
+    the pair a labeler is looking at; the others must cover the time until the next policy
+    update offers a new query (up to ~6 s at ~420 steps/s on a loaded 2-core machine) plus
+    its two clips (~2 s): 3 pairs of 3 s each do, 2 did not (a 1.9 s wait, 2026-12-19).
+    0 with the in-process oracle (the paper's schedule exactly) and with ``await_labels``
+    (each update waits for every query offered, so its labels keep the schedule's timing)."""
+    return config.render_depth if config.feedback == "human" and not config.await_labels else 0
 
 
 def run_tokens(config: RunConfig, run_dir: RunDir, tokens: TokenTable | None

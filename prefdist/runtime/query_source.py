@@ -7,14 +7,15 @@ all lease from. A pair is never asked twice.
 
 Where labels come from outside the process (people, or the gRPC oracle, without
 ``await_labels``) a labeler must not wait while a query's clips are drawn, so the source
-also keeps a small reserve on offer: it offers ``max(owed, reserve - unanswered)`` queries
-(:data:`QUERY_RESERVE`; unanswered: offered and not yet fully answered, leased ones
-included), never beyond the budget, from the second offering on (the first, the initial
-labels, is the schedule's alone: RL may wait for all of it). The schedule then says how
-many labels are asked for *at least* by each point of training: a labeler faster than it
-is always offered up to ``reserve`` more, so the budget may be spent before
-``total_steps`` (the run then goes on with the labels it has). With the in-process oracle
-(``reserve`` 0) the labels follow the schedule exactly, as in the paper.
+also keeps a small reserve on offer (``RewardRoleConfig.reserve``: the run's
+``render_depth``, see :func:`prefdist.runtime.builder.query_reserve`): it offers
+``max(owed, reserve - unanswered)`` queries (unanswered: offered and not yet fully
+answered, leased ones included), never beyond the budget, from the second offering on (the
+first, the initial labels, is the schedule's alone: RL may wait for all of it). The
+schedule then says how many labels are asked for *at least* by each point of training: a
+labeler faster than it is always offered up to ``reserve`` more, so the budget may be spent
+before ``total_steps`` (the run then goes on with the labels it has). With the in-process
+oracle (``reserve`` 0) the labels follow the schedule exactly, as in the paper.
 
 Every offered query is in the label store (see :mod:`prefdist.queries.queue`), so a
 checkpoint keeps only the schedule's position: how many queries were offered and the store
@@ -42,12 +43,6 @@ from prefdist.queries.selection import select_queries
 from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardModel
 
-# Queries kept on offer for labelers outside the process. One is the pair a labeler is
-# looking at; the other two are drawn while it does: a new query is offered at the next
-# policy update (every ~2.5 s at ~420 steps/s on a loaded 2-core machine) and its two
-# HalfCheetah clips take ~1.5 s more, longer than the one pair (3 s) a reserve of 2 leaves.
-QUERY_RESERVE = 3
-
 
 @dataclass
 class RewardRoleConfig:
@@ -67,8 +62,8 @@ class RewardRoleConfig:
     # role's process), and mixed precision for the fit there ("off", "bf16", "fp16").
     device: str = "cpu"
     amp: str = "off"
-    # Queries kept on offer ahead of the schedule (see the module docstring): QUERY_RESERVE
-    # where labels come from outside the process, 0 (the schedule alone) otherwise.
+    # Queries kept on offer ahead of the schedule (see the module docstring) where labels
+    # come from outside the process; 0: the schedule alone.
     reserve: int = 0
 
     def __post_init__(self) -> None:
