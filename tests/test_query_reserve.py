@@ -53,23 +53,26 @@ def test_the_run_keeps_a_reserve_only_for_labels_from_outside_the_process() -> N
 
 
 def test_external_labelers_are_kept_a_reserve_up_to_the_budget(tmp_path: Path) -> None:
-    role = _role(tmp_path / "l.sqlite", reserve=3)
+    role = _role(tmp_path / "l.sqlite", reserve=4)
     try:
         assert role.request_labels(0) == 2  # the initial labels alone: RL may wait for them
-        assert role.request_labels(0) == 1  # then topped up to 3 unanswered
         assert role.request_labels(0) == 0
-        _answer(role, 2, "a")
-        assert role.request_labels(0) == 2 and role.queue.pending() == 3
+        _answer(role, 1, "a")
+        assert role.request_labels(0) == 0  # not until both are answered
+        _answer(role, 1, "b")
+        assert role.request_labels(0) == 4 and role.request_labels(0) == 0
+        _answer(role, 2, "c")
+        assert role.request_labels(0) == 2 and role.queue.pending() == 4
         assert SCHEDULE.owed(0, role.queue.offered) == 0  # ahead of the schedule
         # The schedule still decides where it owes more than the reserve.
-        assert role.request_labels(999) == SCHEDULE.due(999) - 5 == 4
-        answered = 2
+        assert role.request_labels(999) == SCHEDULE.due(999) - 8 == 1
+        answered = 0
         while role.queue.offered < SCHEDULE.budget:
-            _answer(role, 3, f"b{answered}")
+            _answer(role, 3, f"d{answered}")
             answered += 3
             role.request_labels(999)
         assert role.queue.offered == SCHEDULE.budget  # never beyond it
-        _answer(role, 3, "c")
+        _answer(role, 4, "e")
         assert role.queue.pending() == 0 and role.request_labels(1000) == 0
         assert role.queue.statistics().offered == SCHEDULE.budget
     finally:
@@ -92,25 +95,44 @@ def test_the_in_process_oracle_gets_the_schedule_exactly(tmp_path: Path) -> None
 def test_a_resumed_run_counts_the_reserve_it_offered(tmp_path: Path) -> None:
     """Queries offered ahead of the schedule before and after the checkpoint are counted as
     offered on resume, and the restored unanswered ones count toward the reserve."""
-    before = _role(tmp_path / "l.sqlite", reserve=3)
+    before = _role(tmp_path / "l.sqlite", reserve=4)
     before.request_labels(0)
-    before.request_labels(0)
-    _answer(before, 1, "a")
+    _answer(before, 2, "a")
+    assert before.request_labels(0) == 4
+    _answer(before, 1, "b")
     state = before.state_dict()
-    assert state["offered"] == 3
-    _answer(before, 2, "b")  # after the checkpoint
+    assert state["offered"] == 6
+    _answer(before, 2, "c")  # after the checkpoint
     assert before.request_labels(0) == 3  # so are these
     before.close()  # the process dies here
 
-    after = _role(tmp_path / "l.sqlite", reserve=3)
+    after = _role(tmp_path / "l.sqlite", reserve=4)
     try:
         assert after.load_state_dict(state) == 2
-        assert after.queue.offered == 6 and after.queue.pending() == 3
+        assert after.queue.offered == 9 and after.queue.pending() == 4
         assert after.request_labels(0) == 0  # the restored queries are the reserve
-        _answer(after, 3, "c")
-        assert after.request_labels(0) == 3 and after.queue.offered == 9
-        _answer(after, 3, "d")
-        assert after.request_labels(1000) == 1  # the budget's last
+        _answer(after, 4, "d")
+        assert after.request_labels(0) == 1  # the budget's last
         assert after.queue.offered == SCHEDULE.budget
+        assert after.request_labels(1000) == 0
+    finally:
+        after.close()
+
+
+def test_a_run_resumed_in_pretraining_adds_nothing_to_the_initial_queries(
+        tmp_path: Path) -> None:
+    """RL waits for every query offered before it starts: a run resumed with its initial
+    queries unanswered is not offered a reserve on top until they are answered."""
+    before = _role(tmp_path / "l.sqlite", reserve=4)
+    assert before.request_labels(0) == 2
+    state = before.state_dict()
+    before.close()
+
+    after = _role(tmp_path / "l.sqlite", reserve=4)
+    try:
+        after.load_state_dict(state)
+        assert after.queue.offered == 2 and after.request_labels(0) == 0
+        _answer(after, 2, "a")
+        assert after.request_labels(0) == 4
     finally:
         after.close()

@@ -133,7 +133,7 @@ def query_reserve(config: RunConfig) -> int:
     ``render_depth``, so that the renderer has that many to draw before anyone asks. One is
     the pair a labeler is looking at; the others must cover the time until the next policy
     update offers a new query (up to ~6 s at ~420 steps/s on a loaded 2-core machine) plus
-    its two clips (~2 s): 3 pairs of 3 s each do, 2 did not (a 1.9 s wait, 2026-12-19).
+    its two clips (~2 s): 3 pairs of 3 s each do, 2 did not (a 1.9 s wait, 2026-12-18).
     0 with the in-process oracle (the paper's schedule exactly) and with ``await_labels``
     (each update waits for every query offered, so its labels keep the schedule's timing)."""
     return config.render_depth if config.feedback == "human" and not config.await_labels else 0

@@ -10,8 +10,8 @@ Where labels come from outside the process (people, or the gRPC oracle, without
 also keeps a small reserve on offer (``RewardRoleConfig.reserve``: the run's
 ``render_depth``, see :func:`prefdist.runtime.builder.query_reserve`): it offers
 ``max(owed, reserve - unanswered)`` queries (unanswered: offered and not yet fully
-answered, leased ones included), never beyond the budget, from the second offering on (the
-first, the initial labels, is the schedule's alone: RL may wait for all of it). The
+answered, leased ones included), never beyond the budget; before RL starts, only once the
+initial queries are answered (RL may wait for every query offered until then). The
 schedule then says how many labels are asked for *at least* by each point of training: a
 labeler faster than it is always offered up to ``reserve`` more, so the budget may be spent
 before ``total_steps`` (the run then goes on with the labels it has). With the in-process
@@ -104,9 +104,12 @@ class QuerySource:
         holds the reward model still while the candidates are scored."""
         offered = self.queue.offered
         owed = self.schedule.owed(env_steps, offered)
-        # Not in the first offering (the initial labels, which RL may wait for).
-        if self.config.reserve and (offered or env_steps):
-            owed = max(owed, self.config.reserve - self.queue.pending())
+        if self.config.reserve:
+            pending = self.queue.pending()
+            # Before RL, not until the initial queries are answered: RL may wait for every
+            # query offered then (also after a resume in pretraining).
+            if env_steps > 0 or (offered and offered - pending >= self.schedule.initial()):
+                owed = max(owed, self.config.reserve - pending)
         owed = min(owed, self.schedule.budget - offered)
         if owed <= 0 or len(self.buffer) < 2:
             return 0

@@ -298,7 +298,8 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
     or none offered; the label schedule owed nothing). Clip waits are split again by
     whether a query was on offer when the labeler asked (``backlog_*``: render-ahead's
     job) or not (``dry_*``: the agent offered one afterwards, and its clips are drawn while
-    the labeler waits; only faster drawing shortens that). Fetching the two clips is timed apart
+    the labeler waits; rare since the query source keeps ``render_depth`` queries on offer
+    for human feedback, unless the budget is spent). Fetching the two clips is timed apart
     (``fetch_ms``, per pair); the first query's wait (run start, renderer warm-up) too.
     """
     import json
