@@ -55,15 +55,13 @@ def test_the_run_keeps_a_reserve_only_for_labels_from_outside_the_process() -> N
 def test_external_labelers_are_kept_a_reserve_up_to_the_budget(tmp_path: Path) -> None:
     role = _role(tmp_path / "l.sqlite", reserve=4)
     try:
-        assert role.request_labels(0) == 2  # the initial labels alone: RL may wait for them
-        assert role.request_labels(0) == 0
-        _answer(role, 1, "a")
-        assert role.request_labels(0) == 0  # not until both are answered
-        _answer(role, 1, "b")
-        assert role.request_labels(0) == 4 and role.request_labels(0) == 0
+        assert role.request_labels(0) == 2  # the initial labels alone: RL waits for them
+        _answer(role, 2, "a")
+        assert role.request_labels(0) == 0  # still pretraining
+        assert role.request_labels(1) == 4 and role.request_labels(1) == 0
         _answer(role, 2, "c")
-        assert role.request_labels(0) == 2 and role.queue.pending() == 4
-        assert SCHEDULE.owed(0, role.queue.offered) == 0  # ahead of the schedule
+        assert role.request_labels(1) == 2 and role.queue.pending() == 4
+        assert SCHEDULE.owed(1, role.queue.offered) == 0  # ahead of the schedule
         # The schedule still decides where it owes more than the reserve.
         assert role.request_labels(999) == SCHEDULE.due(999) - 8 == 1
         answered = 0
@@ -98,31 +96,30 @@ def test_a_resumed_run_counts_the_reserve_it_offered(tmp_path: Path) -> None:
     before = _role(tmp_path / "l.sqlite", reserve=4)
     before.request_labels(0)
     _answer(before, 2, "a")
-    assert before.request_labels(0) == 4
+    assert before.request_labels(1) == 4
     _answer(before, 1, "b")
     state = before.state_dict()
     assert state["offered"] == 6
     _answer(before, 2, "c")  # after the checkpoint
-    assert before.request_labels(0) == 3  # so are these
+    assert before.request_labels(1) == 3  # so are these
     before.close()  # the process dies here
 
     after = _role(tmp_path / "l.sqlite", reserve=4)
     try:
         assert after.load_state_dict(state) == 2
         assert after.queue.offered == 9 and after.queue.pending() == 4
-        assert after.request_labels(0) == 0  # the restored queries are the reserve
+        assert after.request_labels(1) == 0  # the restored queries are the reserve
         _answer(after, 4, "d")
-        assert after.request_labels(0) == 1  # the budget's last
+        assert after.request_labels(1) == 1  # the budget's last
         assert after.queue.offered == SCHEDULE.budget
         assert after.request_labels(1000) == 0
     finally:
         after.close()
 
 
-def test_a_run_resumed_in_pretraining_adds_nothing_to_the_initial_queries(
-        tmp_path: Path) -> None:
-    """RL waits for every query offered before it starts: a run resumed with its initial
-    queries unanswered is not offered a reserve on top until they are answered."""
+def test_pretraining_waits_for_the_initial_queries_alone(tmp_path: Path) -> None:
+    """RL waits for every query offered before it starts, also in a run resumed with its
+    initial queries answered or not: none is offered on top of them until RL runs."""
     before = _role(tmp_path / "l.sqlite", reserve=4)
     assert before.request_labels(0) == 2
     state = before.state_dict()
@@ -132,7 +129,8 @@ def test_a_run_resumed_in_pretraining_adds_nothing_to_the_initial_queries(
     try:
         after.load_state_dict(state)
         assert after.queue.offered == 2 and after.request_labels(0) == 0
-        _answer(after, 2, "a")
-        assert after.request_labels(0) == 4
+        _answer(after, 2, "a")  # answered before pretraining's wait begins
+        assert after.request_labels(0) == 0
+        assert after.request_labels(1) == 4
     finally:
         after.close()

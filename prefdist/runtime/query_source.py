@@ -10,8 +10,8 @@ Where labels come from outside the process (people, or the gRPC oracle, without
 also keeps a small reserve on offer (``RewardRoleConfig.reserve``: the run's
 ``render_depth``, see :func:`prefdist.runtime.builder.query_reserve`): it offers
 ``max(owed, reserve - unanswered)`` queries (unanswered: offered and not yet fully
-answered, leased ones included), never beyond the budget; before RL starts, only once the
-initial queries are answered (RL may wait for every query offered until then). The
+answered, leased ones included), never beyond the budget, once RL has started (pretraining
+waits for every query offered before it, so they are the schedule's alone). The
 schedule then says how many labels are asked for *at least* by each point of training: a
 labeler faster than it is always offered up to ``reserve`` more, so the budget may be spent
 before ``total_steps`` (the run then goes on with the labels it has). With the in-process
@@ -104,12 +104,9 @@ class QuerySource:
         holds the reward model still while the candidates are scored."""
         offered = self.queue.offered
         owed = self.schedule.owed(env_steps, offered)
-        if self.config.reserve:
-            pending = self.queue.pending()
-            # Before RL, not until the initial queries are answered: RL may wait for every
-            # query offered then (also after a resume in pretraining).
-            if env_steps > 0 or (offered and offered - pending >= self.schedule.initial()):
-                owed = max(owed, self.config.reserve - pending)
+        # Not before RL (step 0): pretraining waits for every query offered then.
+        if self.config.reserve and env_steps > 0:
+            owed = max(owed, self.config.reserve - self.queue.pending())
         owed = min(owed, self.schedule.budget - offered)
         if owed <= 0 or len(self.buffer) < 2:
             return 0
