@@ -27,6 +27,15 @@ same rules:
   that a labeler who held one at the crash can still answer, the restored queries may be
   withheld from new leases for a while (``hold_restored_seconds``), normally one lease
   period: every lease granted before the crash has ended by then.
+- A run may offer queries ahead of its label schedule, so that their clips are drawn before
+  anyone asks, and still hand them out only when the schedule owes them: with a lease limit
+  (:meth:`QueryQueue.set_lease_limit`) only the first ``limit`` queries offered (answered
+  ones included, in offer order) may be leased. The queries after them are *ahead*: stored,
+  and rendered (the renderer draws what labelers cannot lease yet), but neither leasable nor
+  counted as waiting for labels until the limit rises; labels for them are still taken.
+  Counted, not tracked by id: the newest ``offered - limit`` pending queries are ahead, so a
+  label taken for one of them (a lease granted before a restart) holds back an older one
+  instead, and no more than ``limit`` queries are ever answered or leasable.
 """
 
 from __future__ import annotations
@@ -119,10 +128,11 @@ class Submitted:
 
 @dataclass(frozen=True)
 class QueueCounts:
-    pending: int  # waiting for labels, leased or not
+    pending: int  # waiting for labels, leased or not (not those ahead of the lease limit)
     leased: int  # under a live lease
     available: int  # leasable now by the caller the counts were asked for
     held: int = 0  # restored after a restart and not leasable yet (see the module docstring)
+    ahead: int = 0  # offered ahead of the lease limit (not in ``pending``; see the docstring)
 
 
 @dataclass(frozen=True)
@@ -219,6 +229,7 @@ class QueryQueue:
         self._committer.start()
         self._closed = False
         self._leasing_stopped = False  # stop_leasing(): the run has finished
+        self._lease_limit: int | None = None  # set_lease_limit(); None: no limit
         # The queries restored from the store (see the module docstring), oldest first.
         self.restored: list[Query] = self._reopen(store.open_queries(labels_per_query),
                                                   hold_restored_seconds)
@@ -324,6 +335,31 @@ class QueryQueue:
         with self._lock:
             return self.offered, self._last_seq
 
+    def set_lease_limit(self, limit: int | None) -> None:
+        """Let labelers lease only the first ``limit`` queries offered, counting every query
+        offered (``offered``, answered ones included); the later ones are ahead (see the
+        module docstring). None: no limit (the default)."""
+        if limit is not None and (not isinstance(limit, int) or limit < 0):
+            raise ValueError(f"the lease limit must be None or an integer >= 0, got {limit!r}")
+        with self._lock:
+            changed = limit != self._lease_limit
+            self._lease_limit = limit
+        if changed:
+            self._notify()
+
+    def _ahead(self) -> set[str]:
+        """The pending queries ahead of the lease limit: the newest ``offered - limit``.
+        Under the lock."""
+        if self._lease_limit is None:
+            return set()
+        n = min(len(self._pending), self.offered - self._lease_limit)
+        return set(itertools.islice(reversed(self._pending), n)) if n > 0 else set()
+
+    def ahead(self) -> int:
+        """Pending queries offered ahead of the lease limit (not leasable yet)."""
+        with self._lock:
+            return len(self._ahead())
+
     def _add(self, query: Query) -> None:
         self._pending[query.id] = query
         self._free[query.id] = None
@@ -389,15 +425,16 @@ class QueryQueue:
 
     def lease(self, labeler: str, ready_only: bool = False) -> Lease | None:
         """Lease the oldest query nobody holds a live lease on and ``labeler`` has not
-        answered (with ``ready_only``, only queries whose clips are rendered); None when
-        there is none. A labeler may hold several leases at once."""
+        answered (with ``ready_only``, only queries whose clips are rendered), within the
+        lease limit; None when there is none. A labeler may hold several leases at once."""
         now = self.clock()
         with self._lock:
             reclaimed = self._reclaim(now)
             chosen = None
+            ahead = self._ahead()
             for qid in (() if self._leasing_stopped else self._free):
                 if (ready_only and qid not in self._ready) or self._answered_by(qid, labeler) \
-                        or self._is_held(qid, now):
+                        or self._is_held(qid, now) or qid in ahead:
                     continue
                 chosen = qid
                 break
@@ -449,12 +486,14 @@ class QueryQueue:
         with self._lock:
             self._reclaim(now)
             held = sum(1 for qid in list(self._held) if self._is_held(qid, now))
+            ahead = self._ahead()
             available = sum(
                 1 for qid in (() if self._leasing_stopped else self._free)
                 if not (ready_only and qid not in self._ready)
                 and not (labeler is not None and self._answered_by(qid, labeler))
-                and not (held and qid in self._held))
-            return QueueCounts(len(self._pending), len(self._leases), available, held)
+                and not (held and qid in self._held) and qid not in ahead)
+            return QueueCounts(len(self._pending) - len(ahead), len(self._leases), available,
+                               held, len(ahead))
 
     def leases_by_labeler(self) -> dict[str, int]:
         with self._lock:

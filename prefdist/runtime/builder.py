@@ -128,14 +128,11 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
 
 
 def query_reserve(config: RunConfig) -> int:
-    """Queries the run keeps on offer ahead of its label schedule (see
-    :mod:`prefdist.runtime.query_source`) where labels come from outside the process: its
-    ``render_depth``, so that the renderer has that many to draw before anyone asks. One is
-    the pair a labeler is looking at; the others must cover the time until the next policy
-    update offers a new query (up to ~6 s at ~420 steps/s on a loaded 2-core machine) plus
-    its two clips (~2 s): 3 pairs of 3 s each do, 2 did not (a 1.9 s wait, 2026-12-18).
-    0 with the in-process oracle (the paper's schedule exactly) and with ``await_labels``
-    (each update waits for every query offered, so its labels keep the schedule's timing)."""
+    """Queries the run offers ahead of its label schedule where labels come from outside
+    the process, rendered but leased only once the schedule owes them (see
+    :mod:`prefdist.runtime.query_source`): its ``render_depth``, so that the renderer has
+    that many drawn before the schedule releases them. 0 with the in-process oracle and
+    with ``await_labels`` (each update waits for every query offered)."""
     return config.render_depth if config.feedback == "human" and not config.await_labels else 0
 
 

@@ -88,8 +88,8 @@ class RunConfig:
     # With human feedback, RL starts only once the initial queries are answered (the paper's
     # pretraining); False starts at once and fits on labels as they come.
     wait_for_initial_labels: bool = True
-    # Queries kept rendered ahead of human labelers, and kept on offer ahead of the label
-    # schedule for them (unanswered, leased ones included; see builder.query_reserve).
+    # Queries kept rendered ahead of human labelers, also offered (and rendered) ahead of
+    # the label schedule for them, leased once it owes them (see builder.query_reserve).
     render_depth: int = 4
     # Ray placement, human feedback: render-worker actors that draw the clips (each with
     # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the

@@ -7,15 +7,16 @@ all lease from. A pair is never asked twice.
 
 Where labels come from outside the process (people, or the gRPC oracle, without
 ``await_labels``) a labeler must not wait while a query's clips are drawn, so the source
-also keeps a small reserve on offer (``RewardRoleConfig.reserve``: the run's
-``render_depth``, see :func:`prefdist.runtime.builder.query_reserve`): it offers
-``max(owed, reserve - unanswered)`` queries (unanswered: offered and not yet fully
-answered, leased ones included), never beyond the budget, once RL has started (pretraining
-waits for every query offered before it, so they are the schedule's alone). The
-schedule then says how many labels are asked for *at least* by each point of training: a
-labeler faster than it is always offered up to ``reserve`` more, so the budget may be spent
-before ``total_steps`` (the run then goes on with the labels it has). With the in-process
-oracle (``reserve`` 0) the labels follow the schedule exactly, as in the paper.
+renders ahead and leases when due: it offers up to ``due + reserve`` queries (due: what the
+schedule owes by now, :meth:`LabelSchedule.due`; ``RewardRoleConfig.reserve``: the run's
+``render_depth``, see :func:`prefdist.runtime.builder.query_reserve`), never beyond the
+budget, and sets the queue's lease limit to ``due``: labelers may lease only the first
+``due`` queries offered. The others are stored and their clips drawn, but held until the
+schedule owes them (:meth:`QueryQueue.set_lease_limit`), so the labels keep the paper's
+schedule however fast the labelers are, before RL too (pretraining waits for the initial
+queries alone, not for those offered ahead of them). A resume sets the limit from the
+schedule at the checkpoint's env steps: restored queries beyond it stay held. With the
+in-process oracle (``reserve`` 0) nothing is offered ahead and there is no limit.
 
 Every offered query is in the label store (see :mod:`prefdist.queries.queue`), so a
 checkpoint keeps only the schedule's position: how many queries were offered and the store
@@ -62,8 +63,8 @@ class RewardRoleConfig:
     # role's process), and mixed precision for the fit there ("off", "bf16", "fp16").
     device: str = "cpu"
     amp: str = "off"
-    # Queries kept on offer ahead of the schedule (see the module docstring) where labels
-    # come from outside the process; 0: the schedule alone.
+    # Queries offered (and rendered) ahead of the schedule, leased only once it owes them
+    # (see the module docstring), where labels come from outside the process; 0: none.
     reserve: int = 0
 
     def __post_init__(self) -> None:
@@ -93,21 +94,24 @@ class QuerySource:
                                 else 0.0)
         self.rng = np.random.default_rng(seed)
         self._asked: set[frozenset[str]] = set()
+        self.env_steps = 0  # of the latest request_labels: the schedule's position
+        if config.reserve:  # nothing leasable until the schedule (or a resume) says
+            self.queue.set_lease_limit(0)
 
     def add_segments(self, segments: list[Segment]) -> None:
         self.buffer.extend(segments)
 
     def request_labels(self, env_steps: int,
                        model: Callable[[], AbstractContextManager[RewardModel]]) -> int:
-        """Offer as many new queries as the schedule owes, or as keep ``config.reserve``
-        unanswered, whichever is more, within the budget; returns how many. ``model()``
-        holds the reward model still while the candidates are scored."""
-        offered = self.queue.offered
-        owed = self.schedule.owed(env_steps, offered)
-        # Not before RL (step 0): pretraining waits for every query offered then.
-        if self.config.reserve and env_steps > 0:
-            owed = max(owed, self.config.reserve - self.queue.pending())
-        owed = min(owed, self.schedule.budget - offered)
+        """Offer new queries up to what the schedule owes plus ``config.reserve``, within
+        the budget, leasable up to what it owes (see the module docstring); returns how
+        many were offered. ``model()`` holds the reward model still while the candidates
+        are scored."""
+        self.env_steps = env_steps
+        due = self.schedule.due(env_steps)
+        if self.config.reserve:  # before offering: the due ones are leasable at once
+            self.queue.set_lease_limit(due)
+        owed = min(due + self.config.reserve, self.schedule.budget) - self.queue.offered
         if owed <= 0 or len(self.buffer) < 2:
             return 0
         with model() as scorer:
@@ -131,17 +135,22 @@ class QuerySource:
         return (obs.reshape(-1, *obs.shape[2:])[-n:], acts.reshape(-1, *acts.shape[2:])[-n:])
 
     def status(self) -> dict[str, Any]:
+        """``queries_pending``: offered and unanswered, ``queries_ahead`` of them offered
+        ahead of the schedule (not leasable yet)."""
         answered = self.queue.statistics()
-        return {"queries_pending": self.queue.pending(),
+        counts = self.queue.counts()
+        return {"queries_pending": counts.pending + counts.ahead,
+                "queries_ahead": counts.ahead,
                 "queries_offered": self.queue.offered,
                 "labels_answered": answered.labeled,  # incomparable answers too
                 "labels_per_second": round(answered.labels_per_second, 3)}
 
     def state_dict(self) -> dict[str, Any]:
-        """The schedule's position (queries offered, and the store seq of the latest), the
-        pairs already asked and the selection RNG. The queries themselves are in the store."""
+        """The schedule's position (env steps, queries offered, and the store seq of the
+        latest), the pairs already asked and the selection RNG. The queries themselves are
+        in the store."""
         offered, seq = self.queue.offer_position()
-        return {"offered": offered, "queries_seq": seq,
+        return {"env_steps": self.env_steps, "offered": offered, "queries_seq": seq,
                 "asked": sorted(sorted(pair) for pair in self._asked),
                 "rng": copy.deepcopy(self.rng.bit_generator.state)}
 
@@ -170,6 +179,13 @@ class QuerySource:
             elif record.query_id not in legacy_ids and record.query_id not in stored_ids:
                 unstored.add(record.query_id)
         self.queue.offered = int(state["offered"]) + len(after) + len(unstored) + loose
+        if self.config.reserve:
+            # The schedule's limit at the checkpoint (a checkpoint without its steps, of an
+            # earlier prefdist, offered only what was due); the next request raises it.
+            steps = state.get("env_steps")
+            self.env_steps = int(steps) if steps is not None else 0
+            self.queue.set_lease_limit(self.schedule.due(self.env_steps) if steps is not None
+                                       else int(state["offered"]))
         if legacy:
             self.queue.restore([q for q in legacy if q.id not in stored_ids])
         for pair in [*((q.left_id, q.right_id) for q in after),

@@ -163,7 +163,7 @@ class RewardModelRole(RoleIdentity):
         self.request_labels(env_steps)
         if self.oracle is not None:
             self.oracle.drain()
-        while await_labels and self.queue.pending():  # answered by labelers elsewhere
+        while await_labels and self.queue.counts().pending:  # answered by labelers elsewhere
             time.sleep(0.01)
         with _torch_threads(len(os.sched_getaffinity(0)) if all_cores else None):
             for _ in range(fit_rounds):
@@ -206,7 +206,8 @@ class RewardModelRole(RoleIdentity):
         fitting = to_cpu(self.fitting.state_dict())
         queries = self.queries.state_dict()
         return {"model": fitting["model"], "fitter": fitting["fitter"],
-                "label_seqs": fitting["label_seqs"], "offered": queries["offered"],
+                "label_seqs": fitting["label_seqs"], "env_steps": queries["env_steps"],
+                "offered": queries["offered"],
                 "queries_seq": queries["queries_seq"], "asked": queries["asked"],
                 "rng": queries["rng"],
                 "oracle_rng": self.oracle.oracle.rng_state() if self.oracle else None,

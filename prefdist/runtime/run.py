@@ -389,14 +389,16 @@ class Run:
         reward.ask(RewardModelRole.ingest, [], 0, 0)  # offers the initial queries
         if human and cfg.wait_for_initial_labels:
             said = -1
-            while (status := reward.ask(RewardModelRole.status))["queries_pending"]:
+            # Only for the queries due now: those offered ahead of the schedule are held.
+            while (status := reward.ask(RewardModelRole.status))["queries_pending"] > \
+                    status["queries_ahead"]:
                 if self.stopping:
                     return
                 answered = status["queries_offered"] - status["queries_pending"]
                 if answered != said:
                     said = answered
-                    self.notice(f"waiting for the initial labels: {said} of "
-                                f"{status['queries_offered']} answered")
+                    due = status["queries_offered"] - status["queries_ahead"]
+                    self.notice(f"waiting for the initial labels: {said} of {due} answered")
                 self.signals.event.wait(0.5)
         if not human or cfg.wait_for_initial_labels:
             # Round by round, so that a stop asked for meanwhile waits one round at most,
