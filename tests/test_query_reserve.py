@@ -13,6 +13,7 @@ import pytest
 
 from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.oracle import SyntheticOracle
+from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import Query, QueryQueue
 from prefdist.queries.schedule import LabelSchedule
 from prefdist.reward.model import RewardNetSpec
@@ -60,6 +61,13 @@ def test_the_run_keeps_a_reserve_only_for_labels_from_outside_the_process() -> N
     assert query_reserve(RunConfig(feedback="human", await_labels=True)) == 0
     with pytest.raises(ValueError, match="reserve"):
         RewardRoleConfig(reserve=-1)
+    with LabelStore(":memory:") as store:
+        queue = QueryQueue(store)
+        try:
+            with pytest.raises(ValueError, match="lease limit"):
+                queue.set_lease_limit(-1)
+        finally:
+            queue.close()
 
 
 def test_queries_offered_ahead_are_leased_only_when_due(tmp_path: Path) -> None:
@@ -111,7 +119,6 @@ def test_a_label_for_a_query_ahead_holds_back_an_older_one(tmp_path: Path) -> No
 def test_the_queries_ahead_are_rendered(tmp_path: Path) -> None:
     """The renderer draws ``depth`` queries ahead of what labelers may lease, so the ones
     offered ahead of the schedule are drawn before the schedule releases them."""
-    from prefdist.labels.store import LabelStore
     from prefdist.render.clip_store import ClipStore
     from prefdist.render.renderer import ClipRenderer
     from tests.test_render import TINY, _frames_segment
