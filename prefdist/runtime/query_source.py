@@ -179,11 +179,11 @@ class QuerySource:
             elif record.query_id not in legacy_ids and record.query_id not in stored_ids:
                 unstored.add(record.query_id)
         self.queue.offered = int(state["offered"]) + len(after) + len(unstored) + loose
+        steps = state.get("env_steps")
+        self.env_steps = int(steps) if steps is not None else 0
         if self.config.reserve:
             # The schedule's limit at the checkpoint (a checkpoint without its steps, of an
             # earlier prefdist, offered only what was due); the next request raises it.
-            steps = state.get("env_steps")
-            self.env_steps = int(steps) if steps is not None else 0
             self.queue.set_lease_limit(self.schedule.due(self.env_steps) if steps is not None
                                        else int(state["offered"]))
         if legacy:
