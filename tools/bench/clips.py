@@ -298,9 +298,10 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
     or none offered; the label schedule owed nothing). Clip waits are split again by
     whether a query was on offer when the labeler asked (``backlog_*``: render-ahead's
     job) or not (``dry_*``: the agent offered one afterwards, and its clips are drawn while
-    the labeler waits; rare since the query source keeps ``render_depth`` queries on offer
-    for human feedback, unless the budget is spent). Fetching the two clips is timed apart
-    (``fetch_ms``, per pair); the first query's wait (run start, renderer warm-up) too.
+    the labeler waits, unless it was offered ahead of the schedule and rendered before it was
+    released; a poll that ends in a lease counts as clip wait, so these are upper bounds).
+    Fetching the two clips is timed apart (``fetch_ms``, per pair); the first query's wait
+    (run start, renderer warm-up) too.
     """
     import json
     import signal
