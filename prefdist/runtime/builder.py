@@ -113,7 +113,8 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
             fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
             buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
             selection=config.selection, lease_seconds=config.lease_seconds,
-            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp)
+            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
+            reserve=query_reserve(config))
         oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
         reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
                                  str(run_dir.labels), config.seed, oracle)
@@ -126,6 +127,15 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     identities = dict(zip(named, gather([h.call(RoleIdentity.identity)
                                          for h in named.values()]), strict=True))
     return Roles(group, learner, reward, schedule, identities)
+
+
+def query_reserve(config: RunConfig) -> int:
+    """Queries the run offers ahead of its label schedule where labels come from outside
+    the process, rendered but leased only once the schedule owes them (see
+    :mod:`prefdist.runtime.query_source`): its ``render_depth``, so that the renderer has
+    that many drawn before the schedule releases them. 0 with the in-process oracle and
+    with ``await_labels`` (each update waits for every query offered)."""
+    return config.render_depth if config.feedback == "human" and not config.await_labels else 0
 
 
 def run_tokens(config: RunConfig, run_dir: RunDir, tokens: TokenTable | None
