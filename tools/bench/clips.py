@@ -242,23 +242,26 @@ def _label_at_pace(stub: Any, md: Any, proc: Any, args: argparse.Namespace, bega
     from prefdist.v1 import labeling_pb2 as pb
 
     rng = random.Random(args.seed)
-    poll = duration_pb2.Duration(nanos=500_000_000)
+    poll = duration_pb2.Duration(nanos=100_000_000)
     while time.monotonic() - began < args.pacing_seconds and proc.poll() is None:
         asked = time.monotonic()
         stats = stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md, timeout=10)
         backlog = stats.pending > stats.leased
         for_clip = for_agent = 0.0
         while True:
+            # Each short poll is charged to what the labeler was waiting for when it began:
+            # a released query not leased yet is one whose clips are being drawn (a clip
+            # wait); none is the schedule owing nothing (an agent wait).
+            rendering = stats.pending > stats.leased
             t = time.monotonic()
             r = stub.LeaseQuery(pb.LeaseQueryRequest(wait=poll), metadata=md, timeout=10)
+            if rendering:
+                for_clip += time.monotonic() - t
+            else:
+                for_agent += time.monotonic() - t
             if r.HasField("query"):
-                for_clip += time.monotonic() - t  # a lease that answers at once: ~1 ms
                 break
             stats = stub.GetStatistics(pb.GetStatisticsRequest(), metadata=md, timeout=10)
-            if stats.pending > stats.leased:  # offered, not leasable: not rendered yet
-                for_clip += time.monotonic() - t
-            else:  # nothing offered that is not held: the schedule owes no label now
-                for_agent += time.monotonic() - t
         t = time.monotonic()
         for clip in (r.query.left, r.query.right):
             size = sum(len(c.data) for c in stub.GetClip(
@@ -299,7 +302,8 @@ def bench_pacing(args: argparse.Namespace) -> dict[str, Any]:
     whether a query was on offer when the labeler asked (``backlog_*``: render-ahead's
     job) or not (``dry_*``: the agent offered one afterwards, and its clips are drawn while
     the labeler waits, unless it was offered ahead of the schedule and rendered before it was
-    released; a poll that ends in a lease counts as clip wait, so these are upper bounds).
+    released). Each 0.1 s poll is charged to what was waited for when it began, so a pair's
+    split is off by at most one poll.
     Fetching the two clips is timed apart (``fetch_ms``, per pair); the first query's wait
     (run start, renderer warm-up) too.
     """
