@@ -634,7 +634,8 @@ def test_sign_in_play_and_label_with_each_key(env: Env, alice: Page) -> None:
     assert {r.source for r in labels.values()} == {"human"}
     assert len({r.request_id for r in labels.values()}) == 4
     # Progress: this session's labels, and the service's count of hers.
-    assert alice.text("session-count") == "4"
+    # The page counts a label when its reply arrives, which may be just after the commit.
+    wait_for(lambda: alice.text("session-count") == "4", 5, "this session's count")
     wait_for(lambda: alice.text("my-count") == str(sum(
         r.labeler == "alice" for r in env.store.comparisons())), 5, "her label count")
     wait_for(lambda: alice.state == "waiting", 10, "the waiting state")
