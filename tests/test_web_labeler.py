@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import pytest
 from fakes import fake_segment
-from helpers import load_labeler_serve
+from helpers import chromium_driver, load_labeler_serve
 
 from prefdist.core.types import WEBM_MEDIA_TYPES, Choice, ClipMeta, pair_key
 from prefdist.envs.instructions import instructions_for
@@ -41,8 +41,6 @@ from prefdist.services.server import ServerConfig, ServiceHost
 from prefdist.services.trainer import RunStatusBoard, TrainerServicer
 
 ROOT = Path(__file__).resolve().parent.parent
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMEDRIVER = Path("/usr/bin/chromedriver")
 ALICE = "alice-web-token-0123456789"
 BOB = "bob-web-token-0123456789ab"
 ORACLE = "oracle-web-token-012345678"
@@ -442,30 +440,6 @@ def test_tls_to_the_service_and_https_to_the_browser(tmp_path: Path) -> None:
 
 # -- the page, in chromium -------------------------------------------------------------------------
 
-def make_driver() -> Any:
-    if not (CHROMIUM.is_file() and CHROMEDRIVER.is_file()):
-        pytest.skip(f"the browser tests need Debian's chromium: {CHROMIUM} or {CHROMEDRIVER} "
-                    "is missing (apt-get install chromium chromium-driver)")
-    try:
-        from selenium import webdriver
-        from selenium.webdriver.chrome.options import Options
-        from selenium.webdriver.chrome.service import Service
-    except ImportError:
-        pytest.skip("the browser tests need selenium (pip install selenium)")
-    options = Options()
-    options.binary_location = str(CHROMIUM)  # never Selenium Manager's download
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
-                "--autoplay-policy=no-user-gesture-required", "--mute-audio",
-                "--window-size=1280,960", "--no-first-run", "--disable-extensions",
-                "--disable-background-networking", "--disable-component-update",
-                "--disable-sync", "--disable-default-apps",
-                "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
-                "--disable-backgrounding-occluded-windows"):
-        options.add_argument(arg)
-    service = Service(executable_path=str(CHROMEDRIVER), log_output=subprocess.DEVNULL)
-    return webdriver.Chrome(service=service, options=options)
-
-
 class Page:
     """One browser signed in (or not) to the labeler."""
 
@@ -571,7 +545,7 @@ def browsers() -> Iterator[Callable[[], Any]]:
     made: list[Any] = []
 
     def make() -> Any:
-        made.append(make_driver())
+        made.append(chromium_driver())
         return made[-1]
 
     yield make

@@ -27,7 +27,6 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -35,20 +34,13 @@ sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
 import grpc  # noqa: E402
+from screenshot import wait_until  # noqa: E402  (beside this file: the labeling page's)
 
 from prefdist.v1 import labeling_pb2 as pb  # noqa: E402
 from prefdist.v1 import labeling_pb2_grpc as pb_grpc  # noqa: E402
 from prefdist.v1 import trainer_pb2, trainer_pb2_grpc  # noqa: E402
 
 WIDTH, HEIGHT = 1280, 720  # the screenshot size
-
-
-def wait_until(condition: Callable[[], object], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise SystemExit(f"screenshot: timed out after {timeout:g} s waiting for {what}")
-        time.sleep(0.5)
 
 
 def stand_in(address: str, token: str, by_return: bool, stop: threading.Event) -> None:
