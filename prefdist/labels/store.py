@@ -33,7 +33,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from types import TracebackType
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -587,7 +587,6 @@ class LabelStore:
                     values).fetchall()
             except sqlite3.IntegrityError as e:
                 LabelStore._blame(conn, chunk, e)
-                raise  # _blame always raises; this keeps type checkers informed
             by_request = {item.request_id: item for _, item in chunk}
             for seq, request_id in rows:
                 item = by_request[request_id]
@@ -599,7 +598,7 @@ class LabelStore:
 
     @staticmethod
     def _blame(conn: sqlite3.Connection, chunk: Sequence[tuple[int | None, _NewComparison]],
-               error: sqlite3.IntegrityError) -> None:
+               error: sqlite3.IntegrityError) -> NoReturn:
         """Raise the error naming the item of ``chunk`` whose insert failed with ``error``."""
         stored = LabelStore._comparisons_by_request(conn, [item.request_id for _, item in chunk])
         fresh = [(index, item) for index, item in chunk if item.request_id not in stored]

@@ -355,11 +355,6 @@ class QueryQueue:
         n = min(len(self._pending), self.offered - self._lease_limit)
         return set(itertools.islice(reversed(self._pending), n)) if n > 0 else set()
 
-    def ahead(self) -> int:
-        """Pending queries offered ahead of the lease limit (not leasable yet)."""
-        with self._lock:
-            return len(self._ahead())
-
     def _add(self, query: Query) -> None:
         self._pending[query.id] = query
         self._free[query.id] = None
