@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from prefdist.core.calls import gather
-from prefdist.runtime.placement import Kind, NotEnoughCapacity, RayPlacement
+from prefdist.runtime.placement import Kind, NotEnoughCapacity, RayPlacement, start_local_ray
 
 ray = pytest.importorskip("ray")
 
@@ -25,8 +25,7 @@ ray = pytest.importorskip("ray")
 def one_gpu_cluster() -> Iterator[Any]:
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False,
-             configure_logging=False)
+    start_local_ray(num_cpus=2, num_gpus=1)
     try:
         yield ray
     finally:

@@ -32,6 +32,7 @@ from prefdist.runtime.placement import (
     WorkerLost,
     check_reachable,
     split_address,
+    start_local_ray,
 )
 from prefdist.runtime.roles import EnvWorker
 from prefdist.runtime.run import Run, RunConfig, RunInterrupted, RunStopped
@@ -54,17 +55,7 @@ def tiny(steps: int, **changes: Any) -> RunConfig:
 def ray_session() -> Iterator[Any]:
     if ray.is_initialized():
         ray.shutdown()
-    try:
-        ray.init(num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
-    except Exception as e:
-        # Ray gives its raylet 30 s to register; on a loaded 2-core machine it once did not
-        # (a CI run, 2026-12-18: "The current node timed out during startup"). Once more.
-        if "timed out during startup" not in str(e):
-            raise
-        ray.shutdown()
-        ray.init(num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
+    start_local_ray(num_cpus=RAY_CPUS)
     try:
         yield ray
     finally:

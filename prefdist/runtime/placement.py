@@ -205,6 +205,26 @@ def check_reachable(address: str, timeout: float = 3.0) -> None:
         ) from None
 
 
+def start_local_ray(**options: Any) -> None:
+    """``ray.init`` of a private cluster on this machine, tried twice.
+
+    Ray gives the raylet it starts a fixed 30 s to register with its GCS; on a loaded
+    2-core machine that has run out (CI, 2026-12-18: "The current node timed out during
+    startup"). The half-started node is shut down and started once more.
+    """
+    import ray
+
+    for attempt in (1, 2):
+        try:
+            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False,
+                     **options)
+            return
+        except Exception as e:
+            if attempt == 2 or "timed out during startup" not in str(e):
+                raise
+            ray.shutdown()
+
+
 # -- one process ----------------------------------------------------------------------------
 class LocalPlacement:
     """Every role an ordinary object in this process; calls run immediately, in order."""
@@ -343,8 +363,7 @@ class RayPlacement:
         if not ray.is_initialized():
             try:
                 if address is None:
-                    ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
-                             log_to_driver=False, configure_logging=False)
+                    start_local_ray(num_cpus=num_cpus or os.cpu_count())
                 else:
                     check_reachable(address)
                     ray.init(address=address, log_to_driver=False, configure_logging=False)
