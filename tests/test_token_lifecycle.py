@@ -309,7 +309,7 @@ def test_a_bad_token_file_on_reread_keeps_the_old_tokens(tmp_path: Path) -> None
         for broken, why in (("{not json", "is not readable JSON"),
                             (json.dumps({"tokens": [{"token": ALICE, "labeler": "alice",
                                                      "role": "boss"}]}),
-                             "entry 0: role must be labeler, oracle or admin")):
+                             "entry 0: role must be labeler, oracle, admin or agent")):
             path.write_text(broken)
             hang_up_and_wait_for("tokens not reread, the previous ones stay in force")
             assert why in log.read_text().splitlines()[-1]

@@ -61,6 +61,11 @@ class Role(enum.IntEnum):
     LABELER = 1
     ORACLE = 2
     ADMIN = 3
+    AGENT = 4  # RL code outside the run: streams experience, reads the reward model
+
+
+# Who may lease queries, fetch clips and label: everyone but agents.
+LABELING_ROLES = (Role.LABELER, Role.ORACLE, Role.ADMIN)
 
 
 @dataclass(frozen=True)
@@ -331,7 +336,7 @@ def _identity(labeler: Any, role: Any, where: str) -> Identity:
     try:
         parsed = Role[_LEGACY_ROLES.get(str(role), str(role)).upper()]
     except KeyError:
-        raise ValueError(f"{where}: role must be labeler, oracle or admin, got {role!r}"
+        raise ValueError(f"{where}: role must be labeler, oracle, admin or agent, got {role!r}"
                          ) from None
     return Identity(labeler, parsed)
 

@@ -32,7 +32,7 @@ from prefdist.queries.queue import (
     QueryQueue,
     Submitted,
 )
-from prefdist.services.auth import Identity, Role, TokenTable, caller, requires
+from prefdist.services.auth import LABELING_ROLES, Identity, Role, TokenTable, caller, requires
 from prefdist.services.checks import INT64_MAX, brief, duration_seconds, scrub
 from prefdist.services.convert import duration, timestamp
 from prefdist.services.handlers import add_servicer
@@ -260,7 +260,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         return _RETRY_AFTER_S if wait is None else wait
 
     # -- RPCs --------------------------------------------------------------------------------
-    @requires()
+    @requires(*LABELING_ROLES)
     async def LeaseQuery(self, request: pb.LeaseQueryRequest,
                          context: grpc.aio.ServicerContext) -> pb.LeaseQueryResponse:
         identity = caller()
@@ -295,7 +295,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             if may_wait:
                 self._waiters -= 1
 
-    @requires()
+    @requires(*LABELING_ROLES)
     async def GetClip(self, request: pb.GetClipRequest, context: grpc.aio.ServicerContext):
         if not request.clip_id:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "clip_id is empty")
@@ -325,7 +325,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             yield pb.GetClipResponse(clip=first if offset == 0 else None,
                                      data=data[offset:offset + CHUNK_BYTES], offset=offset)
 
-    @requires()
+    @requires(*LABELING_ROLES)
     async def SubmitLabel(self, request: pb.SubmitLabelRequest,
                           context: grpc.aio.ServicerContext) -> pb.SubmitLabelResponse:
         identity = caller()
@@ -369,7 +369,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
         return pb.SubmitLabelResponse(label=label_message(record),
                                       duplicate=submitted.duplicate)
 
-    @requires()
+    @requires(*LABELING_ROLES)
     async def ReleaseLease(self, request: pb.ReleaseLeaseRequest,
                            context: grpc.aio.ServicerContext) -> pb.ReleaseLeaseResponse:
         if not request.query_id:
@@ -383,7 +383,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
                                 scrub(str(e), request.query_id))
         return pb.ReleaseLeaseResponse(released=released)
 
-    @requires()
+    @requires(*LABELING_ROLES)
     async def WatchQueries(self, request: pb.WatchQueriesRequest,
                            context: grpc.aio.ServicerContext):
         identity = caller()
@@ -404,7 +404,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
             self._waiters -= 1
         await context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
 
-    @requires()
+    @requires(*LABELING_ROLES)
     async def GetStatistics(self, request: pb.GetStatisticsRequest,
                             context: grpc.aio.ServicerContext) -> pb.GetStatisticsResponse:
         identity = caller()
@@ -488,7 +488,7 @@ class LabelingServicer(pb_grpc.LabelingServiceServicer):
                 return query, meta
         return None
 
-    @requires()
+    @requires(*LABELING_ROLES)
     async def GetPolicyClip(self, request: pb.GetPolicyClipRequest,
                             context: grpc.aio.ServicerContext) -> pb.GetPolicyClipResponse:
         if self.clips is None:

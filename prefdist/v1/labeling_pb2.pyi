@@ -17,6 +17,7 @@ class Role(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     ROLE_LABELER: _ClassVar[Role]
     ROLE_ORACLE: _ClassVar[Role]
     ROLE_ADMIN: _ClassVar[Role]
+    ROLE_AGENT: _ClassVar[Role]
 
 class Choice(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -29,6 +30,7 @@ ROLE_UNSPECIFIED: Role
 ROLE_LABELER: Role
 ROLE_ORACLE: Role
 ROLE_ADMIN: Role
+ROLE_AGENT: Role
 CHOICE_UNSPECIFIED: Choice
 CHOICE_LEFT: Choice
 CHOICE_RIGHT: Choice
