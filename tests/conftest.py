@@ -2,7 +2,22 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import pytest
+from helpers import PENDULUM_ORACLE
+
+
+@pytest.fixture(scope="session")
+def pendulum_oracle_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    """The run directory and summary of PENDULUM_ORACLE, trained once in this process with
+    the in-process oracle. tests/test_runtime.py checks that it learned; tests/test_human_
+    feedback.py compares the external oracle's run with it (one run instead of two)."""
+    from prefdist.runtime.run import Run, RunConfig
+
+    run_dir = tmp_path_factory.mktemp("pendulum-oracle") / "run"
+    return run_dir, Run(RunConfig(**PENDULUM_ORACLE), run_dir).run()
 
 
 @pytest.fixture

@@ -106,3 +106,9 @@ def chromium_driver(window_size: str = "1280,960") -> Any:
         options.add_argument(arg)
     service = Service(executable_path=str(CHROMEDRIVER), log_output=subprocess.DEVNULL)
     return webdriver.Chrome(service=service, options=options)
+
+
+# The quick preset's end-to-end settings: 40k steps, 100 labels, fit rounds interleaved
+# deterministically so that the figures do not depend on machine load.
+PENDULUM_ORACLE = {"task": "pendulum", "feedback": "oracle", "seed": 0, "steps": 40_000,
+                   "labels": 100, "pretrain_epochs": 30, "fit_rounds_per_update": 3}

@@ -9,6 +9,7 @@ import json
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -61,8 +62,12 @@ def learned_reward_quality(run_dir: Path, segments: list) -> dict[str, float]:
     return {"accuracy": accuracy, "pearson": float(np.corrcoef(pred, true)[0, 1])}
 
 
-def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) -> None:
-    human_dir, local_dir = tmp_path / "human", tmp_path / "local"
+def test_external_oracle_learns_as_well_as_the_in_process_one(
+        tmp_path: Path, pendulum_oracle_run: tuple[Path, dict[str, Any]]) -> None:
+    """Against the in-process oracle's run of the same settings (conftest's, shared with
+    tests/test_runtime.py)."""
+    human_dir = tmp_path / "human"
+    local_dir, in_process = pendulum_oracle_run
     train = subprocess.Popen(
         prefdist_command("train", "pendulum", "--feedback", "human", "--listen", "127.0.0.1:0",
                          "--run-dir", str(human_dir), *SETTINGS),
@@ -91,11 +96,6 @@ def test_external_oracle_learns_as_well_as_the_in_process_one(tmp_path: Path) ->
         assert store.comparison_count() == 100
         assert {r.source for r in store.comparisons()} == {"oracle"}
 
-    local = subprocess.run(
-        prefdist_command("train", "pendulum", "--run-dir", str(local_dir), *SETTINGS),
-        capture_output=True, text=True, timeout=400)
-    assert local.returncode == 0, local.stderr
-    in_process = json.loads(local.stdout.strip().splitlines()[-1])
     random_return = random_policy_return(resolve_task("pendulum"), episodes=8, seed=123)
     # Both learn by the in-process test's bar (tests/test_runtime.py). Returns of a single
     # seed at 40k steps vary by hundreds between runs (labels arriving over gRPC a moment

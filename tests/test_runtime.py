@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from helpers import PENDULUM_ORACLE
 
 from prefdist.envs.tasks import resolve_task
 from prefdist.labels.store import LabelStore
@@ -58,23 +60,23 @@ def test_envs_per_worker_sets_each_workers_envs(tmp_path: Path) -> None:
         RunConfig(envs_per_worker=-1)
 
 
-def test_pendulum_learns_from_synthetic_preferences(tmp_path: Path) -> None:
+def test_pendulum_learns_from_synthetic_preferences(
+        pendulum_oracle_run: tuple[Path, dict[str, Any]]) -> None:
     """End to end in one process: pretraining, labeling, fitting and RL, with fit rounds
-    interleaved deterministically so the figure does not depend on machine load."""
-    config = RunConfig(task="pendulum", feedback="oracle", seed=0, steps=40_000, labels=100,
-                       pretrain_epochs=30, fit_rounds_per_update=3)
-    summary = Run(config, tmp_path / "run").run()
+    interleaved deterministically so the figure does not depend on machine load (the run is
+    conftest's, shared with tests/test_human_feedback.py)."""
+    run_dir, summary = pendulum_oracle_run
     assert summary["labels"] == 100
     random_return = random_policy_return(resolve_task("pendulum"), episodes=8, seed=123)
     assert summary["true_return_final"] > random_return + 400, (summary, random_return)
     assert summary["heldout_accuracy"] > 0.75
-    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").open()]
     assert rows[-1]["env_steps"] >= 40_000 and not math.isnan(rows[-1]["reward_pearson"])
-    assert (tmp_path / "run" / "labels.sqlite").exists()
-    with LabelStore(tmp_path / "run" / "labels.sqlite") as store:
+    assert (run_dir / "labels.sqlite").exists()
+    with LabelStore(run_dir / "labels.sqlite") as store:
         assert store.comparison_count() == 100
     with pytest.raises(FileExistsError, match="already holds a run"):
-        Run(config, tmp_path / "run").run()
+        Run(RunConfig(**PENDULUM_ORACLE), run_dir).run()
 
 
 def test_same_seed_gives_identical_updates_in_process(tmp_path: Path,
