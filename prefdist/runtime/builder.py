@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from prefdist.core.calls import Handle, WorkerLost, gather
 from prefdist.envs.tasks import TaskSpec, make_env
@@ -31,6 +31,9 @@ from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
 from prefdist.runtime.workers import WorkerGroup
 from prefdist.services.auth import TokenTable
+
+if TYPE_CHECKING:
+    from prefdist.runtime.serving import ExperienceSettings
 
 
 def make_placement(config: RunConfig) -> Placement:
@@ -154,6 +157,8 @@ def run_tokens(config: RunConfig, run_dir: RunDir, tokens: TokenTable | None
     # Someone labels a human-feedback run: a labeler token of its own (the admin token sees
     # everyone's statistics and lists every label, which a labeler has no need of).
     identities = [Identity("local", Role.ADMIN), Identity("oracle", Role.ORACLE)]
+    if config.serve_only:  # the RL code that streams experience and reads r̂
+        identities.append(Identity("agent", Role.AGENT))
     if config.feedback == "human":
         identities.append(Identity("labeler", Role.LABELER))
     generated = generate_tokens(run_dir.tokens, identities)
@@ -184,14 +189,24 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
             fps=config.clip_fps,
             max_bytes=int(config.clip_store_mb * 1e6) if config.clip_store_mb else None,
             keep_labeled=config.keep_labeled_clips, side_by_side=config.side_by_side_clips)
-    serve = ServeSettings(config.server_config(), tokens,
+    server = config.server_config()
+    serve = ServeSettings(server, tokens,
                           TaskDescription(task.name, task.env_id, instructions_for(task.env_id)),
-                          clips)
+                          clips, experience_settings(config, task, run_dir,
+                                                     server.max_message_bytes))
     address = reward.ask(RewardModelRole.serve, serve, run_status, renderers)
     services = {"address": address, "tokens": where, "tls": bool(config.tls_cert), "node": node}
     run_dir.write_services(services)
-    lines = [f"serving LabelingService, RewardModelService and TrainerService on {address}"
-             f" (tokens: {where})"]
+    lines = [f"serving LabelingService, RewardModelService, TrainerService and "
+             f"ExperienceService on {address} (tokens: {where})"]
+    if "agent" in generated:
+        sends = ("oracle" if config.feedback == "oracle" else "agent")
+        lines.append(f"  your RL code: env = PreferenceEnv(env, target={address!r}, "
+                     f"token={generated[sends]!r})  (from prefdist.integrations import "
+                     "PreferenceEnv" + ("; the oracle token, since the synthetic oracle "
+                                        "judges by the true rewards it sends)"
+                                        if sends == "oracle" else ")"))
+        lines.append(f"  an agent token: {generated['agent']}")
     if "oracle" in generated:
         lines.append(f"  synthetic oracle: prefdist oracle --target {address} "
                      f"--token {generated['oracle']}")
@@ -208,6 +223,29 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
         lines.append(f"  add or revoke tokens: edit {where}, then kill -HUP {os.getpid()}")
     notice("\n".join(lines))
     return services
+
+
+def experience_settings(config: RunConfig, task: TaskSpec, run_dir: RunDir,
+                        max_message_bytes: int) -> ExperienceSettings:
+    """ExperienceService's settings: the task's spaces and render state (from one probe of
+    its env), the segment length, whether chunks must carry true rewards (the in-process
+    oracle judges by them) and, for a run without a learner, the step budget."""
+    from prefdist.envs import RENDER_STATE_KEY
+    from prefdist.runtime.serving import ExperienceSettings
+    from prefdist.services.experience import experience_spec
+
+    probe = make_env(task)
+    try:
+        _, info = probe.reset(seed=config.seed)
+        spec = experience_spec(task.name, task.env_id, probe.observation_space,
+                               probe.action_space, task.segment_length,
+                               dict(info.get(RENDER_STATE_KEY, {})),
+                               true_rewards_required=config.feedback == "oracle",
+                               oracle_reward=task.oracle, max_message_bytes=max_message_bytes)
+    finally:
+        probe.close()
+    return ExperienceSettings(spec, str(run_dir.experience),
+                              config.steps if config.serve_only else None)
 
 
 def resolved_config(config: RunConfig, task: TaskSpec, rl: RLPreset) -> dict[str, Any]:

@@ -109,6 +109,10 @@ class RunConfig:
     # labels readable; no new leases; answers to queries leased before are still stored)
     # for dashboards and labelers to see the end; -1: until SIGTERM or Ctrl-C.
     finished_serve_seconds: float = 0.0
+    # A run with no learner and no env workers of its own (`prefdist serve`): its
+    # experience comes from RL code outside over ExperienceService, and its env steps and
+    # step budget are those that code reports.
+    serve_only: bool = False
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -164,6 +168,9 @@ class RunConfig:
         if self.listen and self.feedback == "true-reward":
             raise ValueError("--feedback true-reward has no labels or reward model to serve; "
                              "drop --listen")
+        if self.serve_only and self.feedback == "true-reward":
+            raise ValueError("prefdist serve learns a reward from preferences: --feedback "
+                             "oracle or human (true-reward has nothing to serve)")
         self.server_config()  # a malformed address or half a TLS pair fails here
 
     def clip_dimensions(self) -> tuple[int, int]:
@@ -176,7 +183,7 @@ class RunConfig:
 
     @property
     def serves(self) -> bool:
-        return self.feedback == "human" or bool(self.listen)
+        return self.feedback == "human" or bool(self.listen) or self.serve_only
 
     def server_config(self) -> ServerConfig:
         return ServerConfig(listen=self.listen or DEFAULT_LISTEN,

@@ -103,7 +103,8 @@ class RewardModelRole(RoleIdentity):
         process; returns the address bound."""
         if self.serving is None:
             self.serving = Serving(settings, self.spec, self.queue, self.store, run_status,
-                                   render_workers, live=self.live_status)
+                                   render_workers, live=self.live_status,
+                                   add_segments=self.add_segments)
             self.report(run_status)  # this role's figures too, before anyone can ask
             self.fitting.add_publisher(self.serving.publish)
             self.fitting.yield_while(self.serving.clips_owed)  # clips first: people wait
@@ -184,9 +185,43 @@ class RewardModelRole(RoleIdentity):
         self.fitting.start(duty_cycle)
 
     def finish(self) -> None:
-        """The run has finished: no more fitting, and no new leases (the services stay up)."""
+        """The run has finished: no more fitting, no new leases and no more experience
+        (the services stay up)."""
+        if self.serving is not None:
+            self.serving.finish_experience()
         self.fitting.stop()
         self.queue.stop_leasing()
+
+    def experience_status(self) -> dict[str, Any]:
+        """ExperienceService's figures: ``external_env_steps`` (summed over every accepted
+        chunk, durable), ``external_chunks``, ``external_segments``, and ``segments_buffered``;
+        empty while nothing serves."""
+        if self.serving is None:
+            return {}
+        return {**self.serving.experience_status(), "segments_buffered": len(self.queries.buffer)}
+
+    def reward_pearson(self, segments: int = 100) -> float:
+        """Pearson correlation of r̂ (the newest published version) with the true rewards
+        of the buffer's latest ``segments`` segments; NaN where either is constant (no true
+        rewards sent) or nothing is published yet. Reads the published replica: no fit
+        round is waited for."""
+        published = self.serving.published.latest() if self.serving is not None else None
+        ids = self.queries.buffer.ids()[-segments:]
+        if published is None or not ids:
+            return float("nan")
+        held = []
+        for segment_id in ids:
+            with contextlib.suppress(KeyError):  # evicted meanwhile by new experience
+                held.append(self.queries.buffer.get(segment_id))
+        if not held:
+            return float("nan")
+        obs = np.concatenate([s.obs for s in held])
+        acts = np.concatenate([s.acts for s in held])
+        true = np.concatenate([s.truth.rewards for s in held])
+        pred = published.model.predict(obs, acts)
+        if pred.std() == 0 or true.std() == 0:
+            return float("nan")
+        return float(np.corrcoef(pred, true)[0, 1])
 
     def close(self) -> None:
         if self.serving is not None:

@@ -7,6 +7,7 @@
     tensorboard/    the same rows as TensorBoard scalars
     checkpoint.pt   everything a resume needs (prefdist.runtime.checkpoint)
     labels.sqlite   the label store: every acknowledged label and the segments it compares
+    experience.sqlite  ExperienceService's ledger: every accepted chunk id and its env steps
     summary.json    the final figures, once the run has finished
     tokens.json     bearer tokens a serving run generated (kept across resumes)
     services.json   where a serving run listens, and where its tokens are
@@ -37,6 +38,7 @@ METRICS_FILE = "metrics.jsonl"
 TENSORBOARD_DIR = "tensorboard"
 CHECKPOINT_FILE = "checkpoint.pt"
 LABELS_FILE = "labels.sqlite"
+EXPERIENCE_FILE = "experience.sqlite"
 SUMMARY_FILE = "summary.json"
 TOKENS_FILE = "tokens.json"
 SERVICES_FILE = "services.json"
@@ -65,6 +67,7 @@ class RunDir:
     tensorboard = property(lambda self: self.path / TENSORBOARD_DIR)
     checkpoint = property(lambda self: self.path / CHECKPOINT_FILE)
     labels = property(lambda self: self.path / LABELS_FILE)
+    experience = property(lambda self: self.path / EXPERIENCE_FILE)
     summary = property(lambda self: self.path / SUMMARY_FILE)
     tokens = property(lambda self: self.path / TOKENS_FILE)
     services = property(lambda self: self.path / SERVICES_FILE)

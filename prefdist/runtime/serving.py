@@ -1,7 +1,8 @@
 """Serving: the public gRPC services and the clips they show, inside the reward-model role.
 
-LabelingService, RewardModelService and TrainerService run in the reward model's process,
-which owns the query queue and the model, so no call crosses a process boundary. With clip
+LabelingService, RewardModelService, TrainerService and ExperienceService run in the reward
+model's process, which owns the query queue, the segment buffer and the model, so no call
+crosses a process boundary. With clip
 settings, a clip renderer draws the offered queries' clips (on render-worker handles) into a
 clip store, so that labeler-role callers can label; without, or where clips cannot be drawn
 here, only oracle-role callers can, and labelers are told why.
@@ -9,12 +10,12 @@ here, only oracle-role callers can, and labelers are told why.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from prefdist.core.calls import Handle
-from prefdist.core.types import WEBM_MEDIA_TYPES
+from prefdist.core.types import WEBM_MEDIA_TYPES, Segment
 from prefdist.envs.tasks import TaskSpec
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import QueryQueue
@@ -24,6 +25,7 @@ from prefdist.render.renderer import ClipRenderer
 from prefdist.render.worker import RenderWorker
 from prefdist.reward.model import RewardNetSpec
 from prefdist.services.auth import TokenChanges, TokenTable
+from prefdist.services.experience import ChunkLedger, ExperienceServicer, ExperienceSpec
 from prefdist.services.labeling import LabelingServicer, TaskDescription
 from prefdist.services.reward_model import PublishedModel, RewardModelServicer
 from prefdist.services.server import ServerConfig, ServiceHost
@@ -47,11 +49,23 @@ class ClipSettings:
 
 
 @dataclass(frozen=True)
+class ExperienceSettings:
+    """What ExperienceService takes and where its chunk ledger is."""
+
+    spec: ExperienceSpec
+    ledger: str  # RUN_DIR/experience.sqlite
+    # The run's step budget in external env steps (a run without a learner: prefdist
+    # serve); None: the run counts its own learner's steps.
+    total_steps: int | None = None
+
+
+@dataclass(frozen=True)
 class ServeSettings:
     server: ServerConfig
     tokens: TokenTable
     task: TaskDescription
     clips: ClipSettings | None = None  # None: no clips (oracle-role callers only)
+    experience: ExperienceSettings | None = None  # None: no ExperienceService
 
 
 class Serving:
@@ -61,7 +75,10 @@ class Serving:
     def __init__(self, settings: ServeSettings, spec: RewardNetSpec, queue: QueryQueue,
                  store: LabelStore, run_status: Mapping[str, Any],
                  render_workers: Sequence[Handle[RenderWorker]] = (),
-                 live: LiveFigures | None = None) -> None:
+                 live: LiveFigures | None = None,
+                 add_segments: Callable[[list[Segment]], None] | None = None) -> None:
+        """``add_segments``: where ExperienceService's segments go (the segment buffer);
+        with ``settings.experience`` it is served."""
         self.published = PublishedModel(spec)
         self.board = RunStatusBoard(live)
         self.board.update(**run_status)
@@ -79,6 +96,13 @@ class Serving:
             RewardModelServicer(self.published, settings.tokens),
             TrainerServicer(self.board, settings.tokens),
         ]
+        self.experience: ExperienceServicer | None = None
+        if settings.experience is not None and add_segments is not None:
+            given = settings.experience
+            self.experience = ExperienceServicer(
+                given.spec, ChunkLedger(given.ledger), add_segments, settings.tokens,
+                version=lambda: self.published.version, total_steps=given.total_steps)
+            self._servicers.append(self.experience)
         self._server = settings.server
         self._tokens = settings.tokens
         self.host: ServiceHost | None = None
@@ -131,10 +155,25 @@ class Serving:
         return {"clips_rendered": s.clips_rendered, "clip_ms": round(s.mean_ms_per_clip, 1),
                 "queries_ready": s.queries_ready, "render_workers": len(set(s.workers))}
 
+    def experience_status(self) -> dict[str, Any]:
+        """External experience taken in: env steps, chunks and segments (the ledger's)."""
+        if self.experience is None:
+            return {}
+        ledger = self.experience.ledger
+        return {"external_env_steps": ledger.env_steps, "external_chunks": ledger.chunks,
+                "external_segments": ledger.segments}
+
+    def finish_experience(self) -> None:
+        if self.experience is not None:
+            self.experience.finish()
+
     def close(self) -> None:
         if self.host is not None:
             self.host.stop()
             self.host = None
+        if self.experience is not None:
+            self.experience.ledger.close()
+            self.experience = None
         if self.renderer is not None and self.clip_store is not None:
             self.renderer.close()
             self.clip_store.close()
