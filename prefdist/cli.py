@@ -38,6 +38,13 @@ def _progress(row: dict) -> None:
     print("  ".join(parts), flush=True)
 
 
+def _serve_progress(row: dict) -> None:
+    print(f"steps {row['env_steps']:>8}  labels {row['labels']:>5}  "
+          f"acc {row['heldout_accuracy']:.2f}  r-corr {row['reward_pearson']:.2f}  "
+          f"r̂ v{row['reward_version']}  chunks {row.get('external_chunks', 0):>6}  "
+          f"{row['steps_per_second']:>6.0f} steps/s", flush=True)
+
+
 def _address_changes(args: argparse.Namespace) -> list[str]:
     """``--address A`` is ``--set placement=ray --set address=A``; the service flags are
     ``--set listen=...`` and so on."""
@@ -102,11 +109,13 @@ def _start(run: Run) -> dict[str, Any] | None:
         raise SystemExit(130) from None
 
 
-def _resume(args: argparse.Namespace) -> int:
-    """``train --resume RUN_DIR``: options given beside it become changes to the run's
-    settings, which :meth:`Run.resume` checks (it refuses those the checkpoint fixes)."""
+def _resume(args: argparse.Namespace, cls: type[Run] | None = None) -> int:
+    """``train --resume RUN_DIR`` (``serve --resume``: ``cls`` ServeRun): options given
+    beside it become changes to the run's settings, which :meth:`Run.resume` checks (it
+    refuses those the checkpoint fixes)."""
     from prefdist.runtime.run import Run
 
+    cls = cls or Run
     run_dir = Path(args.resume)
     if args.run_dir is not None and Path(args.run_dir) != run_dir:
         print(f"prefdist: --resume {run_dir} and --run-dir {args.run_dir} name different "
@@ -117,8 +126,8 @@ def _resume(args: argparse.Namespace) -> int:
         ("steps", args.steps), ("labels", args.labels)) if value is not None]
     changes += _address_changes(args)
     try:
-        run = Run.resume(run_dir, changes + args.set,
-                         progress=None if args.quiet else _progress, notice=_notice)
+        run = cls.resume(run_dir, changes + args.set,
+                         progress=None if args.quiet else _progress_of(cls), notice=_notice)
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
@@ -135,14 +144,26 @@ def _resume(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace) -> int:
+def _progress_of(cls: type[Run]) -> Any:
+    return _serve_progress if cls.serve_only else _progress
+
+
+def _serve(args: argparse.Namespace) -> int:
+    """``prefdist serve``: a run whose experience comes from RL code outside."""
+    from prefdist.runtime.serve import ServeRun
+
+    return _train(args, ServeRun)
+
+
+def _train(args: argparse.Namespace, cls: type[Run] | None = None) -> int:
     from prefdist.runtime.run import Run, RunConfig, override
 
+    cls = cls or Run
     if args.resume is not None:
-        return _resume(args)
+        return _resume(args, cls)
     if args.preset is None:
-        print("prefdist: train needs a PRESET (see `prefdist presets`), or --resume RUN_DIR "
-              "to continue a run", file=sys.stderr)
+        print(f"prefdist: {cls.command} needs a PRESET (see `prefdist presets`) or a "
+              "Gymnasium id, or --resume RUN_DIR to continue a run", file=sys.stderr)
         return 2
     args.feedback = args.feedback or "oracle"
     args.seed = 0 if args.seed is None else args.seed
@@ -153,8 +174,11 @@ def _train(args: argparse.Namespace) -> int:
         if args.labels is not None:
             config = override(config, [f"labels={args.labels}"])
         config = override(config, _address_changes(args) + args.set)
-        run_dir = Path(args.run_dir or f"runs/{args.preset}-{args.feedback}-s{args.seed}")
-        run = Run(config, run_dir, progress=None if args.quiet else _progress, notice=_notice)
+        prefix = "serve-" if cls.serve_only else ""
+        run_dir = Path(args.run_dir or
+                       f"runs/{prefix}{args.preset}-{args.feedback}-s{args.seed}")
+        run = cls(config, run_dir, progress=None if args.quiet else _progress_of(cls),
+                  notice=_notice)
     except ValueError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
@@ -163,8 +187,12 @@ def _train(args: argparse.Namespace) -> int:
     except FileExistsError as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return 2
-    print(f"training {run.task.name} with {config.feedback} feedback for {config.steps} steps"
-          f" -> {run_dir}", flush=True)
+    if cls.serve_only:
+        print(f"serving {run.task.name} with {config.feedback} feedback for {config.steps} "
+              f"env steps of external experience -> {run_dir}", flush=True)
+    else:
+        print(f"training {run.task.name} with {config.feedback} feedback for {config.steps} "
+              f"steps -> {run_dir}", flush=True)
     summary = _start(run)
     if summary is None:
         return 2
@@ -264,6 +292,47 @@ def _oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_arguments(parser: argparse.ArgumentParser, serve: bool) -> None:
+    """The options of ``train`` and ``serve``."""
+    parser.add_argument("preset", nargs="?",
+                        help="a preset (see `prefdist presets`) or a Gymnasium env id; "
+                        "optional with --resume")
+    parser.add_argument("--feedback", choices=("oracle", "human") if serve else
+                        ("oracle", "human", "true-reward"), help="default oracle")
+    parser.add_argument("--seed", type=int, help="default 0")
+    parser.add_argument("--steps", type=int, help="env steps (default 100000)" + (
+                        ": the run finishes once the external agents have taken this many"
+                        if serve else ""))
+    parser.add_argument("--labels", type=int, help="label budget (default 200)")
+    parser.add_argument("--run-dir", help="where config, metrics and labels go")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a run setting (task.FIELD for the task)")
+    parser.add_argument("--address", metavar="auto|HOST:PORT|ray://HOST:PORT",
+                        help="run the roles on a Ray cluster (sets placement=ray): auto joins "
+                        "the one `ray start` began on this machine, HOST:PORT names its head "
+                        "(GCS, usually port 6379), ray://HOST:10001 goes through Ray Client. "
+                        "Without it, placement=ray starts a private Ray on this machine")
+    parser.add_argument("--listen", metavar="HOST:PORT",
+                        help="serve the labeling, reward-model and status gRPC services here "
+                        + ("(default 127.0.0.1:50051" if serve else
+                           "(default 127.0.0.1:50051 with --feedback human")
+                        + "; port 0 picks one)")
+    parser.add_argument("--tokens", metavar="FILE",
+                        help="bearer tokens (JSON); default $PREFDIST_TOKENS, else fresh ones in "
+                        "RUN_DIR/tokens.json")
+    parser.add_argument("--tls-cert", metavar="PEM", help="serve over TLS with this certificate")
+    parser.add_argument("--tls-key", metavar="PEM", help="... and this private key")
+    parser.add_argument("--insecure", action="store_true",
+                        help="allow serving without TLS on an address beyond loopback (refused "
+                        "otherwise: tokens would travel in clear text); warns at every start")
+    parser.add_argument("--no-reflection", action="store_true",
+                        help="turn gRPC server reflection off")
+    parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue the run in RUN_DIR from its latest checkpoint; "
+                        "--steps / --set steps=N trains a finished run further")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="prefdist",
@@ -273,40 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
     presets = sub.add_parser("presets", help="list the task presets and their settings")
     presets.set_defaults(func=_presets)
     train = sub.add_parser("train", help="train an agent from preferences (or the true reward)")
-    train.add_argument("preset", nargs="?",
-                       help="a preset (see `prefdist presets`) or a Gymnasium env id; "
-                       "optional with --resume")
-    train.add_argument("--feedback", choices=("oracle", "human", "true-reward"),
-                       help="default oracle")
-    train.add_argument("--seed", type=int, help="default 0")
-    train.add_argument("--steps", type=int, help="RL env steps (default 100000)")
-    train.add_argument("--labels", type=int, help="label budget (default 200)")
-    train.add_argument("--run-dir", help="where config, metrics and labels go")
-    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a run setting (task.FIELD for the task)")
-    train.add_argument("--address", metavar="auto|HOST:PORT|ray://HOST:PORT",
-                       help="run the roles on a Ray cluster (sets placement=ray): auto joins "
-                       "the one `ray start` began on this machine, HOST:PORT names its head "
-                       "(GCS, usually port 6379), ray://HOST:10001 goes through Ray Client. "
-                       "Without it, placement=ray starts a private Ray on this machine")
-    train.add_argument("--listen", metavar="HOST:PORT",
-                       help="serve the labeling, reward-model and status gRPC services here "
-                       "(default 127.0.0.1:50051 with --feedback human; port 0 picks one)")
-    train.add_argument("--tokens", metavar="FILE",
-                       help="bearer tokens (JSON); default $PREFDIST_TOKENS, else fresh ones in "
-                       "RUN_DIR/tokens.json")
-    train.add_argument("--tls-cert", metavar="PEM", help="serve over TLS with this certificate")
-    train.add_argument("--tls-key", metavar="PEM", help="... and this private key")
-    train.add_argument("--insecure", action="store_true",
-                       help="allow serving without TLS on an address beyond loopback (refused "
-                       "otherwise: tokens would travel in clear text); warns at every start")
-    train.add_argument("--no-reflection", action="store_true",
-                       help="turn gRPC server reflection off")
-    train.add_argument("--quiet", action="store_true")
-    train.add_argument("--resume", metavar="RUN_DIR",
-                       help="continue the run in RUN_DIR from its latest checkpoint; "
-                       "--steps / --set steps=N trains a finished run further")
+    _run_arguments(train, serve=False)
     train.set_defaults(func=_train)
+    serve = sub.add_parser(
+        "serve", help="learn a reward from preferences on experience that your own RL code "
+        "streams in (ExperienceService), serving r̂, labeling and status over gRPC")
+    _run_arguments(serve, serve=True)
+    serve.set_defaults(func=_serve)
     evaluate = sub.add_parser("eval", help="true return of a run's policy; optionally a video")
     evaluate.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
     evaluate.add_argument("--episodes", type=int, default=10)

@@ -109,18 +109,8 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
                for i in range(config.workers)]
     learner = placement.spawn(Kind.LEARNER, LearnerRole, obs_space, act_space, rl, config.seed,
                               devices.learner, config.amp)
-    reward, schedule = None, None
-    if spec is not None:
-        schedule = label_schedule(config, task)
-        role_config = RewardRoleConfig(
-            fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
-            buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
-            selection=config.selection, lease_seconds=config.lease_seconds,
-            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
-            reserve=query_reserve(config))
-        oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
-        reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
-                                 str(run_dir.labels), config.seed, oracle)
+    reward, schedule = (build_reward_role(config, task, spec, placement, run_dir, devices)
+                        if spec is not None else (None, None))
     group = WorkerGroup(workers, placement.share,
                         restarts=int(resumed.get("worker_restarts", 0)) if resumed else 0,
                         notice=notice)
@@ -130,6 +120,33 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     identities = dict(zip(named, gather([h.call(RoleIdentity.identity)
                                          for h in named.values()]), strict=True))
     return Roles(group, learner, reward, schedule, identities)
+
+
+def reward_net_spec(config: RunConfig, task: TaskSpec) -> RewardNetSpec:
+    """The reward nets of a preference run, for the spaces of the task's env."""
+    probe = make_env(task)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    return RewardNetSpec(obs_space, act_space, members=config.members,
+                         target_std=task.reward_std)
+
+
+def build_reward_role(config: RunConfig, task: TaskSpec, spec: RewardNetSpec,
+                      placement: Placement, run_dir: RunDir, devices: Devices
+                      ) -> tuple[Handle[RewardModelRole], LabelSchedule]:
+    """The reward-model role of a preference run (with the in-process oracle for oracle
+    feedback) and its label schedule."""
+    schedule = label_schedule(config, task)
+    role_config = RewardRoleConfig(
+        fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
+        buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
+        selection=config.selection, lease_seconds=config.lease_seconds,
+        labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
+        reserve=query_reserve(config))
+    oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
+    reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
+                             str(run_dir.labels), config.seed, oracle)
+    return reward, schedule
 
 
 def query_reserve(config: RunConfig) -> int:

@@ -31,6 +31,7 @@ import torch
 from prefdist.core.calls import Handle, WorkerLost
 from prefdist.core.memory import reuse_freed_memory
 from prefdist.envs.tasks import resolve_task
+from prefdist.queries.schedule import LabelSchedule
 from prefdist.rl.buffers import concat_batches
 from prefdist.runtime.builder import (
     Roles,
@@ -79,6 +80,11 @@ class Run:
     """One training run. ``run()`` returns the summary it writes to ``summary.json``;
     :meth:`request_stop` (from any thread) makes it stop at its next safe point, with a
     checkpoint, and raise :class:`RunInterrupted`."""
+
+    # Which command runs such runs, and resumes them (prefdist.runtime.serve.ServeRun: a
+    # run with no learner of its own, `prefdist serve`).
+    command = "train"
+    serve_only = False
 
     def __init__(self, config: RunConfig, run_dir: Path | str,
                  progress: Callable[[dict[str, Any]], None] | None = None,
@@ -145,6 +151,10 @@ class Run:
         if differs:
             raise ValueError(f"{Path(run_dir) / CONFIG_FILE} and {CHECKPOINT_FILE} disagree on "
                              f"{', '.join(differs)}; restore config.json to the run's settings")
+        if config.serve_only != cls.serve_only:
+            other = "serve" if config.serve_only else "train"
+            raise ValueError(f"{run_dir} is a `prefdist {other}` run; continue it with "
+                             f"prefdist {other} --resume {run_dir}")
         changed = override(config, list(changes or []))
         fixed = [k for k, v in asdict(changed).items() if k not in RESUME_SETTINGS
                  and v != current[k]]
@@ -191,8 +201,8 @@ class Run:
                 has = self.dir.checkpoint.exists()
                 raise RunStopped(
                     f"the run stopped: {e}. {self.run_dir} keeps every acknowledged label"
-                    + (f" and its last checkpoint: continue with prefdist train --resume "
-                       f"{self.run_dir}" if has else
+                    + (f" and its last checkpoint: continue with prefdist {self.command} "
+                       f"--resume {self.run_dir}" if has else
                        " (no checkpoint yet: start the run again)")) from None
         finally:
             placement.shutdown()
@@ -344,8 +354,8 @@ class Run:
         has = self.dir.checkpoint.exists()
         raise RunInterrupted(
             f"stopped on {name} at {where}; {self.run_dir} keeps every stored label"
-            + (f" and a checkpoint: continue with prefdist train --resume {self.run_dir}"
-               if has else " (no checkpoint yet: start the run again)"),
+            + (f" and a checkpoint: continue with prefdist {self.command} --resume "
+               f"{self.run_dir}" if has else " (no checkpoint yet: start the run again)"),
             exit_status(signum))
 
     def _status(self, row: dict[str, Any], phase: str) -> dict[str, Any]:
@@ -369,21 +379,31 @@ class Run:
         """Labels RL waits for (GetRunStatusResponse.initial_labels): the schedule's initial
         count, or 0 without a schedule or with human feedback that does not wait."""
         cfg = self.config
-        schedule = self.roles.schedule if self.roles is not None else None
+        schedule = self._label_schedule()
         if schedule is None or (cfg.feedback == "human" and not cfg.wait_for_initial_labels):
             return 0
         return schedule.initial()
 
+    def _label_schedule(self) -> LabelSchedule | None:
+        return self.roles.schedule if self.roles is not None else None
+
     def _pretrain(self, roles: Roles, policy: dict[str, Any]) -> None:
         """Label segments of the untrained policy and fit on them before RL starts; with
         human feedback, first wait until every query offered so far is answered."""
-        cfg, reward = self.config, roles.reward
+        reward = roles.reward
         assert reward is not None and roles.schedule is not None
         need, have = 2 * roles.schedule.initial() + 2, 0
         while have < need and not self.stopping:
             segments = [s for r in roles.workers.rollout(policy, None) for s in r.segments]
             reward.ask(RewardModelRole.add_segments, segments)
             have += len(segments)
+        self._fit_initial(reward)
+
+    def _fit_initial(self, reward: Handle[RewardModelRole]) -> None:
+        """Pretraining on the segments in the reward model's buffer: offer the initial
+        queries, with human feedback wait until those due are answered, fit
+        ``pretrain_epochs`` rounds on them, then start continuous fitting."""
+        cfg = self.config
         human = cfg.feedback == "human"
         epochs = cfg.pretrain_epochs or self.task.pretrain_epochs
         reward.ask(RewardModelRole.ingest, [], 0, 0)  # offers the initial queries
