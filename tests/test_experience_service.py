@@ -210,3 +210,30 @@ def test_duplicate_chunks_store_nothing_also_after_reopening(tmp_path: Path) -> 
         assert len(again.stored) == 2 and again.servicer.ledger.chunks == 3
     finally:
         again.close()
+
+
+def test_discrete_actions_must_be_integers_in_the_space() -> None:
+    import gymnasium as gym
+
+    from prefdist.services.experience import decode_chunk, experience_spec
+
+    spec = experience_spec("cartpole", "CartPole-v1", gym.spaces.Box(-5, 5, (4,)),
+                           gym.spaces.Discrete(2), 5, {}, False, "env", MAX_MESSAGE_BYTES)
+    agent = Identity("agent", Role.AGENT)
+
+    def one(actions: np.ndarray) -> pb.ExperienceChunk:
+        return pb.ExperienceChunk(chunk_id="d", task="cartpole", env_steps=5, segments=[
+            pb.ExperienceSegment(episode_id="e", observations=numpy_to_tensor(
+                np.zeros((5, 4), np.float32)), actions=numpy_to_tensor(actions))])
+
+    (seg,) = decode_chunk(spec, one(np.array([0, 1, 1, 0, 1], np.int32)), agent)
+    assert seg.acts.dtype == np.int64 and seg.acts.tolist() == [0, 1, 1, 0, 1]
+    with pytest.raises(ValueError, match=r"segments\[0\].actions: dtype D_TYPE_FLOAT32, "
+                       "expected integers"):
+        decode_chunk(spec, one(np.zeros(5, np.float32)), agent)
+    with pytest.raises(ValueError, match=r"segments\[0\].actions: values from 0 to 2, "
+                       r"expected \[0, 1\]"):
+        decode_chunk(spec, one(np.array([0, 1, 2, 0, 1])), agent)
+    with pytest.raises(ValueError, match=r"segments\[0\].actions: shape \(5, 1\), "
+                       r"expected \(5,\)"):
+        decode_chunk(spec, one(np.zeros((5, 1), np.int64)), agent)

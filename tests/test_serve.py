@@ -17,9 +17,11 @@ from pathlib import Path
 import grpc
 import gymnasium as gym
 import numpy as np
+import pytest
 
 from prefdist.labels.store import LabelStore
 from prefdist.runtime.metrics import read_metrics
+from prefdist.runtime.run import Run
 from prefdist.services.auth import metadata
 from prefdist.services.client import RewardModelClient
 from prefdist.services.convert import numpy_to_tensor
@@ -155,3 +157,6 @@ def test_serve_learns_from_streamed_experience_and_resumes(tmp_path: Path) -> No
             process.wait()
     config = json.loads((run_dir / "config.json").read_text())
     assert config["run"]["serve_only"] and config["resumes"][-1]["changes"] == {"steps": 6000}
+    with pytest.raises(ValueError, match="is a `prefdist serve` run; continue it with "
+                       "prefdist serve --resume"):
+        Run.resume(run_dir)

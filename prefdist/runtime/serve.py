@@ -36,12 +36,14 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from prefdist.core.calls import Handle, WorkerLost
-from prefdist.core.memory import reuse_freed_memory
 from prefdist.queries.schedule import LabelSchedule
-from prefdist.runtime.builder import build_reward_role, reward_net_spec, start_services
+from prefdist.runtime.builder import (
+    build_reward_role,
+    fit_duty_cycle,
+    reward_net_spec,
+    start_services,
+)
 from prefdist.runtime.checkpoint import FORMAT, global_rng_state, set_global_rng_state
 from prefdist.runtime.config import RunConfig
 from prefdist.runtime.metrics import MetricsLog
@@ -76,8 +78,6 @@ class ServeRun(Run):
 
     def _run(self, placement: Placement) -> dict[str, Any]:
         cfg, resumed = self.config, self.resume_from
-        torch.set_num_threads(1)
-        reuse_freed_memory()
         reward, schedule = build_reward_role(cfg, self.task, reward_net_spec(cfg, self.task),
                                              placement, self.dir, self.devices or Devices())
         self._schedule = schedule
@@ -175,8 +175,6 @@ class ServeRun(Run):
                 self.dir.clear_services()
 
     def _duty_cycle(self) -> float:
-        from prefdist.runtime.builder import fit_duty_cycle
-
         return fit_duty_cycle(self.task, self._reward_device)
 
     def _summary(self, row: dict[str, Any], placement: Placement, identity: dict[str, Any],
