@@ -111,30 +111,31 @@ class ServeRun(Run):
             first_steps, first_time, saved_update = steps, time.perf_counter(), update
             need = 2 * schedule.initial() + 2  # segments the initial queries are drawn from
             said_waiting = False
+            logged = -1  # the env steps of the latest metrics row
             while not self.stopping:
                 experience = reward.ask(RewardModelRole.experience_status)
-                seen = int(experience["external_env_steps"])
+                steps = int(experience["external_env_steps"])
                 if not pretrained:
                     if experience["segments_buffered"] >= need:
                         self.notice(f"pretraining on {experience['segments_buffered']} "
-                                    f"segments of {seen} external env steps")
+                                    f"segments of {steps} external env steps")
                         self._fit_initial(reward)
                         if self.stopping:  # its checkpoint redoes pretraining
                             break
                         pretrained = True
-                        steps = seen
                         checkpoint()
                         saved_update = update
                     elif not said_waiting:
                         said_waiting = True
                         self.notice(f"waiting for experience: pretraining starts once {need} "
                                     "segments have come in")
-                elif seen != steps or seen >= cfg.steps:
-                    steps = seen
+                elif steps != logged:
+                    logged = steps
                     update += 1
                     status = reward.ask(RewardModelRole.ingest, [], steps,
                                         cfg.fit_rounds_per_update, cfg.fit_epochs_per_round,
-                                        self._status(row, "training"), cfg.await_labels)
+                                        self._status({**row, "env_steps": steps}, "training"),
+                                        cfg.await_labels)
                     now = time.perf_counter()
                     row = {"update": update, "env_steps": steps,
                            "wall_seconds": round(now - start, 2),
@@ -150,7 +151,7 @@ class ServeRun(Run):
                         saved_update = update
                 # At the budget: once its last row is written (or with too few segments
                 # ever to pretrain on).
-                if seen >= cfg.steps and (row or not pretrained):
+                if steps >= cfg.steps and (logged == steps or not pretrained):
                     break
                 self.signals.event.wait(TICK_SECONDS)
             if self.stopping:
