@@ -1,7 +1,7 @@
 """``prefdist serve`` end to end: a subprocess serving pendulum with the in-process oracle,
 this test as the external agent streaming Pendulum trajectories over real gRPC, the oracle
 labeling queries drawn from them, an r̂ replica following the weight versions; then a
-resume that knows the chunks sent before, stopped by SIGTERM."""
+resume that knows the chunks sent before, stopped as SIGTERM stops it."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,8 +21,10 @@ import numpy as np
 import pytest
 
 from prefdist.labels.store import LabelStore
+from prefdist.runtime.checkpoint import load_checkpoint
 from prefdist.runtime.metrics import read_metrics
-from prefdist.runtime.run import Run
+from prefdist.runtime.run import Run, RunInterrupted
+from prefdist.runtime.serve import ServeRun
 from prefdist.services.auth import metadata
 from prefdist.services.client import RewardModelClient
 from prefdist.services.convert import numpy_to_tensor
@@ -71,11 +74,14 @@ def start_serve(*args: str) -> subprocess.Popen[str]:
                             text=True)
 
 
-def wait_for_services(run_dir: Path, process: subprocess.Popen[str], timeout: float = 60
-                      ) -> tuple[str, dict[str, str]]:
+def wait_for_services(run_dir: Path, server: subprocess.Popen[str] | threading.Thread,
+                      timeout: float = 60) -> tuple[str, dict[str, str]]:
     deadline = time.monotonic() + timeout
     while not (run_dir / "services.json").exists():
-        assert process.poll() is None, process.communicate()[0]
+        if isinstance(server, threading.Thread):
+            assert server.is_alive(), "the resumed run ended"
+        else:
+            assert server.poll() is None, server.communicate()[0]
         assert time.monotonic() < deadline, "prefdist serve did not start serving"
         time.sleep(0.1)
     address = json.loads((run_dir / "services.json").read_text())["address"]
@@ -136,25 +142,34 @@ def test_serve_learns_from_streamed_experience_and_resumes(tmp_path: Path) -> No
                 key = (segment.info["episode_id"], segment.info["start_step"])
                 np.testing.assert_array_equal(segment.obs, sent[key])
 
-    # Resume for more steps: the chunks sent before are known; SIGTERM stops it gracefully.
-    process = start_serve("--resume", str(run_dir), "--steps", "6000", "--quiet",
-                          "--listen", "127.0.0.1:0")
+    # Resume for more steps (in this process, which has its imports already): the chunks
+    # sent before are known; a stop request (what SIGTERM makes) ends it with a checkpoint.
+    resumed = ServeRun.resume(run_dir, ["steps=6000"])
+    outcome: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            resumed.run()
+        except BaseException as e:  # handed to the test's thread
+            outcome.append(e)
+
+    thread = threading.Thread(target=run)
+    thread.start()
     try:
-        address, tokens = wait_for_services(run_dir, process)
+        address, tokens = wait_for_services(run_dir, thread)
         with grpc.insecure_channel(address) as channel:
             stub = pb_grpc.ExperienceServiceStub(channel)
             answers = list(stream(stub, tokens["oracle"],
                                   [episode_chunk(19, sent), episode_chunk(20, sent)]))
         assert [(a.duplicate, a.run_env_steps) for a in answers] == [(True, 4000),
                                                                     (False, 4200)]
-        process.send_signal(signal.SIGTERM)
-        output = process.communicate(timeout=60)[0]
-        assert process.returncode == 128 + signal.SIGTERM, output
-        assert "prefdist serve --resume" in output
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+        resumed.request_stop()
+        thread.join(timeout=60)
+    assert not thread.is_alive()
+    (stopped,) = outcome
+    assert isinstance(stopped, RunInterrupted) and "prefdist serve --resume" in str(stopped)
+    assert load_checkpoint(run_dir / "checkpoint.pt")["env_steps"] == 4200
     config = json.loads((run_dir / "config.json").read_text())
     assert config["run"]["serve_only"] and config["resumes"][-1]["changes"] == {"steps": 6000}
     with pytest.raises(ValueError, match="is a `prefdist serve` run; continue it with "

@@ -156,6 +156,9 @@ class ServeRun(Run):
                 self.signals.event.wait(TICK_SECONDS)
             if self.stopping:
                 reward.ask(RewardModelRole.finish)  # no more fitting, leases or experience
+            # Chunks taken in since the last tick count (intake has ended, or the budget is
+            # reached).
+            steps = int(reward.ask(RewardModelRole.experience_status)["external_env_steps"])
             if update != saved_update or self.stopping or not pretrained:
                 checkpoint(pretraining=not pretrained)
             if self.stopping:
