@@ -100,13 +100,17 @@ class ExperienceSpec:
 
 
 def segment_bytes(spec: ExperienceSpec) -> int:
-    """About how many bytes one segment takes on the wire (float64 at most per element)."""
-    def size(space: gym.Space) -> int:
-        return 1 if isinstance(space, gym.spaces.Discrete) else math.prod(space.shape)
-    per_step = 8 * (size(spec.obs_space) + size(spec.act_space) + 1)
-    per_step += sum(math.prod(k.shape) * (8 if np.dtype(k.dtype).kind == "f" else
-                                          np.dtype(k.dtype).itemsize)
-                    for k in spec.render_state)
+    """About how many bytes one segment takes on the wire at most (floats as float64)."""
+    def size(shape: tuple[int, ...], dtype: np.dtype) -> int:
+        return math.prod(shape) * (8 if dtype.kind == "f" else dtype.itemsize)
+
+    def space_size(space: gym.Space) -> int:
+        if isinstance(space, gym.spaces.Discrete):
+            return 8
+        return size(tuple(space.shape), np.dtype(space.dtype))
+
+    per_step = space_size(spec.obs_space) + space_size(spec.act_space) + 8  # + true reward
+    per_step += sum(size(k.shape, np.dtype(k.dtype)) for k in spec.render_state)
     return spec.segment_length * per_step + 1024
 
 
