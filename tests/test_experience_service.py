@@ -5,10 +5,15 @@ reopened ledger."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import grpc
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -19,7 +24,12 @@ from prefdist.runtime.config import RunConfig
 from prefdist.runtime.run_dir import RunDir
 from prefdist.services.auth import Identity, Role, TokenTable, metadata
 from prefdist.services.convert import numpy_to_tensor, space_from_proto
-from prefdist.services.experience import ChunkLedger, ExperienceServicer
+from prefdist.services.experience import (
+    ChunkLedger,
+    ExperienceServicer,
+    decode_chunk,
+    experience_spec,
+)
 from prefdist.services.server import MAX_MESSAGE_BYTES, ServiceHost
 from prefdist.v1 import experience_pb2 as pb
 from prefdist.v1 import experience_pb2_grpc as pb_grpc
@@ -213,10 +223,6 @@ def test_duplicate_chunks_store_nothing_also_after_reopening(tmp_path: Path) -> 
 
 
 def test_discrete_actions_must_be_integers_in_the_space() -> None:
-    import gymnasium as gym
-
-    from prefdist.services.experience import decode_chunk, experience_spec
-
     spec = experience_spec("cartpole", "CartPole-v1", gym.spaces.Box(-5, 5, (4,)),
                            gym.spaces.Discrete(2), 5, {}, False, "env", MAX_MESSAGE_BYTES)
     agent = Identity("agent", Role.AGENT)
@@ -237,3 +243,29 @@ def test_discrete_actions_must_be_integers_in_the_space() -> None:
     with pytest.raises(ValueError, match=r"segments\[0\].actions: shape \(5, 1\), "
                        r"expected \(5,\)"):
         decode_chunk(spec, one(np.zeros((5, 1), np.int64)), agent)
+
+
+def test_a_recorded_chunk_survives_sigkill(tmp_path: Path) -> None:
+    """The ledger commits before the chunk is answered: a process killed right after
+    recording leaves the chunk id (and its env steps) in the file."""
+    path = tmp_path / "experience.sqlite"
+    code = ("import sys, time\n"
+            "from prefdist.services.experience import ChunkLedger\n"
+            "ledger = ChunkLedger(sys.argv[1])\n"
+            "assert ledger.record('c1', 30, 1, 'oracle')\n"
+            "print('recorded', flush=True)\n"
+            "time.sleep(60)\n")
+    root = Path(__file__).resolve().parent.parent
+    process = subprocess.Popen([sys.executable, "-c", code, str(path)], cwd=root,
+                               stdout=subprocess.PIPE, text=True,
+                               env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        assert process.stdout is not None and process.stdout.readline() == "recorded\n"
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.kill()
+        process.wait()
+    with ChunkLedger(path) as ledger:
+        assert ledger.seen("c1") and not ledger.seen("c2")
+        assert (ledger.env_steps, ledger.chunks, ledger.segments) == (30, 1, 1)
+        assert not ledger.record("c1", 30, 1, "oracle") and ledger.env_steps == 30
