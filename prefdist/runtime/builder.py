@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from prefdist.core.calls import Handle, WorkerLost, gather
 from prefdist.envs.tasks import TaskSpec, make_env
@@ -31,6 +31,9 @@ from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
 from prefdist.runtime.workers import WorkerGroup
 from prefdist.services.auth import TokenTable
+
+if TYPE_CHECKING:
+    from prefdist.runtime.serving import ExperienceSettings
 
 
 def make_placement(config: RunConfig) -> Placement:
@@ -106,18 +109,8 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
                for i in range(config.workers)]
     learner = placement.spawn(Kind.LEARNER, LearnerRole, obs_space, act_space, rl, config.seed,
                               devices.learner, config.amp)
-    reward, schedule = None, None
-    if spec is not None:
-        schedule = label_schedule(config, task)
-        role_config = RewardRoleConfig(
-            fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
-            buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
-            selection=config.selection, lease_seconds=config.lease_seconds,
-            labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
-            reserve=query_reserve(config))
-        oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
-        reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
-                                 str(run_dir.labels), config.seed, oracle)
+    reward, schedule = (build_reward_role(config, task, spec, placement, run_dir, devices)
+                        if spec is not None else (None, None))
     group = WorkerGroup(workers, placement.share,
                         restarts=int(resumed.get("worker_restarts", 0)) if resumed else 0,
                         notice=notice)
@@ -127,6 +120,33 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     identities = dict(zip(named, gather([h.call(RoleIdentity.identity)
                                          for h in named.values()]), strict=True))
     return Roles(group, learner, reward, schedule, identities)
+
+
+def reward_net_spec(config: RunConfig, task: TaskSpec) -> RewardNetSpec:
+    """The reward nets of a preference run, for the spaces of the task's env."""
+    probe = make_env(task)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    return RewardNetSpec(obs_space, act_space, members=config.members,
+                         target_std=task.reward_std)
+
+
+def build_reward_role(config: RunConfig, task: TaskSpec, spec: RewardNetSpec,
+                      placement: Placement, run_dir: RunDir, devices: Devices
+                      ) -> tuple[Handle[RewardModelRole], LabelSchedule]:
+    """The reward-model role of a preference run (with the in-process oracle for oracle
+    feedback) and its label schedule."""
+    schedule = label_schedule(config, task)
+    role_config = RewardRoleConfig(
+        fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
+        buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
+        selection=config.selection, lease_seconds=config.lease_seconds,
+        labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
+        reserve=query_reserve(config))
+    oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
+    reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
+                             str(run_dir.labels), config.seed, oracle)
+    return reward, schedule
 
 
 def query_reserve(config: RunConfig) -> int:
@@ -154,6 +174,8 @@ def run_tokens(config: RunConfig, run_dir: RunDir, tokens: TokenTable | None
     # Someone labels a human-feedback run: a labeler token of its own (the admin token sees
     # everyone's statistics and lists every label, which a labeler has no need of).
     identities = [Identity("local", Role.ADMIN), Identity("oracle", Role.ORACLE)]
+    if config.serve_only:  # the RL code that streams experience and reads r̂
+        identities.append(Identity("agent", Role.AGENT))
     if config.feedback == "human":
         identities.append(Identity("labeler", Role.LABELER))
     generated = generate_tokens(run_dir.tokens, identities)
@@ -184,14 +206,24 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
             fps=config.clip_fps,
             max_bytes=int(config.clip_store_mb * 1e6) if config.clip_store_mb else None,
             keep_labeled=config.keep_labeled_clips, side_by_side=config.side_by_side_clips)
-    serve = ServeSettings(config.server_config(), tokens,
+    server = config.server_config()
+    serve = ServeSettings(server, tokens,
                           TaskDescription(task.name, task.env_id, instructions_for(task.env_id)),
-                          clips)
+                          clips, experience_settings(config, task, run_dir,
+                                                     server.max_message_bytes))
     address = reward.ask(RewardModelRole.serve, serve, run_status, renderers)
     services = {"address": address, "tokens": where, "tls": bool(config.tls_cert), "node": node}
     run_dir.write_services(services)
-    lines = [f"serving LabelingService, RewardModelService and TrainerService on {address}"
-             f" (tokens: {where})"]
+    lines = [f"serving LabelingService, RewardModelService, TrainerService and "
+             f"ExperienceService on {address} (tokens: {where})"]
+    if "agent" in generated:
+        sends = ("oracle" if config.feedback == "oracle" else "agent")
+        lines.append(f"  your RL code: env = PreferenceEnv(env, target={address!r}, "
+                     f"token={generated[sends]!r})  (from prefdist.integrations import "
+                     "PreferenceEnv" + ("; the oracle token, since the synthetic oracle "
+                                        "judges by the true rewards it sends)"
+                                        if sends == "oracle" else ")"))
+        lines.append(f"  an agent token: {generated['agent']}")
     if "oracle" in generated:
         lines.append(f"  synthetic oracle: prefdist oracle --target {address} "
                      f"--token {generated['oracle']}")
@@ -208,6 +240,29 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
         lines.append(f"  add or revoke tokens: edit {where}, then kill -HUP {os.getpid()}")
     notice("\n".join(lines))
     return services
+
+
+def experience_settings(config: RunConfig, task: TaskSpec, run_dir: RunDir,
+                        max_message_bytes: int) -> ExperienceSettings:
+    """ExperienceService's settings: the task's spaces and render state (from one probe of
+    its env), the segment length, whether chunks must carry true rewards (the in-process
+    oracle judges by them) and, for a run without a learner, the step budget."""
+    from prefdist.envs import RENDER_STATE_KEY
+    from prefdist.runtime.serving import ExperienceSettings
+    from prefdist.services.experience import experience_spec
+
+    probe = make_env(task)
+    try:
+        _, info = probe.reset(seed=config.seed)
+        spec = experience_spec(task.name, task.env_id, probe.observation_space,
+                               probe.action_space, task.segment_length,
+                               dict(info.get(RENDER_STATE_KEY, {})),
+                               true_rewards_required=config.feedback == "oracle",
+                               oracle_reward=task.oracle, max_message_bytes=max_message_bytes)
+    finally:
+        probe.close()
+    return ExperienceSettings(spec, str(run_dir.experience),
+                              config.steps if config.serve_only else None)
 
 
 def resolved_config(config: RunConfig, task: TaskSpec, rl: RLPreset) -> dict[str, Any]:
