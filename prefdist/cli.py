@@ -69,6 +69,7 @@ def _start(run: Run) -> dict[str, Any] | None:
         NotEnoughCapacity,
     )
     from prefdist.runtime.run import RunInterrupted, RunStopped
+    from prefdist.runtime.transfer import InitError
     from prefdist.services.server import InsecureListen, PortInUse
 
     if run.config.serves:  # before anything starts: plaintext beyond loopback is opt-in
@@ -86,7 +87,8 @@ def _start(run: Run) -> dict[str, Any] | None:
     except RunInterrupted as e:
         print(f"prefdist: {e}", file=sys.stderr)
         raise SystemExit(e.status) from None
-    except (ClusterUnreachable, DeviceUnavailable, NotEnoughCapacity, PortInUse) as e:
+    except (ClusterUnreachable, DeviceUnavailable, NotEnoughCapacity, PortInUse,
+            InitError) as e:
         print(f"prefdist: {e}", file=sys.stderr)
         return None
     except RunStopped as e:
@@ -264,6 +266,24 @@ def _oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _labels_export(args: argparse.Namespace) -> int:
+    """``prefdist labels export RUN_DIR``: the run's labels in the open format of
+    docs/labels_format.md."""
+    from prefdist.runtime.transfer import export_labels
+
+    try:
+        written = export_labels(args.run_dir, args.out, clips=args.clips)
+    except (FileNotFoundError, FileExistsError, ValueError) as e:
+        print(f"prefdist: {e}", file=sys.stderr)
+        return 2
+    print(f"exported {written['comparisons']} labels between {written['segments']} segments"
+          + (f" with {written['clips']} clips" if args.clips else "") + f" -> {written['out']}"
+          f"\n  start a new run from them: prefdist train ... --set init_labels="
+          f"{written['out']}", flush=True)
+    print(json.dumps(written))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="prefdist",
@@ -334,6 +354,20 @@ def build_parser() -> argparse.ArgumentParser:
                         help="stop once the service has been unreachable this long")
     oracle.add_argument("--quiet", action="store_true")
     oracle.set_defaults(func=_oracle)
+    labels = sub.add_parser("labels", help="a run's labels outside it (export)")
+    labels_sub = labels.add_subparsers(dest="labels_command", required=True)
+    export = labels_sub.add_parser(
+        "export", help="write a run's comparisons with their segments (and clips) to the open "
+        "format of docs/labels_format.md; a new run starts from them with --set "
+        "init_labels=PATH")
+    export.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
+    export.add_argument("--out", type=Path,
+                        help="the directory to write (must not exist; default RUN_DIR-labels "
+                        "beside the run directory)")
+    export.add_argument("--clips", action="store_true",
+                        help="also copy the rendered clips of the exported segments (a human-"
+                        "feedback run's RUN_DIR/clips)")
+    export.set_defaults(func=_labels_export)
     report = sub.add_parser("report", help="plot a run's metrics as PNGs")
     report.add_argument("run_dir", type=Path, help="a run directory (from `prefdist train`)")
     report.add_argument("--out", type=Path, help="where the PNGs go (default RUN_DIR/report)")

@@ -845,6 +845,72 @@ class LabelStore:
                 found[record.id] = record
         return found
 
+    # ------------------------------------------------------------------------------- imports
+
+    def import_labels(self, segments: Iterable[Segment],
+                      comparisons: Sequence[Mapping[str, Any]],
+                      provenance: Mapping[str, Any]) -> list[ComparisonRecord]:
+        """Store labels another run stored (read from a label export): ``segments`` as
+        :meth:`put_segments` does and ``comparisons`` (mappings of :meth:`add_comparison`'s
+        keyword arguments and ``created_at``) with their request ids, query ids, labelers,
+        sources and times as they were, in one transaction, all or nothing. Each import is
+        recorded under the meta key ``imported``: ``provenance`` (a JSON object: where the
+        labels came from) with the store seqs the import took (``first_seq``, ``last_seq``)
+        and how many it stored. Returns the comparisons as stored, in the given order
+        (those whose request id was stored before as they were stored then). Errors are
+        those of :meth:`add_comparisons`."""
+        rows = self.encode_segments(segments)
+        checked = self._check_comparison_items(
+            [{k: v for k, v in c.items() if k != "created_at"} for c in comparisons])
+        created: list[float] = []
+        for i, c in enumerate(comparisons):
+            at = c.get("created_at")
+            if isinstance(at, bool) or not isinstance(at, int | float) or not math.isfinite(at):
+                raise ValueError(f"comparison #{i}: created_at must be a finite number, got "
+                                 f"{at!r}")
+            created.append(float(at))
+        try:
+            json.dumps(dict(provenance), allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"provenance must be a JSON object: {e}") from None
+        with self._transaction() as conn:
+            self._insert_segments(conn, [(e.segment, e.row) for e in rows], time.time())
+            seqs: list[int] = []
+            for i, (item, at) in enumerate(zip(checked, created, strict=True)):
+                mu_left, mu_right = item.mu if item.mu is not None else (None, None)
+                try:
+                    row = conn.execute(
+                        "INSERT INTO comparisons (request_id, query_id, left_id, right_id,"
+                        " choice, mu_left, mu_right, labeller, source, created_at) VALUES"
+                        " (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (request_id) DO NOTHING"
+                        " RETURNING id",
+                        (item.request_id, item.query_id, item.left_id, item.right_id,
+                         int(item.choice), mu_left, mu_right, item.labeler, item.source, at),
+                    ).fetchone()
+                except sqlite3.IntegrityError as e:
+                    self._blame(conn, [(i, item)], e)
+                if row is not None:
+                    seqs.append(int(row[0]))
+            stored = self._comparisons_by_request(conn, [c.request_id for c in checked])
+            if seqs:
+                before = conn.execute("SELECT value FROM meta WHERE key = 'imported'").fetchone()
+                imports = json.loads(before[0]) if before is not None else []
+                imports.append({**provenance, "first_seq": min(seqs), "last_seq": max(seqs),
+                                "count": len(seqs)})
+                conn.execute("INSERT INTO meta (key, value) VALUES ('imported', ?) ON CONFLICT"
+                             "(key) DO UPDATE SET value = excluded.value", (json.dumps(imports),))
+        return [stored[c.request_id] for c in checked]
+
+    def imports(self) -> list[dict[str, Any]]:
+        """What :meth:`import_labels` recorded, oldest first (each with its seq range)."""
+        value = self.get_meta("imported")
+        return json.loads(value) if value is not None else []
+
+    def imported_seqs(self) -> set[int]:
+        """The store seqs of the comparisons imported from other runs' exports."""
+        return {seq for entry in self.imports()
+                for seq in range(int(entry["first_seq"]), int(entry["last_seq"]) + 1)}
+
     # ---------------------------------------------------------------------------------- meta
 
     def set_meta(self, key: str, value: str) -> None:

@@ -63,6 +63,41 @@ CREATE INDEX IF NOT EXISTS clips_clip_id ON clips(clip_id);
 """
 
 
+def clip_file(root: Path, clip_id: str, media_type: str) -> Path:
+    """Where a clip store under ``root`` keeps the clip ``clip_id``."""
+    # By the bare type: clips stored as "video/webm" (before media types named their
+    # codec) and as 'video/webm; codecs="vp8"' alike are .webm files.
+    suffix = _SUFFIXES.get(base_media_type(media_type), ".bin")
+    return root / clip_id[:2] / f"{clip_id}{suffix}"
+
+
+def read_clip_index(root: str | os.PathLike[str]) -> dict[str, tuple[ClipMeta, Path]]:
+    """The clips a clip store under ``root`` holds, by segment id, with their files: read
+    only, so that a live run's store is left as it is (opening a :class:`ClipStore` would
+    prune and tidy it). Entries whose file is missing or of another size are left out; an
+    absent index is no clips."""
+    index = Path(root) / INDEX_FILE
+    if not index.is_file():
+        return {}
+    try:
+        conn = sqlite3.connect(f"{index.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            rows = conn.execute("SELECT segment_id, clip_id, media_type, width, height, fps,"
+                                " frames, size_bytes FROM clips").fetchall()
+        finally:
+            conn.close()
+    except sqlite3.Error as e:
+        raise ValueError(f"clip index {index} cannot be read: {e}") from None
+    found: dict[str, tuple[ClipMeta, Path]] = {}
+    for sid, cid, media, width, height, fps, frames, size in rows:
+        path = clip_file(Path(root), cid, media)
+        with contextlib.suppress(OSError):
+            if path.stat().st_size == size:
+                found[sid] = (ClipMeta(cid, sid, media, width, height, fps, frames, size, cid),
+                              path)
+    return found
+
+
 @dataclass
 class _Entry:
     meta: ClipMeta
@@ -104,10 +139,7 @@ class ClipStore:
 
     # -- opening -------------------------------------------------------------------------
     def _path(self, clip_id: str, media_type: str) -> Path:
-        # By the bare type: clips stored as "video/webm" (before media types named their
-        # codec) and as 'video/webm; codecs="vp8"' alike are .webm files.
-        suffix = _SUFFIXES.get(base_media_type(media_type), ".bin")
-        return self.root / clip_id[:2] / f"{clip_id}{suffix}"
+        return clip_file(self.root, clip_id, media_type)
 
     def _load(self) -> None:
         rows = self._conn.execute(

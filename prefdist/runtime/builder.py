@@ -29,6 +29,7 @@ from prefdist.runtime.placement import Devices, Kind, LocalPlacement, Placement,
 from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
 from prefdist.runtime.roles import EnvWorker, LearnerRole, RoleIdentity
 from prefdist.runtime.run_dir import RunDir
+from prefdist.runtime.transfer import InitSources, check_init
 from prefdist.runtime.workers import WorkerGroup
 from prefdist.services.auth import TokenTable
 
@@ -86,11 +87,28 @@ class Roles:
         self.workers.close()
 
 
+def check_init_sources(config: RunConfig, task: TaskSpec) -> InitSources | None:
+    """``init_labels`` and ``init_reward`` checked against a new run (see
+    :func:`prefdist.runtime.transfer.check_init`): a driver calls it before it writes the
+    run directory, so that a mismatch leaves nothing behind, and hands the result to
+    :func:`build_roles`. None when the run has neither."""
+    if not config.init_labels and not config.init_reward:
+        return None
+    probe = make_env(task)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    return check_init(config, task, RewardNetSpec(obs_space, act_space, members=config.members,
+                                                  target_std=task.reward_std))
+
+
 def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Placement,
                 run_dir: RunDir, resumed: dict[str, Any] | None,
-                notice: Callable[[str], None], devices: Devices | None = None) -> Roles:
+                notice: Callable[[str], None], devices: Devices | None = None,
+                init: InitSources | None = None) -> Roles:
     """Every role of the run, on ``devices`` (the placement's :meth:`Placement.place_devices`;
-    None: all on the CPU)."""
+    None: all on the CPU). A new run with ``init_labels`` or ``init_reward`` starts its
+    reward model from them: ``init`` as :func:`check_init_sources` returned it (checked
+    here when not given); a resumed run ignores them (its store and checkpoint hold them)."""
     devices = devices or Devices()
     probe = make_env(task)
     obs_space, act_space = probe.observation_space, probe.action_space
@@ -98,6 +116,10 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     preferences = config.feedback != "true-reward"
     spec = (RewardNetSpec(obs_space, act_space, members=config.members,
                           target_std=task.reward_std) if preferences else None)
+    if resumed is not None:
+        init = None
+    elif init is None and spec is not None:
+        init = check_init(config, task, spec)
     # Resumed workers get fresh env and action-noise streams rather than replaying the ones
     # the run started with (still a function of the seed and the checkpoint).
     worker_seed = config.seed if resumed is None else config.seed + 7919 * int(resumed["update"])
@@ -116,8 +138,12 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
             labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
             reserve=query_reserve(config))
         oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
+        init_labels = str(init.labels) if init is not None and init.labels else None
         reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,
-                                 str(run_dir.labels), config.seed, oracle)
+                                 str(run_dir.labels), config.seed, oracle, init_labels,
+                                 init.reward if init is not None else None)
+        if init is not None:
+            _tell_init(init, schedule, notice)
     group = WorkerGroup(workers, placement.share,
                         restarts=int(resumed.get("worker_restarts", 0)) if resumed else 0,
                         notice=notice)
@@ -127,6 +153,18 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     identities = dict(zip(named, gather([h.call(RoleIdentity.identity)
                                          for h in named.values()]), strict=True))
     return Roles(group, learner, reward, schedule, identities)
+
+
+def _tell_init(init: InitSources, schedule: LabelSchedule,
+               notice: Callable[[str], None]) -> None:
+    if init.labels is not None:
+        ask = max(0, schedule.budget - init.label_count)
+        notice(f"init_labels: {init.label_count} labels from {init.labels}, fitted on from "
+               f"the start; they count toward the label budget ({schedule.budget}): up to "
+               f"{ask} new ones will be asked for")
+    if init.reward_from is not None:
+        notice(f"init_reward: the reward model starts from {init.reward_from}'s latest "
+               "checkpoint; no pretraining, RL starts on it at once")
 
 
 def query_reserve(config: RunConfig) -> int:

@@ -109,6 +109,13 @@ class RunConfig:
     # labels readable; no new leases; answers to queries leased before are still stored)
     # for dashboards and labelers to see the end; -1: until SIGTERM or Ctrl-C.
     finished_serve_seconds: float = 0.0
+    # Start a new run from what an earlier one learned (see prefdist.runtime.transfer and
+    # docs/labels_format.md): init_labels imports a label export (`prefdist labels export`)
+    # into its label store, and the labels count toward its label schedule; init_reward
+    # starts its reward model from another run directory's latest checkpoint (weights and
+    # normalisation) and skips pretraining. Fixed for the run's life: a resume keeps them.
+    init_labels: str = ""
+    init_reward: str = ""
     task_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -161,6 +168,9 @@ class RunConfig:
                              f"{self.finished_serve_seconds}")
         if self.lease_seconds <= 0:
             raise ValueError(f"lease_seconds must be positive, got {self.lease_seconds}")
+        if (self.init_labels or self.init_reward) and self.feedback == "true-reward":
+            raise ValueError("init_labels and init_reward start a reward model; --feedback "
+                             "true-reward has none")
         if self.listen and self.feedback == "true-reward":
             raise ValueError("--feedback true-reward has no labels or reward model to serve; "
                              "drop --listen")

@@ -101,6 +101,14 @@ class QuerySource:
     def add_segments(self, segments: list[Segment]) -> None:
         self.buffer.extend(segments)
 
+    def count_imported(self, records: list[ComparisonRecord]) -> None:
+        """Labels imported from another run's export count as queries this run offered:
+        one per query answered (its labels share a query id), one per label without a query
+        id. The schedule then owes only what they leave of its initial labels (and later
+        targets), and their pairs are never asked again."""
+        self.queue.offered += len({r.query_id or f"request:{r.request_id}" for r in records})
+        self._asked.update(frozenset((r.left_id, r.right_id)) for r in records)
+
     def request_labels(self, env_steps: int,
                        model: Callable[[], AbstractContextManager[RewardModel]]) -> int:
         """Offer new queries up to what the schedule owes plus ``config.reserve``, within

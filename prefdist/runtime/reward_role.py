@@ -38,6 +38,7 @@ from prefdist.runtime.continuous_fitter import ContinuousFitter
 from prefdist.runtime.query_source import QuerySource, RewardRoleConfig
 from prefdist.runtime.roles import RoleIdentity
 from prefdist.runtime.serving import ServeSettings, Serving
+from prefdist.runtime.transfer import import_into
 from prefdist.services.auth import TokenChanges, TokenTable
 
 __all__ = ["OracleLabeler", "RewardModelRole", "RewardRoleConfig"]
@@ -63,7 +64,15 @@ class RewardModelRole(RoleIdentity):
     ``config.device``; its published weights and checkpointed state are device-free."""
 
     def __init__(self, spec: RewardNetSpec, config: RewardRoleConfig, schedule: LabelSchedule,
-                 store_path: str, seed: int, oracle: SyntheticOracle | None = None) -> None:
+                 store_path: str, seed: int, oracle: SyntheticOracle | None = None,
+                 init_labels: str | None = None,
+                 init_weights: Mapping[str, Any] | None = None) -> None:
+        """A new run's role may start from an earlier run's (see
+        :mod:`prefdist.runtime.transfer`, which checks both first): ``init_labels``, a label
+        export imported into the store and taken in by the fitter before anything else (its
+        labels count toward the schedule as offered), and ``init_weights``, the ensemble's
+        weights and normalisation. A resumed run passes neither: its store and checkpoint
+        hold them."""
         import torch
 
         torch.set_num_threads(1)
@@ -71,15 +80,21 @@ class RewardModelRole(RoleIdentity):
         self.spec = spec
         self.store = LabelStore(store_path)
         model = RewardModel(spec, seed=seed, device=config.device)
+        if init_weights is not None:
+            model.set_weights(init_weights)
         self.device = model.device
         self.fitting = ContinuousFitter(model, config.fit, self.store, seed,
                                         recent_steps=self._recent_steps,
                                         norm_steps=config.norm_steps, amp=config.amp)
+        # Before the queue opens the store, so that its label counts include them.
+        imported = import_into(self.store, init_labels) if init_labels is not None else []
+        self.fitting.take_in(imported)
         # Labels come from outside this process unless the oracle is in it: queries the
         # process offered before a crash are kept for the labelers who may hold them.
         self.queries = QuerySource(config, schedule, self.store, seed,
                                    on_label=self.fitting.on_label,
                                    hold_restored=oracle is None)
+        self.queries.count_imported(imported)
         self.oracle = OracleLabeler(self.queries.queue, oracle, self.store) if oracle else None
         self.serving: Serving | None = None
 

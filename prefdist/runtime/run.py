@@ -35,6 +35,7 @@ from prefdist.rl.buffers import concat_batches
 from prefdist.runtime.builder import (
     Roles,
     build_roles,
+    check_init_sources,
     fit_duty_cycle,
     learner_preset,
     make_placement,
@@ -50,6 +51,7 @@ from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import LearnerRole
 from prefdist.runtime.run_dir import CHECKPOINT_FILE, CONFIG_FILE, RunDir
 from prefdist.runtime.signals import GracefulStop, exit_status
+from prefdist.runtime.transfer import InitSources, pretrains
 from prefdist.services.auth import TokenChanges, TokenFileReloader, TokenTable, reload_on_sighup
 
 __all__ = ["Run", "RunConfig", "RunStopped", "override"]
@@ -99,6 +101,7 @@ class Run:
         # The checkpoint this run continues from (see :meth:`resume`), or None.
         self.resume_from: dict[str, Any] | None = None
         self.labels_after_checkpoint = 0  # stored labels a resume found beyond its checkpoint
+        self.init: InitSources | None = None  # init_labels / init_reward, once checked
         # How a stop is asked for; the CLI enters it, so SIGTERM and SIGINT ask (see
         # prefdist.runtime.signals). Not entered, only request_stop() asks.
         self.signals = GracefulStop(self._stop_asked)
@@ -182,6 +185,8 @@ class Run:
             if cfg.serves and not cfg.address.startswith("ray://"):
                 cfg.server_config().check_port_free()
             if self.resume_from is None:
+                # An export or reward model that does not fit the run: no run directory.
+                self.init = check_init_sources(cfg, self.task)
                 self.dir.create(resolved_config(cfg, self.task, self.rl))
             else:
                 self.dir.prepare_resume(self.resume_from, asdict(cfg))
@@ -200,7 +205,7 @@ class Run:
     def _run(self, placement: Placement) -> dict[str, Any]:
         cfg, resumed = self.config, self.resume_from
         roles = self.roles = build_roles(cfg, self.task, self.rl, placement, self.dir, resumed,
-                                         self.notice, self.devices)
+                                         self.notice, self.devices, self.init)
         self.signals.reassert()  # so may the roles' libraries (SDL, renderers)
         learner, reward = roles.learner, roles.reward
         # On a resume TensorBoard hides what the dead run logged past the checkpoint, as
@@ -229,7 +234,8 @@ class Run:
                     roles.identities["reward_model"]["node"], self.notice)
                 hangup.enter_context(self._tokens_reread_on_sighup(reward))
             policy = learner.ask(LearnerRole.weights)
-            if reward is not None and (resumed is None or resumed.get("pretraining")):
+            if reward is not None and pretrains(cfg) and (resumed is None
+                                                          or resumed.get("pretraining")):
                 if resumed is None:
                     # A run lost while pretraining resumes from here with the labels stored
                     # so far (the initial labels are the costliest to redo) and asks only
@@ -370,7 +376,8 @@ class Run:
         count, or 0 without a schedule or with human feedback that does not wait."""
         cfg = self.config
         schedule = self.roles.schedule if self.roles is not None else None
-        if schedule is None or (cfg.feedback == "human" and not cfg.wait_for_initial_labels):
+        if schedule is None or not pretrains(cfg) or (cfg.feedback == "human"
+                                                      and not cfg.wait_for_initial_labels):
             return 0
         return schedule.initial()
 
