@@ -102,13 +102,15 @@ def _spaces(task: TaskSpec) -> tuple[gym.Space, gym.Space]:
         env.close()
 
 
-def _task_differences(env_id: Any, segment_length: Any, spaces: Any, task: TaskSpec,
-                      obs_space: gym.Space, act_space: gym.Space) -> list[str]:
+def _task_differences(env_id: Any, env_kwargs: Any, segment_length: Any, spaces: Any,
+                      task: TaskSpec, obs_space: gym.Space, act_space: gym.Space) -> list[str]:
     """What differs between a task recorded elsewhere and this run's (``segment_length``
-    None: not compared)."""
+    None: not compared). The task's name may differ: a preset and its env id alike."""
     problems = []
     if env_id != task.env_id:
         problems.append(f"env {env_id!r} there, {task.env_id!r} here")
+    elif (env_kwargs or {}) != dict(task.env_kwargs):
+        problems.append(f"env_kwargs {env_kwargs!r} there, {dict(task.env_kwargs)!r} here")
     if segment_length is not None and segment_length != task.segment_length:
         problems.append(f"segment length {segment_length!r} there, {task.segment_length} here")
     spaces = spaces if isinstance(spaces, dict) else {}
@@ -211,7 +213,8 @@ def check_init(config: RunConfig, task: TaskSpec, spec: RewardNetSpec) -> InitSo
             labels, manifest, headers = check_labels(config.init_labels)
         except (LabelFormatError, FileNotFoundError) as e:
             raise InitError(f"init_labels: {e}") from None
-        problems = _task_differences(manifest["env_id"], manifest["segment_length"],
+        problems = _task_differences(manifest["env_id"], manifest["task"].get("env_kwargs"),
+                                     manifest["segment_length"],
                                      manifest["spaces"], task, obs_space, act_space)
         for key, space in (("obs", obs_space), ("acts", act_space)):
             shape = list(headers[key][0][2:])
@@ -221,10 +224,11 @@ def check_init(config: RunConfig, task: TaskSpec, spec: RewardNetSpec) -> InitSo
         if problems:
             raise InitError(f"init_labels: {labels} does not fit this run's task "
                              f"{task.name!r}: {'; '.join(problems)}")
+        labels = labels.resolve()  # the reward model's process may have another cwd
         count = len(manifest["comparisons"])
     weights, source = None, None
     if config.init_reward:
-        source = Path(config.init_reward)
+        source = Path(config.init_reward).resolve()
         weights = _reward_weights(source, task, obs_space, act_space, spec)
     return InitSources(labels, count, weights, source)
 
@@ -241,7 +245,7 @@ def _reward_weights(source: Path, task: TaskSpec, obs_space: gym.Space, act_spac
         raise InitError(f"init_reward: {e}") from None
     their_obs, their_acts = _spaces(theirs)
     # Not the segment length: r̂ is per step, whatever length of clips it was fitted on.
-    problems = _task_differences(theirs.env_id, None,
+    problems = _task_differences(theirs.env_id, dict(theirs.env_kwargs), None,
                                  {"observation": describe_space(their_obs),
                                   "action": describe_space(their_acts)},
                                  task, obs_space, act_space)
