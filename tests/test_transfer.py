@@ -10,7 +10,7 @@ import json
 import re
 import shutil
 import zipfile
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -19,7 +19,7 @@ import pytest
 from helpers import metrics_rows
 
 from prefdist.cli import main
-from prefdist.core.types import Segment, SegmentTruth
+from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.envs.tasks import make_env, resolve_task
 from prefdist.labels.export import read_labels
 from prefdist.labels.store import LabelStore
@@ -30,6 +30,7 @@ from prefdist.runtime.builder import check_init_sources
 from prefdist.runtime.checkpoint import load_checkpoint
 from prefdist.runtime.reward_role import RewardModelRole, RewardRoleConfig
 from prefdist.runtime.run import Run, RunConfig
+from prefdist.runtime.transfer import export_labels, import_into
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -292,3 +293,45 @@ def test_bad_exports_are_one_line_and_write_nothing(source: Path, export: Path, 
         assert len(err.splitlines()) == 1 and message in err, err
     assert not (tmp_path / "o").exists() and not (tmp_path / "nowhere-labels").exists()
     assert tree(source) == before  # exports read the run directory, never write it
+
+
+def test_every_kind_of_label_and_a_partial_render_state_round_trip(tmp_path: Path) -> None:
+    """A store built by hand (as an external agent's segments may be: some without render
+    state): ties, soft labels, incomparable answers and a label with no query survive
+    export, read-back and import exactly."""
+    task = resolve_task("pendulum")
+    k, rng = task.segment_length, np.random.default_rng(3)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps({"run": {"task": "pendulum"},
+                                                     "task": asdict(task)}))
+    segments = [Segment(rng.normal(size=(k, 3)).astype(np.float32),
+                        rng.normal(size=(k, 1)).astype(np.float32),
+                        SegmentTruth(rng.normal(size=k).astype(np.float32),
+                                     {"state": rng.normal(size=(k, 2))} if i % 2 else {}),
+                        info={"worker": i})
+                for i in range(5)]
+    labels = [(0, 1, Choice.TIE, None), (1, 2, Choice.LEFT, (0.7, 0.3)),
+              (2, 3, Choice.INCOMPARABLE, None), (3, 4, Choice.RIGHT, None)]
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        store.put_segments(segments)
+        for n, (a, b, choice, mu) in enumerate(labels):
+            store.add_comparison(left_id=segments[a].id, right_id=segments[b].id, choice=choice,
+                                 labeler=f"person{n}", source="human", request_id=f"r{n}",
+                                 query_id=None if n == 3 else f"q{n}", mu=mu)
+        stored = store.comparisons()
+    out = tmp_path / "out"
+    assert export_labels(run_dir, out)["comparisons"] == len(labels)
+    arrays = np.load(out / "segments.npz", allow_pickle=False)
+    assert arrays["render_state_rows.state"].tolist() == [1, 3]  # the segments that have it
+    back = read_labels(out)
+    for seg in segments:
+        (got,) = [s for s in back.segments if s.id == seg.id]
+        assert got.obs.tobytes() == seg.obs.tobytes() and dict(got.info) == dict(seg.info)
+        assert got.truth.render_state.keys() == seg.truth.render_state.keys()
+        for key in seg.truth.render_state:
+            assert np.array_equal(got.truth.render_state[key], seg.truth.render_state[key])
+    with LabelStore(tmp_path / "new.sqlite") as store:
+        imported = import_into(store, out / "labels.json")  # the manifest's path works too
+        assert [replace(r, seq=0) for r in imported] == [replace(r, seq=0) for r in stored]
+        assert [r.mu for r in imported] == [(0.5, 0.5), (0.7, 0.3), None, (0.0, 1.0)]
