@@ -119,6 +119,13 @@ def test_the_export_is_the_documented_format(source: Path, export: Path) -> None
         assert seg["clip"]["file"] == f"clips/{seg['id']}.webm"
         assert hashlib.sha256(data).hexdigest() == seg["clip"]["sha256"]
     assert sorted(p.name for p in export.iterdir()) == ["clips", "labels.json", "segments.npz"]
+    # The reading example of docs/labels_format.md runs as written.
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "labels_format.md").read_text()
+    example = re.search(r"## Reading it with numpy and json\n\n```python\n(.*?)```", doc, re.S)
+    assert example is not None
+    scope: dict[str, object] = {}
+    exec(example.group(1).replace("DIR/", f"{export}/"), scope)
+    assert scope["p_left"] in (0.0, 0.5, 1.0) and np.shape(scope["left"]) == (k, 3)
 
 
 def test_a_new_run_starts_from_the_exported_labels_and_the_trained_reward(
