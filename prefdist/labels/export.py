@@ -22,7 +22,7 @@ import math
 import os
 import shutil
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -98,46 +98,58 @@ def resolve(path: str | os.PathLike[str]) -> Path:
 # ----------------------------------------------------------------------------------- writing
 
 def write_labels(out: str | os.PathLike[str], header: Mapping[str, Any],
-                 segments: Sequence[Segment], comparisons: Sequence[ExportedComparison],
+                 segment_ids: Sequence[str], load: Callable[[str], Segment],
+                 comparisons: Sequence[ExportedComparison],
                  clips: Mapping[str, tuple[ClipMeta, Path]] | None = None) -> Path:
-    """Write an export of ``comparisons`` between ``segments`` to the directory ``out``.
+    """Write an export of ``comparisons`` between the segments ``segment_ids`` (in that
+    order; ``load(id)`` reads one) to the directory ``out``.
 
     ``header``: the manifest's fields other than ``format``, ``format_version``, ``arrays``,
     ``segments`` and ``comparisons`` (``prefdist_version``, ``exported_at``, ``run``,
     ``task``, ``env_id``, ``segment_length``, ``spaces``). ``clips``: segment id -> (clip
     metadata, file) of the clips to copy into ``clips/`` (checked against their SHA-256).
-    FileExistsError if ``out`` exists; ValueError for segments the format cannot hold."""
+    Segments are loaded again for each array written, one at a time, so an export of any
+    size takes the memory of a segment, not of all of them. FileExistsError if ``out``
+    exists; ValueError for segments the format cannot hold."""
     out = Path(out)
     if out.exists() or out.is_symlink():
         raise FileExistsError(f"{out} already exists; pass another --out (an export never "
                               "replaces anything)")
     if not out.parent.is_dir():
         raise FileNotFoundError(f"cannot write {out}: the directory {out.parent} does not exist")
-    ids = [seg.id for seg in segments]
+    ids = list(segment_ids)
     if len(set(ids)) != len(ids):
         raise ValueError("segments must be unique")
-    arrays = _stack(segments, int(header["segment_length"]))
     known = set(ids)
     for c in comparisons:
         for sid in (c.left_id, c.right_id):
             if sid not in known:
                 raise ValueError(f"comparison {c.request_id!r} names segment {sid!r}, which is "
                                  "not among the segments to export")
+    plan = _plan(ids, load, int(header["segment_length"]))
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
         with zipfile.ZipFile(tmp / ARRAYS_FILE, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            for key, value in arrays.items():
+            for key, (rows, shape, dtype, part) in plan.arrays.items():
                 with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
-                    np.lib.format.write_array(f, value, allow_pickle=False)
+                    np.lib.format.write_array_header_1_0(f, {
+                        "descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                        "shape": (len(rows), *shape)})
+                    for row in rows:
+                        f.write(np.ascontiguousarray(part(load(ids[row])), dtype).tobytes())
+            for key, rows in plan.rows.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asarray(rows, dtype=np.int64),
+                                              allow_pickle=False)
         clip_entries = _copy_clips(tmp, clips or {})
         manifest = {
             "format": FORMAT, "format_version": FORMAT_VERSION,
             **{k: header[k] for k in _MANIFEST_FIELDS if k in header},
             "arrays": ARRAYS_FILE,
-            "segments": [{"id": seg.id, "info": dict(seg.info), "clip": clip_entries.get(seg.id)}
-                         for seg in segments],
+            "segments": [{"id": sid, "info": info, "clip": clip_entries.get(sid)}
+                         for sid, info in zip(ids, plan.info, strict=True)],
             "comparisons": [_comparison_json(c) for c in comparisons],
         }
         missing = [k for k in _MANIFEST_FIELDS if k not in manifest]
@@ -155,39 +167,54 @@ def write_labels(out: str | os.PathLike[str], header: Mapping[str, Any],
     return out
 
 
-def _stack(segments: Sequence[Segment], k: int) -> dict[str, np.ndarray]:
-    """The arrays of ``segments`` stacked along a first axis (see docs/labels_format.md)."""
-    if not segments:
+# An array of the archive: the segment rows it holds, each row's shape and dtype, and the
+# part of a segment that is its row.
+_Array = tuple[list[int], tuple[int, ...], np.dtype, Callable[[Segment], np.ndarray]]
+
+
+@dataclass
+class _Plan:
+    arrays: dict[str, _Array]
+    rows: dict[str, list[int]]  # render_state_rows.<key>
+    info: list[dict[str, Any]]
+
+
+def _plan(ids: Sequence[str], load: Callable[[str], Segment], k: int) -> _Plan:
+    """One pass over the segments: check that they stack (see docs/labels_format.md) and
+    say what each array of the archive holds."""
+    if not ids:
         raise ValueError("there are no segments to export")
-    first = segments[0]
-    for seg in segments:
+    parts: dict[str, Callable[[Segment], np.ndarray]] = {
+        "obs": lambda seg: np.asarray(seg.obs), "acts": lambda seg: np.asarray(seg.acts),
+        "true_rewards": lambda seg: np.asarray(seg.truth.rewards)}
+    first: dict[str, tuple[str, tuple[int, ...], np.dtype]] = {}  # key -> (segment, shape, dtype)
+    rows: dict[str, list[int]] = {}
+    info: list[dict[str, Any]] = []
+    for i, sid in enumerate(ids):
+        seg = load(sid)
         if len(seg) != k:
-            raise ValueError(f"segment {seg.id!r} has {len(seg)} steps, not the segment "
-                             f"length {k}")
-        for name, a, b in (("obs", seg.obs, first.obs), ("acts", seg.acts, first.acts),
-                           ("true rewards", seg.truth.rewards, first.truth.rewards)):
-            a, b = np.asarray(a), np.asarray(b)
-            if a.shape != b.shape or a.dtype != b.dtype:
-                raise ValueError(f"segment {seg.id!r}: {name} {a.dtype}{list(a.shape)} differ "
-                                 f"from segment {first.id!r}'s {b.dtype}{list(b.shape)}")
-    arrays: dict[str, np.ndarray] = {
-        "obs": np.stack([np.asarray(s.obs) for s in segments]),
-        "acts": np.stack([np.asarray(s.acts) for s in segments]),
-        "true_rewards": np.stack([np.asarray(s.truth.rewards) for s in segments]),
-    }
-    keys = sorted({key for s in segments for key in s.truth.render_state})
-    for key in keys:
-        if not key or "/" in key:
-            raise ValueError(f"render state key {key!r} cannot be a file name in the archive")
-        rows = [i for i, s in enumerate(segments) if key in s.truth.render_state]
-        values = [np.asarray(segments[i].truth.render_state[key]) for i in rows]
-        shapes = {(v.shape, v.dtype.str) for v in values}
-        if len(shapes) > 1:
-            raise ValueError(f"render state {key!r} has different shapes or dtypes across "
-                             f"segments ({sorted(shapes)[:2]}); this format stacks each key")
-        arrays[_RENDER + key] = np.stack(values)
-        arrays[_ROWS + key] = np.asarray(rows, dtype=np.int64)
-    return arrays
+            raise ValueError(f"segment {sid!r} has {len(seg)} steps, not the segment length {k}")
+        info.append(dict(seg.info))
+        values = {key: part(seg) for key, part in parts.items()}
+        for key, value in seg.truth.render_state.items():
+            if not key or "/" in key:
+                raise ValueError(f"render state key {key!r} cannot be a file name in the archive")
+            values[_RENDER + key] = np.asarray(value)
+            rows.setdefault(_ROWS + key, []).append(i)
+        for key, value in values.items():
+            seen = first.setdefault(key, (sid, value.shape, value.dtype))
+            if (value.shape, value.dtype) != seen[1:]:
+                raise ValueError(f"segment {sid!r}: {key} {value.dtype}{list(value.shape)} "
+                                 f"differs from segment {seen[0]!r}'s {seen[2]}{list(seen[1])}; "
+                                 "this format stacks each array")
+    arrays: dict[str, _Array] = {
+        key: (list(range(len(ids))), first[key][1], first[key][2], part)
+        for key, part in parts.items()}
+    for key in sorted(rows):
+        name = key[len(_ROWS):]
+        arrays[_RENDER + name] = (rows[key], first[_RENDER + name][1], first[_RENDER + name][2],
+                                  lambda seg, name=name: np.asarray(seg.truth.render_state[name]))
+    return _Plan(arrays, {key: rows[key] for key in sorted(rows)}, info)
 
 
 def _copy_clips(root: Path, clips: Mapping[str, tuple[ClipMeta, Path]]) -> dict[str, Any]:

@@ -152,16 +152,6 @@ def export_labels(run_dir: Path | str, out: Path | str | None = None,
                                 "--feedback human renders them: export without --clips")
     task = load_task(rd.path)
     obs_space, act_space = _spaces(task)
-    # Not migrated: an export reads the store as it is and changes nothing.
-    with LabelStore(rd.labels, migrate=False) as store:
-        records = store.comparisons()
-        if not records:
-            raise ValueError(f"{rd.labels} holds no labels yet; nothing to export")
-        imported = store.imported_seqs()
-        order = list(dict.fromkeys(sid for r in records for sid in (r.left_id, r.right_id)))
-        segments = [store.get_segment(sid) for sid in order]
-    index = read_clip_index(rd.clips) if clips else {}
-    chosen = {sid: index[sid] for sid in order if sid in index}
     run = resolved.get("run") if isinstance(resolved.get("run"), dict) else {}
     header = {
         "prefdist_version": __version__, "exported_at": round(time.time(), 3),
@@ -171,12 +161,22 @@ def export_labels(run_dir: Path | str, out: Path | str | None = None,
         "spaces": {"observation": describe_space(obs_space),
                    "action": describe_space(act_space)},
     }
-    comparisons = [ExportedComparison(
-        seq=r.seq, request_id=r.request_id, query_id=r.query_id, left_id=r.left_id,
-        right_id=r.right_id, choice=r.choice, mu=r.mu, labeler=r.labeler, source=r.source,
-        created_at=r.created_at, imported=r.seq in imported) for r in records]
-    path = write_labels(out, header, segments, comparisons, chosen)
-    return {"out": str(path), "comparisons": len(comparisons), "segments": len(segments),
+    # Not migrated: an export reads the store as it is and changes nothing.
+    with LabelStore(rd.labels, migrate=False) as store:
+        records = store.comparisons()
+        if not records:
+            raise ValueError(f"{rd.labels} holds no labels yet; nothing to export")
+        imported = store.imported_seqs()
+        order = list(dict.fromkeys(sid for r in records for sid in (r.left_id, r.right_id)))
+        index = read_clip_index(rd.clips) if clips else {}
+        chosen = {sid: index[sid] for sid in order if sid in index}
+        comparisons = [ExportedComparison(
+            seq=r.seq, request_id=r.request_id, query_id=r.query_id, left_id=r.left_id,
+            right_id=r.right_id, choice=r.choice, mu=r.mu, labeler=r.labeler,
+            source=r.source, created_at=r.created_at, imported=r.seq in imported)
+            for r in records]
+        path = write_labels(out, header, order, store.get_segment, comparisons, chosen)
+    return {"out": str(path), "comparisons": len(comparisons), "segments": len(order),
             "clips": len(chosen)}
 
 
