@@ -51,6 +51,7 @@ from prefdist.runtime.placement import Devices, Placement, current_node
 from prefdist.runtime.reward_role import RewardModelRole
 from prefdist.runtime.roles import RoleIdentity
 from prefdist.runtime.run import Run
+from prefdist.runtime.transfer import pretrains
 
 __all__ = ["ServeRun"]
 
@@ -79,7 +80,8 @@ class ServeRun(Run):
     def _run(self, placement: Placement) -> dict[str, Any]:
         cfg, resumed = self.config, self.resume_from
         reward, schedule = build_reward_role(cfg, self.task, reward_net_spec(cfg, self.task),
-                                             placement, self.dir, self.devices or Devices())
+                                             placement, self.dir, self.devices or Devices(),
+                                             None if resumed else self.init, self.notice)
         self._schedule = schedule
         identity = reward.ask(RoleIdentity.identity)
         metrics = MetricsLog(self.run_dir, purge_step=int(resumed["env_steps"]) + 1
@@ -87,7 +89,9 @@ class ServeRun(Run):
         start = time.perf_counter() - (float(resumed["wall_seconds"]) if resumed else 0.0)
         update = int(resumed["update"]) if resumed else 0
         steps = int(resumed["env_steps"]) if resumed else 0
-        pretrained = resumed is not None and not resumed.get("pretraining")
+        # A run from a trained reward model (init_reward) does not pretrain.
+        pretrained = (resumed is not None and not resumed.get("pretraining")) or (
+            resumed is None and not pretrains(cfg))
         row: dict[str, Any] = {}
 
         def checkpoint(pretraining: bool = False) -> None:
@@ -105,8 +109,8 @@ class ServeRun(Run):
                 identity["node"], self.notice)
             hangup.enter_context(self._tokens_reread_on_sighup(reward))
             if resumed is None:
-                checkpoint(pretraining=True)
-            elif pretrained and cfg.fit_rounds_per_update == 0:
+                checkpoint(pretraining=not pretrained)
+            if pretrained and cfg.fit_rounds_per_update == 0:
                 reward.ask(RewardModelRole.start_fitting, self._duty_cycle())
             first_steps, first_time, saved_update = steps, time.perf_counter(), update
             need = 2 * schedule.initial() + 2  # segments the initial queries are drawn from
