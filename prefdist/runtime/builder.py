@@ -11,8 +11,8 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,6 +35,86 @@ from prefdist.services.auth import TokenTable
 
 if TYPE_CHECKING:
     from prefdist.runtime.serving import ExperienceSettings
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """What one ablation of Section 3.3 sets: run settings (:class:`RunConfig` fields), task
+    settings (:class:`TaskSpec` fields, as task overrides), reward-fit settings
+    (:class:`FitConfig` fields) and reward-net settings (:class:`RewardNetSpec` fields)."""
+
+    run: Mapping[str, Any] = field(default_factory=dict)
+    task: Mapping[str, Any] = field(default_factory=dict)
+    fit: Mapping[str, Any] = field(default_factory=dict)
+    nets: Mapping[str, Any] = field(default_factory=dict)
+
+
+# The paper's ablations (Section 3.3), by the names of Figure 5, as the settings each is.
+ABLATION_SETTINGS: dict[str, Ablation] = {
+    "none": Ablation(),
+    # "We pick queries uniformly at random rather than prioritizing queries for which there
+    # is disagreement."
+    "random-queries": Ablation(run={"selection": "random"}),
+    # "We train only one predictor rather than an ensemble. In this setting, we also choose
+    # queries at random." The one member still holds out its out-of-bag 1/e for the L2 rule.
+    "no-ensemble": Ablation(run={"members": 1, "selection": "random"}),
+    # "We train on queries only gathered at the beginning of training": the whole budget
+    # from the untrained policy, before RL.
+    "no-online-queries": Ablation(run={"schedule": "offline"}),
+    # "We remove the l2 regularization and use only dropout": L2 0 and not adapted; dropout
+    # 0.5 after every hidden layer (the Atari CNN's rate, which it keeps; the MuJoCo MLP,
+    # which has none in the full method, gets it, or nothing would regularise it).
+    "no-regularization": Ablation(fit={"adaptive_l2": False, "l2": 0.0}, nets={"dropout": 0.5}),
+    # "On the robotics tasks only, we use trajectory segments of length 1."
+    "no-segments": Ablation(task={"segment_steps": 1}),
+    # "An oracle which provides the true total reward over a trajectory segment, and fit r̂
+    # to these total rewards using mean squared error" (oracle feedback only: RunConfig).
+    "target": Ablation(fit={"objective": "target"}),
+}
+
+
+def ablated(config: RunConfig, task: TaskSpec) -> RunConfig:
+    """``config`` with its ablation's run and task settings applied (a no-op for "none", and
+    for a config already ablated, so a resume gets the same settings). The driver calls it
+    before anything else, so config.json records what the ablation stands for; its fit and
+    net settings come in :func:`fit_config` and :func:`net_spec`.
+
+    A setting the ablation fixes that was given another value than the default (e.g.
+    ``ablation=no-ensemble`` with ``members=5``, or ``no-online-queries`` with
+    ``schedule=constant``) contradicts it and is refused, as is ``no-segments`` on Atari."""
+    ablation = ABLATION_SETTINGS[config.ablation]
+    if ablation.task and task.is_atari:
+        raise ValueError(f"ablation={config.ablation} is for the robotics tasks only (as in "
+                         "the paper): the Atari reward model reads stacks of consecutive "
+                         f"frames; {task.name} is an Atari task")
+    defaults = {f.name: f.default for f in fields(RunConfig)}
+    conflicts = [f"{key}={getattr(config, key)!r}" for key, value in ablation.run.items()
+                 if getattr(config, key) not in (value, defaults[key])]
+    conflicts += [f"task.{key}={config.task_overrides[key]!r}"
+                  for key, value in ablation.task.items()
+                  if key in config.task_overrides and config.task_overrides[key] != value]
+    if conflicts:
+        sets = ", ".join(f"{k}={v!r}" for k, v in {**ablation.run, **{
+            f"task.{k}": v for k, v in ablation.task.items()}}.items())
+        raise ValueError(f"ablation={config.ablation} sets {sets}, which {', '.join(conflicts)} "
+                         "contradicts: drop it")
+    if not ablation.run and not ablation.task:
+        return config
+    return replace(config, **ablation.run,
+                   task_overrides={**config.task_overrides, **ablation.task})
+
+
+def fit_config(config: RunConfig, task: TaskSpec) -> FitConfig:
+    """The reward fit's settings: the task's window and batch size, and the ablation's."""
+    return FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size,
+                     **ABLATION_SETTINGS[config.ablation].fit)
+
+
+def net_spec(config: RunConfig, task: TaskSpec, obs_space: Any, act_space: Any
+             ) -> RewardNetSpec:
+    """The reward nets of a preference run for the task's spaces (the ablation's dropout)."""
+    return RewardNetSpec(obs_space, act_space, members=config.members,
+                         target_std=task.reward_std, **ABLATION_SETTINGS[config.ablation].nets)
 
 
 def make_placement(config: RunConfig) -> Placement:
@@ -113,8 +193,7 @@ def build_roles(config: RunConfig, task: TaskSpec, rl: RLPreset, placement: Plac
     obs_space, act_space = probe.observation_space, probe.action_space
     probe.close()
     preferences = config.feedback != "true-reward"
-    spec = (RewardNetSpec(obs_space, act_space, members=config.members,
-                          target_std=task.reward_std) if preferences else None)
+    spec = net_spec(config, task, obs_space, act_space) if preferences else None
     if resumed is not None:
         init = None
     elif init is None and spec is not None:
@@ -146,8 +225,7 @@ def reward_net_spec(config: RunConfig, task: TaskSpec) -> RewardNetSpec:
     probe = make_env(task)
     obs_space, act_space = probe.observation_space, probe.action_space
     probe.close()
-    return RewardNetSpec(obs_space, act_space, members=config.members,
-                         target_std=task.reward_std)
+    return net_spec(config, task, obs_space, act_space)
 
 
 def build_reward_role(config: RunConfig, task: TaskSpec, spec: RewardNetSpec,
@@ -160,7 +238,7 @@ def build_reward_role(config: RunConfig, task: TaskSpec, spec: RewardNetSpec,
     init_reward; None on a resume)."""
     schedule = label_schedule(config, task)
     role_config = RewardRoleConfig(
-        fit=FitConfig(max_labels=task.label_window, batch_size=task.fit_batch_size),
+        fit=fit_config(config, task),
         buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
         selection=config.selection, lease_seconds=config.lease_seconds,
         labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
@@ -304,8 +382,15 @@ def experience_settings(config: RunConfig, task: TaskSpec, run_dir: RunDir,
 
 
 def resolved_config(config: RunConfig, task: TaskSpec, rl: RLPreset) -> dict[str, Any]:
-    """What config.json records of a new run."""
-    return {"run": asdict(config), "task": asdict(task), "rl": repr(rl)}
+    """What config.json records of a new run: its settings (an ablation's applied, see
+    :func:`ablated`), the task, the learner and, for a preference run, the reward fit's
+    settings and the reward nets' members and dropout (None: the net's own default)."""
+    resolved: dict[str, Any] = {"run": asdict(config), "task": asdict(task), "rl": repr(rl)}
+    if config.feedback != "true-reward":
+        nets = {"members": config.members, "dropout": None,
+                **ABLATION_SETTINGS[config.ablation].nets}
+        resolved.update(fit=asdict(fit_config(config, task)), reward_nets=nets)
+    return resolved
 
 
 def learner_preset(config: RunConfig, task: TaskSpec) -> RLPreset:

@@ -13,6 +13,10 @@ from prefdist.services.server import DEFAULT_HOST, ServerConfig
 
 FEEDBACK = ("oracle", "true-reward", "human")
 PLACEMENTS = ("local", "ray")
+# The paper's ablations (Section 3.3, Figures 5a and 5b), each one switch; what each sets is
+# prefdist.runtime.builder.ABLATION_SETTINGS, applied by builder.ablated.
+ABLATIONS = ("none", "random-queries", "no-ensemble", "no-online-queries",
+             "no-regularization", "no-segments", "target")
 DEFAULT_LISTEN = f"{DEFAULT_HOST}:50051"
 
 
@@ -39,6 +43,9 @@ class RunConfig:
     fit_rounds_per_update: int = 0
     selection: str = "disagreement"
     members: int = 3
+    # One of the paper's ablations (ABLATIONS; "none": the full method). The builder turns
+    # it into the settings it stands for (see builder.ablated), which config.json records.
+    ablation: str = "none"
     placement: str = "local"  # "local": one process; "ray": roles as Ray actors
     address: str = ""  # Ray cluster to join ("auto", HOST:PORT, ray://...); "" starts one
     workers: int = 1
@@ -125,6 +132,16 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.feedback not in FEEDBACK:
             raise ValueError(f"feedback must be one of {FEEDBACK}, got {self.feedback!r}")
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"ablation must be one of {', '.join(ABLATIONS)}; got "
+                             f"{self.ablation!r}")
+        if self.ablation != "none" and self.feedback == "true-reward":
+            raise ValueError(f"ablation={self.ablation} changes how the reward model learns; "
+                             "--feedback true-reward has none")
+        if self.ablation == "target" and self.feedback != "oracle":
+            raise ValueError("ablation=target fits r̂ to the true reward summed over each "
+                             "segment, which only the synthetic oracle knows: it needs "
+                             f"--feedback oracle, not {self.feedback}")
         if self.placement not in PLACEMENTS:
             raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
         if self.steps < 1:

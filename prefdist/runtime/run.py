@@ -35,6 +35,7 @@ from prefdist.queries.schedule import LabelSchedule
 from prefdist.rl.buffers import concat_batches
 from prefdist.runtime.builder import (
     Roles,
+    ablated,
     build_roles,
     check_init_sources,
     fit_duty_cycle,
@@ -91,6 +92,8 @@ class Run:
     def __init__(self, config: RunConfig, run_dir: Path | str,
                  progress: Callable[[dict[str, Any]], None] | None = None,
                  notice: Callable[[str], None] | None = None) -> None:
+        # The ablation's settings, applied before anything reads them (see builder.ablated).
+        config = ablated(config, resolve_task(config.task, **config.task_overrides))
         self.config = config
         self.dir = RunDir(run_dir)
         self.run_dir = self.dir.path
