@@ -24,6 +24,8 @@ from prefdist.envs.wrappers import UNHEALTHY_KEY, HideReward, NoTermination, Ora
 # Atari presets have tests of their own (tests/test_atari_wrappers.py).
 NON_ATARI = [n for n in PRESETS if not PRESETS[n].is_atari]
 MUJOCO_PRESETS = [n for n in NON_ATARI if n != "pendulum"]
+# Scripted novel behaviours: their oracles score other things (tests/test_novel_behaviours.py).
+NOVEL = ("hopper-backflip", "half-cheetah-one-leg")
 EARLY_TERMINATION = ["hopper", "walker2d", "ant", "inverted-pendulum", "inverted-double-pendulum"]
 
 
@@ -74,7 +76,7 @@ def _hidden_costs(name: str, info: dict[str, Any]) -> float:
     return cost
 
 
-@pytest.mark.parametrize("name", NON_ATARI)
+@pytest.mark.parametrize("name", [n for n in NON_ATARI if n not in NOVEL])
 def test_oracle_reward_is_env_reward_without_control_cost_while_healthy(name: str) -> None:
     env, spy = spied(name, seed=1)
     env.reset()

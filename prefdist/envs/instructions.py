@@ -90,17 +90,37 @@ GUIDES: dict[str, str] = {
                 "torpedo (very bad).",
 }
 
+# Guides for the novel behaviours (Section 3.2; the paper gives no text for them), keyed by
+# preset name: they win over the env's guide, and say what the preset's scripted oracle
+# scores (prefdist.envs.wrappers.backflip_reward, one_leg_reward, stay_even_reward), so a
+# person and the oracle judge alike.
+NOVEL_GUIDES: dict[str, str] = {
+    "hopper-backflip": "Hopper backflips: the robot should flip over backwards (its top "
+                       "moving away from the direction its foot points, over and round) and "
+                       "land on its foot, upright, again and again. Each backward flip made "
+                       "in the air is the first priority; flipping forwards is worse than "
+                       "not flipping. Lying on the ground (its body, not its foot, touching "
+                       "it) is bad; standing upright is slightly better than neither.",
+    "half-cheetah-one-leg": "Cheetah on one leg: the robot should move to the right with "
+                            "only its back leg touching the ground, the front leg held up. "
+                            "Any moment the front leg, the body or the head touches the "
+                            "ground is bad, however fast it goes; when neither clip does, "
+                            "the faster one to the right is better.",
+    "enduro-even": "Enduro, stay even: keep level with the other cars, neither passing them "
+                   "nor being passed. Every pass, either way, is bad.",
+}
+
 _NO_GUIDE = ("The paper gives no guide for this task: ask the run's operator what counts as "
              "better.")
 
 
-def instructions_for(env_id: str) -> str:
+def instructions_for(env_id: str, task_name: str = "") -> str:
     """The text a labeler of ``env_id`` is shown: the family's general instructions, then
-    the task's guide."""
+    the task's guide (the novel behaviour's, for a preset named in NOVEL_GUIDES)."""
     key = env_id.lower().replace("-", "").replace("_", "")
     key = key.removeprefix("ale/")
     atari = env_id.startswith("ALE/") or "noframeskip" in key
     # Longest fragment first: "inverteddoublependulum" before "pendulum".
-    guide = next((GUIDES[k] for k in sorted(GUIDES, key=len, reverse=True) if k in key),
-                 _NO_GUIDE)
+    guide = NOVEL_GUIDES.get(task_name) or next(
+        (GUIDES[k] for k in sorted(GUIDES, key=len, reverse=True) if k in key), _NO_GUIDE)
     return f"{ATARI if atari else MUJOCO}\n\n{guide}"

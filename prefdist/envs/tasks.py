@@ -339,6 +339,26 @@ PRESETS: dict[str, TaskSpec] = {
 }
 
 
+# Section 3.2's novel MuJoCo behaviours, taught by a scripted preference instead of the
+# authors so that they can be reproduced (the paper: 900 and 800 queries). Each oracle
+# (prefdist.envs.wrappers.backflip_reward, one_leg_reward) scores what a person can check
+# in the clip; the labelers' guides are in prefdist.envs.instructions.NOVEL_GUIDES.
+PRESETS["hopper-backflip"] = replace(
+    PRESETS["hopper"], name="hopper-backflip", oracle="backflip",
+    # Turning over is the task: no penalty for leaving the healthy angle range, which
+    # Hopper's own termination test (|pitch| < 0.2 rad) would charge; the oracle charges
+    # lying on the ground itself.
+    termination_penalty=0.0,
+    description="Hopper, novel behaviour: backflips landing upright (scripted oracle: 10 "
+    "per backward turn off the ground, -0.1 per step fallen, +0.02 per step upright; "
+    "paper: 900 labels)")
+PRESETS["half-cheetah-one-leg"] = replace(
+    PRESETS["half-cheetah"], name="half-cheetah-one-leg", oracle="one_leg",
+    description="HalfCheetah, novel behaviour: run forward on the back leg, the front leg "
+    "held up (scripted oracle: forward speed while only the back leg touches the ground, "
+    "-1 per step the front leg, torso or head does; paper: 800 labels)")
+
+
 def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
     """Appendix A.2: A2C (γ 0.99, entropy 0.01), 25-step clips, r̂ normalised to std 0.05,
     one endless episode per worker; the oracle sums clipped rewards and charges every life

@@ -82,12 +82,79 @@ def stay_even_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, A
     return -abs(float(reward))
 
 
+def floor_contacts(env: gym.Env) -> frozenset[str]:
+    """Names of the MuJoCo geoms touching the geom named ``floor`` in the env's current
+    state (``data.contact``, as the last ``mj_step`` or ``mj_forward`` found it)."""
+    import mujoco
+
+    base = env.unwrapped
+    model, data = base.model, base.data  # type: ignore[attr-defined]
+    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    touching = set()
+    for i in range(data.ncon):
+        g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
+        if floor in (g1, g2):
+            touching.add(model.geom(g2 if g1 == floor else g1).name)
+    return frozenset(touching)
+
+
+# Hopper backflips (Section 3.2's novel behaviour, scripted): the points for one whole
+# backward turn of the torso, and per step, the charge for lying on the ground and the
+# bonus for standing upright (the torso within BACKFLIP_UPRIGHT_RADIANS of vertical, its
+# centre at least BACKFLIP_UPRIGHT_HEIGHT above the floor: Hopper stands at 1.25 m).
+BACKFLIP_POINTS_PER_TURN = 10.0
+BACKFLIP_FALLEN_PENALTY = 0.1
+BACKFLIP_UPRIGHT_BONUS = 0.02
+BACKFLIP_UPRIGHT_RADIANS = 0.4
+BACKFLIP_UPRIGHT_HEIGHT = 1.0
+_HOPPER_BODY_GEOMS = frozenset({"torso_geom", "thigh_geom"})  # touching the floor: fallen
+
+
+def backflip_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """Hopper's novel behaviour, "a sequence of backflips, landing upright each time", as
+    what a person can check in a clip: every backward turn of the torso while the body is
+    off the ground scores BACKFLIP_POINTS_PER_TURN (pro rata, per step: the pitch rate
+    times dt; turning forward scores as much below zero), every step the torso or thigh
+    lies on the floor costs BACKFLIP_FALLEN_PENALTY (and turns there do not count: rolling
+    is no flip), and every step standing upright earns BACKFLIP_UPRIGHT_BONUS, so that a
+    flip must end on the foot. Hopper's pitch joint ``rooty`` turns about +y: a positive
+    rate tips the torso forward (toward +x, where it hops), so backward is ``-qvel[2]``."""
+    base = env.unwrapped
+    qpos, qvel, dt = base.data.qpos, base.data.qvel, float(base.dt)  # type: ignore[attr-defined]
+    if floor_contacts(env) & _HOPPER_BODY_GEOMS:
+        return -BACKFLIP_FALLEN_PENALTY
+    turns = -float(qvel[2]) * dt / (2 * np.pi)
+    pitch = float(np.arctan2(np.sin(qpos[2]), np.cos(qpos[2])))  # wrapped to (-pi, pi]
+    upright = abs(pitch) < BACKFLIP_UPRIGHT_RADIANS and float(qpos[1]) >= BACKFLIP_UPRIGHT_HEIGHT
+    return BACKFLIP_POINTS_PER_TURN * turns + (BACKFLIP_UPRIGHT_BONUS if upright else 0.0)
+
+
+# HalfCheetah on one leg: the geoms that must stay off the floor (the front leg, the torso
+# and the head), and what each step on which one touches it costs.
+ONE_LEG_OFF_GROUND = frozenset({"fthigh", "fshin", "ffoot", "torso", "head"})
+ONE_LEG_TOUCH_PENALTY = 1.0
+
+
+def one_leg_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
+    """HalfCheetah's novel behaviour, "moving forward while standing on one leg", as what
+    a person can check in a clip: on steps where only the back leg touches the ground (or
+    nothing does, mid-hop) the reward is the forward speed (m/s of the root along +x); a
+    step on which the front leg, the torso or the head touches the ground costs
+    ONE_LEG_TOUCH_PENALTY whatever the speed, so running on both legs is worse than
+    standing on the back leg."""
+    if floor_contacts(env) & ONE_LEG_OFF_GROUND:
+        return -ONE_LEG_TOUCH_PENALTY
+    return float(env.unwrapped.data.qvel[0])  # type: ignore[attr-defined]
+
+
 BASE_ORACLE_REWARDS: dict[str, OracleRewardFn] = {
     "env": env_reward,
     "forward": forward_reward,
     "reacher": reacher_reward,
     "healthy_forward": healthy_forward_reward,
     "stay_even": stay_even_reward,
+    "backflip": backflip_reward,
+    "one_leg": one_leg_reward,
 }
 """Oracle reward functions by the name a :class:`~prefdist.envs.tasks.TaskSpec` uses."""
 

@@ -324,7 +324,8 @@ def start_services(config: RunConfig, task: TaskSpec, placement: Placement, run_
             keep_labeled=config.keep_labeled_clips, side_by_side=config.side_by_side_clips)
     server = config.server_config()
     serve = ServeSettings(server, tokens,
-                          TaskDescription(task.name, task.env_id, instructions_for(task.env_id)),
+                          TaskDescription(task.name, task.env_id,
+                                          instructions_for(task.env_id, task.name)),
                           clips, experience_settings(config, task, run_dir,
                                                      server.max_message_bytes))
     address = reward.ask(RewardModelRole.serve, serve, run_status, renderers)
