@@ -138,3 +138,14 @@ def test_each_ablation_is_in_the_runs_resolved_config(tmp_path: Path, ablation: 
     # A resume rebuilds the same settings from what config.json holds.
     again = RunConfig(**resolved["run"])
     assert ablated(again, run.task) == again == run.config
+
+
+def test_the_true_reward_baseline_of_trpo_tasks_has_no_entropy_bonus(tmp_path: Path) -> None:
+    # Appendix A.1: the bonus is added "when learning from the reward predictor".
+    def bonus(task: str, feedback: str) -> float:
+        run = Run(RunConfig(task=task, feedback=feedback), tmp_path / f"{task}-{feedback}")
+        return float(run.rl.learner.ent_coef)
+
+    assert bonus("half-cheetah", "oracle") == 0.01 and bonus("swimmer", "oracle") == 0.001
+    assert bonus("half-cheetah", "true-reward") == bonus("swimmer", "true-reward") == 0.0
+    assert bonus("pong", "true-reward") == bonus("pong", "oracle") == 0.01  # A2C's standard

@@ -11,7 +11,10 @@ observation after the batch, and A = R - V(s) with V as it was when the batch wa
 
 Defaults are the paper's (Appendix A.2, following OpenAI baselines' A2C): 16 envs x 5 steps,
 γ 0.99, entropy 0.01, value coefficient 0.5, RMSProp with lr 7e-4, α 0.99, ε 1e-5, the lr
-decaying linearly to 0 at 80M env steps, gradients clipped to norm 0.5.
+decaying linearly to 0 at 80M env steps, gradients clipped to norm 0.5. An env step is one
+agent step of the frame-skipped env (4 frames on Atari): the paper's "80 million timesteps"
+is OpenAI baselines' A2C default ``total_timesteps=int(80e6)``, counted the same way (320M
+frames); where the paper means frames (its label schedule) it says frames.
 
 Episode ends: the paper's Atari envs never tell the agent that an episode (or a life) ended,
 so every batch bootstraps from ``last_values``; where an episode does end (toy tasks) the

@@ -395,8 +395,15 @@ def resolved_config(config: RunConfig, task: TaskSpec, rl: RLPreset) -> dict[str
 
 
 def learner_preset(config: RunConfig, task: TaskSpec) -> RLPreset:
-    """The learner's collection shape and settings for the run (``envs_per_worker``)."""
+    """The learner's collection shape and settings for the run (``envs_per_worker``).
+
+    TRPO on the true reward learns without the task's entropy bonus: the paper adds it
+    "when learning from the reward predictor" (Appendix A.1), as the one setting it changed
+    from TRPO's usual ones (Section 2.2.1), so its true-reward baseline had none. A2C's
+    bonus (0.01) is one of A2C's standard settings (A.2) and stays for both."""
     rl = rl_preset_for(task)
+    if config.feedback == "true-reward" and task.learner == "trpo":
+        rl = replace(rl, learner=replace(rl.learner, ent_coef=0.0))
     return replace(rl, n_envs=config.envs_per_worker) if config.envs_per_worker else rl
 
 
