@@ -10,7 +10,9 @@ std 1.
 Clip length note: the paper says 1.5 s is "15 to 60 timesteps depending on the task". That
 range matches rl-teacher's nominal per-task frame rates (10-40 fps), not the simulators'
 control steps; here a clip is 1.5 s of *simulated* time, ``round(1.5 / env.dt)`` steps, so
-Hopper (dt 0.008) gets 188-step clips. Override ``segment_steps`` to get shorter ones.
+Hopper (dt 0.008) gets 188-step clips. Override ``segment_steps`` to get shorter ones:
+the paper's own step counts are 60 (Hopper, Swimmer), 45 (Walker2d) and 15 (Reacher, the
+pendulums); docs/fidelity.md (deviation 1) gives the table and why seconds were taken.
 """
 
 from __future__ import annotations
