@@ -27,6 +27,7 @@ FLOORS: dict[str, int] = {
     "prefdist.render": 3,
     "prefdist.services": 4,
     "prefdist.runtime": 5,
+    "prefdist.integrations": 5,  # wrappers for RL code outside prefdist (a client)
     "prefdist.cli": 6,
     "prefdist.__main__": 6,
 }
