@@ -156,7 +156,6 @@ class Feedback:
     def record(self, index: int, obs: Any, action: np.ndarray, true_reward: float,
                state: Mapping[str, np.ndarray]) -> None:
         """One step of env ``index``; ships the segment it completes."""
-        self.experience.count_steps(1)
         segment = self.recorder.record(index, obs, action, true_reward, state)
         if segment is None:
             return
@@ -166,6 +165,8 @@ class Feedback:
             segment.truth.rewards if self.send_true_reward else None)
 
     def episode_end(self, index: int) -> None:
+        """Env ``index``'s episode ended: its partial tail's steps are counted, not sent."""
+        self.experience.count_steps(self.recorder.pending_steps(index))
         self.recorder.episode_end(index)
         self.episode_ids[index] = self.experience.new_id("e")
 
@@ -179,6 +180,8 @@ class Feedback:
 
     def close(self, timeout: float = 10.0) -> bool:
         """Flush the experience stream (up to ``timeout`` s) and stop following r̂."""
+        for i in range(self.recorder.num_envs):  # the steps of segments left unfinished
+            self.experience.count_steps(self.recorder.pending_steps(i))
         try:
             return self.experience.close(timeout)
         finally:

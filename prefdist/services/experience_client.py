@@ -4,17 +4,19 @@
 
     client = ExperienceClient("127.0.0.1:50051", token)
     client.spec.segment_length             # what the run takes (GetExperienceSpec)
-    client.count_steps(1)                  # every env step, in a segment or not
     client.put("ep-7", 0, obs, acts, {"state": states})   # one segment, never blocks
+    client.count_steps(12)                 # steps no segment holds (an episode's tail)
     client.close(timeout=10)               # flush what is queued
 
 :meth:`ExperienceClient.put` only appends to a bounded local queue; a background thread cuts
 the queue into chunks and streams them (StreamExperience), keeping at most the spec's
 ``max_chunks_in_flight`` chunks unanswered. When the queue is full the oldest segment is
 dropped (counted in :attr:`ExperienceStats.dropped`; its steps are still reported, in the
-next chunk's ``env_steps``). A broken stream (server down, restarting) is reconnected with
-backoff and the unanswered chunks are sent again under the same ids, which the server
-answers as duplicates if it had stored them: nothing is stored twice. A chunk the server
+next chunk's ``env_steps``, which is always the steps of the chunk's segments plus those
+counted by :meth:`ExperienceClient.count_steps` or dropped since the previous chunk).
+A broken stream (server down, restarting) is reconnected with backoff and the unanswered
+chunks are sent again under the same ids, which the server answers as duplicates if it
+had stored them: nothing is stored twice. A chunk the server
 refuses (INVALID_ARGUMENT) is dropped with a logged error instead of being sent forever.
 """
 
@@ -149,7 +151,7 @@ class ExperienceClient:
         self._lock = threading.Condition()
         self._queue: collections.deque[_Pending] = collections.deque()
         self._queue_limit = queue_segments
-        self._steps = 0  # env steps not yet in a chunk
+        self._steps = 0  # env steps in no queued segment, not yet in a chunk
         self._unacked: collections.OrderedDict[str, pb.ExperienceChunk] = (
             collections.OrderedDict())
         self._resend: collections.deque[pb.ExperienceChunk] = collections.deque()
@@ -174,7 +176,8 @@ class ExperienceClient:
             return f"{self._prefix}-{kind}{self._seq}"
 
     def count_steps(self, n: int = 1) -> None:
-        """Count ``n`` env steps taken (whether or not a segment holds them)."""
+        """Count ``n`` env steps that no segment holds (an episode's partial tail): the
+        run's step count and budget include them. A segment's steps come with it."""
         with self._lock:
             self._steps += n
 
@@ -196,6 +199,7 @@ class ExperienceClient:
                 return
             if len(self._queue) >= self._queue_limit:
                 self._queue.popleft()
+                self._steps += n  # its steps are still reported
                 self._stats = replace(self._stats, dropped=self._stats.dropped + 1)
             self._queue.append(item)
             self._lock.notify_all()
@@ -284,6 +288,8 @@ class ExperienceClient:
         if dropped:
             with self._lock:
                 self._stats = replace(self._stats, dropped=self._stats.dropped + dropped)
+        # The dropped segments' steps are reported too: they were taken.
+        steps += self.spec.segment_length * (len(segments) + dropped)
         return pb.ExperienceChunk(chunk_id=chunk_id, task=self.spec.task, segments=segments,
                                   env_steps=steps)
 
