@@ -1,5 +1,6 @@
-"""Stand-ins shared by several test modules: tiny segments, an in-memory clip source and a
-wrapper that records what an env stack returned. Each used to be copied into every module
+"""Stand-ins shared by several test modules: tiny segments, an in-memory clip source, a
+wrapper that records what an env stack returned and a LabelingService that only says who
+is calling. Each used to be copied into every module
 that needed it; one copy here keeps them from drifting apart."""
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ import gymnasium as gym
 import numpy as np
 
 from prefdist.core.types import ClipMeta, Segment, SegmentTruth
+from prefdist.services.auth import TokenTable, caller, requires
+from prefdist.services.handlers import add_servicer
+from prefdist.v1 import labeling_pb2, labeling_pb2_grpc
 
 
 def fake_segment(sid: str, reward: float = 1.0, steps: int = 3, obs_dim: int = 2) -> Segment:
@@ -81,3 +85,27 @@ class Spy(gym.Wrapper):
         spy = cls(env.env)  # type: ignore[attr-defined]
         env.env = spy  # type: ignore[attr-defined]
         return spy
+
+
+class IdentityOnly(labeling_pb2_grpc.LabelingServiceServicer):
+    """A LabelingService that answers only GetIdentity (the caller's id and role, from
+    ``tokens``), beside the services a test really serves: what an external agent asks to
+    learn whether its token is an oracle's. Every other RPC is UNIMPLEMENTED."""
+
+    name = labeling_pb2.DESCRIPTOR.services_by_name["LabelingService"].full_name
+
+    def __init__(self, tokens: TokenTable) -> None:
+        self.tokens = tokens
+
+    def add_to(self, server: Any) -> None:
+        add_servicer(server, self, labeling_pb2.DESCRIPTOR.services_by_name["LabelingService"])
+
+    async def close(self) -> None:
+        pass
+
+    @requires()
+    async def GetIdentity(self, request: labeling_pb2.GetIdentityRequest,
+                          context: Any) -> labeling_pb2.GetIdentityResponse:
+        identity = caller()
+        return labeling_pb2.GetIdentityResponse(labeler_id=identity.labeler,
+                                                role=int(identity.role))

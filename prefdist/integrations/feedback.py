@@ -114,6 +114,11 @@ class Feedback:
         spec = self.experience.spec
         role = self.experience.role()
         is_oracle = role == labeling_pb2.ROLE_ORACLE
+        if spec.true_rewards_required and role is not None and not is_oracle:
+            raise ValueError(f"the run at {self.experience.target} is labeled by its synthetic "
+                             "oracle, which needs true rewards, and only an oracle-role token "
+                             f"may send them; this token's role is {labeling_pb2.Role.Name(role)}"
+                             " (use the run's oracle token, from RUN_DIR/tokens.json)")
         if asked is None:
             return spec.true_rewards_required or is_oracle
         if asked and role is not None and not is_oracle:
