@@ -52,12 +52,13 @@ def task_oracle(spec: ExperienceSpec) -> OracleRewardFn:
     return oracle
 
 
-def env_render_state(env: gym.Env) -> dict[str, np.ndarray]:
-    """:func:`~prefdist.envs.wrappers.render_state` of ``env``, plus its frame under
-    ``"frames"`` when it renders ``rgb_array`` frames."""
+def env_render_state(env: gym.Env, frames: bool = False) -> dict[str, np.ndarray]:
+    """:func:`~prefdist.envs.wrappers.render_state` of ``env``; with ``frames`` also its
+    frame under ``"frames"`` (an env made with ``render_mode="rgb_array"``; rendering costs
+    far more than the step, so only runs that show frames ask for it)."""
     state = render_state(env)
-    if env.render_mode == "rgb_array" and FRAMES_KEY not in state:
-        frame = env.render()
+    if frames and FRAMES_KEY not in state:
+        frame = env.render() if env.render_mode == "rgb_array" else None
         if frame is not None:
             state[FRAMES_KEY] = np.asarray(frame, dtype=np.uint8)
     return state
@@ -67,17 +68,23 @@ class RenderStateInfo(gym.Wrapper):
     """Puts the env's render state into ``info["prefdist.render_state"]`` after ``reset``
     and every ``step``: how the SB3 wrapper gets it from envs in other processes
     (``SubprocVecEnv``). Wrap each env in it, e.g. ``make_vec_env(..., wrapper_class=
-    RenderStateInfo, vec_env_cls=SubprocVecEnv)``."""
+    RenderStateInfo, vec_env_cls=SubprocVecEnv)``. ``frames``: add each step's
+    ``rgb_array`` frame too, for runs whose clips are drawn from frames (envs whose state
+    cannot be replayed)."""
+
+    def __init__(self, env: gym.Env, frames: bool = False) -> None:
+        super().__init__(env)
+        self.frames = frames
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
-        return obs, {**info, RENDER_STATE_KEY: env_render_state(self.env)}
+        return obs, {**info, RENDER_STATE_KEY: env_render_state(self.env, self.frames)}
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, {**info,
-                                                    RENDER_STATE_KEY: env_render_state(self.env)}
+        state = env_render_state(self.env, self.frames)
+        return obs, reward, terminated, truncated, {**info, RENDER_STATE_KEY: state}
 
 
 class Feedback:
@@ -138,7 +145,8 @@ class Feedback:
         """The render state of ``env`` now, with the keys the run needs."""
         if not self.spec.render_state:
             return {}
-        return self.pick_state(env_render_state(env))
+        frames = any(k.key == FRAMES_KEY for k in self.spec.render_state)
+        return self.pick_state(env_render_state(env, frames))
 
     def pick_state(self, state: Mapping[str, Any]) -> dict[str, np.ndarray]:
         """The keys the run needs from ``state``; ValueError naming the missing ones."""

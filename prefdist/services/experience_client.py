@@ -366,6 +366,11 @@ class ExperienceClient:
                 if error.code == grpc.StatusCode.INVALID_ARGUMENT:
                     self._refused(error)
                     continue  # the rest goes again at once
+                if error.code == grpc.StatusCode.FAILED_PRECONDITION:
+                    log.warning("the run at %s takes no more experience (%s): stopped "
+                                "streaming", self.target, error.details)
+                    self._die()
+                    break
                 if error.code in _FATAL:
                     log.error("stopped streaming experience to %s: %s", self.target, error)
                     self._die()

@@ -1,0 +1,178 @@
+"""Stable-Baselines3 PPO learning Pendulum-v1 from synthetic-oracle preferences through
+``prefdist serve`` (``pip install -e '.[sb3]'``)::
+
+    python examples/sb3_ppo.py                      # starts `prefdist serve pendulum` itself
+    python examples/sb3_ppo.py --run-dir runs/s     # ... or joins the one serving there
+
+Without ``--run-dir`` of a serving run it starts ``prefdist serve pendulum --steps STEPS
+--labels LABELS`` in a subprocess (its run directory: ``runs/sb3-ppo-s{SEED}``), reads the
+address and the oracle token from ``RUN_DIR/services.json`` and ``tokens.json``, trains PPO
+on r̂ through :class:`prefdist.integrations.PreferenceVecEnv` (the run's oracle judges the
+clips by the true reward, which the wrapper computes and sends with the oracle's token),
+then prints the true return of the trained policy against a random policy's. About 3 min
+on 2 cores for the default 100k steps.
+
+The hyperparameters are rl-zoo's for Pendulum-v1 PPO (n_envs 4, n_steps 1024, gae_lambda
+0.95, gamma 0.9, n_epochs 10, ent_coef 0, learning rate 1e-3, clip 0.2, gSDE resampled
+every 4 steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+ENV_ID = "Pendulum-v1"
+PPO_SETTINGS: dict[str, Any] = {
+    "n_steps": 1024, "gae_lambda": 0.95, "gamma": 0.9, "n_epochs": 10, "ent_coef": 0.0,
+    "learning_rate": 1e-3, "clip_range": 0.2, "use_sde": True, "sde_sample_freq": 4,
+}
+N_ENVS = 4
+
+
+@dataclass(frozen=True)
+class Result:
+    trained_return: float  # mean true return of the trained (deterministic) policy
+    random_return: float  # ... of the uniformly random policy, on the same episode seeds
+    steps: int
+    reward_model_version: int
+    seconds: float
+
+
+def read_run(run_dir: Path) -> tuple[str, str]:
+    """The serving run's address and oracle token."""
+    services = json.loads((run_dir / "services.json").read_text())
+    tokens = json.loads((run_dir / "tokens.json").read_text())["tokens"]
+    oracle = next((t["token"] for t in tokens if t["role"] == "oracle"), None)
+    if oracle is None:
+        raise SystemExit(f"{run_dir}/tokens.json has no oracle token: pass a run started by "
+                         "`prefdist serve` with the synthetic oracle")
+    return services["address"], oracle
+
+
+@contextlib.contextmanager
+def serving(run_dir: Path, steps: int, labels: int, seed: int, extra: list[str],
+            timeout: float = 120.0) -> Iterator[subprocess.Popen[str]]:
+    """``prefdist serve pendulum`` in a subprocess until the block ends, serving on a free
+    port of 127.0.0.1; waits for its services.json."""
+    (run_dir / "services.json").unlink(missing_ok=True)
+    command = [sys.executable, "-m", "prefdist", "serve", "pendulum", "--steps", str(steps),
+               "--labels", str(labels), "--seed", str(seed), "--listen", "127.0.0.1:0",
+               "--run-dir", str(run_dir), "--quiet", *extra]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + timeout
+        while not (run_dir / "services.json").exists():
+            if process.poll() is not None:
+                raise SystemExit("prefdist serve exited:\n" + process.communicate()[0])
+            if time.monotonic() > deadline:
+                raise SystemExit(f"prefdist serve did not start serving within {timeout} s")
+            time.sleep(0.1)
+        yield process
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def true_return(policy: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> float:
+    """Mean return of ``policy`` on the env's own (true) reward."""
+    env = gym.make(ENV_ID)
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(obs))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns))
+
+
+def train(target: str, token: str, steps: int, seed: int = 0, eval_episodes: int = 10,
+          verbose: int = 0) -> Result:
+    """PPO through PreferenceVecEnv for ``steps`` env steps, then the true returns."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from prefdist.integrations import PreferenceVecEnv
+
+    started = time.monotonic()
+    venv = PreferenceVecEnv(make_vec_env(ENV_ID, n_envs=N_ENVS, seed=seed), target=target,
+                            token=token)
+    try:
+        model = PPO("MlpPolicy", venv, seed=seed, verbose=verbose, device="cpu",
+                    **PPO_SETTINGS)
+        model.learn(total_timesteps=steps)
+        version = venv.reward_model_version
+    finally:
+        venv.close()
+    seconds = time.monotonic() - started
+    space = gym.make(ENV_ID).action_space
+    space.seed(seed)
+    eval_seed = 10_000 + seed
+    trained = true_return(lambda o: model.predict(o, deterministic=True)[0], eval_episodes,
+                          eval_seed)
+    random = true_return(lambda o: space.sample(), eval_episodes, eval_seed)
+    return Result(trained, random, steps, version, seconds)
+
+
+def labels_in(run_dir: Path) -> int:
+    from prefdist.labels.store import LabelStore
+
+    with LabelStore(run_dir / "labels.sqlite") as store:
+        return len(store.comparisons())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--labels", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--run-dir", type=Path, help="a serving run's directory to join, or "
+                        "where the one this starts goes (default runs/sb3-ppo-s{SEED})")
+    parser.add_argument("--serve-arg", action="append", default=[], metavar="ARG",
+                        help="an extra argument for `prefdist serve`, e.g. "
+                        "--serve-arg=--set --serve-arg=pretrain_epochs=10")
+    args = parser.parse_args(argv)
+    # Small MLPs: one torch thread is the fastest on a CPU and leaves the other cores to
+    # prefdist serve's reward fitting.
+    torch.set_num_threads(1)
+    run_dir = args.run_dir or Path("runs") / f"sb3-ppo-s{args.seed}"
+    if args.run_dir is not None and (run_dir / "services.json").exists():
+        result = train(*read_run(run_dir), args.steps, args.seed, verbose=1)
+    else:
+        with serving(run_dir, args.steps, args.labels, args.seed, args.serve_arg) as process:
+            result = train(*read_run(run_dir), args.steps, args.seed, verbose=1)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(timeout=60)  # it finishes at --steps, with a checkpoint
+    print(f"true return: trained {result.trained_return:.1f}, random "
+          f"{result.random_return:.1f} ({result.steps} steps, {labels_in(run_dir)} labels, "
+          f"reward model v{result.reward_model_version}, {result.seconds:.0f} s; run "
+          f"directory {run_dir})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
