@@ -22,7 +22,8 @@ from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import resolve_task
 from prefdist.envs.wrappers import OracleReward, OracleRewardFn, render_state
 from prefdist.services.client import RewardModelClient, _check_space
-from prefdist.services.experience_client import ExperienceClient, ExperienceSpec
+from prefdist.services.experience import ExperienceSpec
+from prefdist.services.experience_client import ExperienceClient
 from prefdist.v1 import labeling_pb2
 
 log = logging.getLogger(__name__)
@@ -102,8 +103,8 @@ class Feedback:
             if env_id is not None and spec.env_id and env_id != spec.env_id:
                 raise ValueError(f"the env is {env_id}, but the run at {target} takes "
                                  f"experience of {spec.env_id} (task {spec.task!r})")
-            _check_space(observation_space, spec.observation_space, "observation")
-            _check_space(action_space, spec.action_space, "action")
+            _check_space(observation_space, spec.obs_space, "observation")
+            _check_space(action_space, spec.act_space, "action")
             self.send_true_reward = self._true_rewards(send_true_reward)
             self.reward = RewardModelClient(target, token, tls_ca, backoff=backoff,
                                             device=device)

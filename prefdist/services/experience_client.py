@@ -39,6 +39,7 @@ import numpy as np
 from prefdist.services.auth import metadata
 from prefdist.services.client import MAX_MESSAGE_BYTES, RewardServiceError, open_channel
 from prefdist.services.convert import numpy_dtype, numpy_to_tensor, space_from_proto
+from prefdist.services.experience import ExperienceSpec, RenderKey
 from prefdist.v1 import experience_pb2 as pb
 from prefdist.v1 import experience_pb2_grpc as pb_grpc
 from prefdist.v1 import labeling_pb2, labeling_pb2_grpc
@@ -52,43 +53,20 @@ _FATAL = frozenset({grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_
 _CHUNK_BYTES = MAX_MESSAGE_BYTES // 2
 
 
-@dataclass(frozen=True)
-class RenderKey:
-    """One per-step render-state array the run needs: its key, per-step shape and dtype."""
-
-    key: str
-    shape: tuple[int, ...]
-    dtype: np.dtype
-
-
-@dataclass(frozen=True)
-class ExperienceSpec:
-    """GetExperienceSpec's answer, with Gymnasium spaces and numpy dtypes."""
-
-    task: str
-    env_id: str
-    observation_space: gym.Space
-    action_space: gym.Space
-    segment_length: int
-    render_state: tuple[RenderKey, ...]
-    true_rewards_required: bool
-    max_chunk_segments: int
-    max_chunks_in_flight: int
-    oracle_reward: str
-
-    @classmethod
-    def from_proto(cls, m: pb.GetExperienceSpecResponse) -> ExperienceSpec:
-        if m.segment_length < 1 or m.max_chunk_segments < 1 or m.max_chunks_in_flight < 1:
-            raise ValueError(f"the server's experience spec is unusable: segment_length "
-                             f"{m.segment_length}, max_chunk_segments {m.max_chunk_segments}, "
-                             f"max_chunks_in_flight {m.max_chunks_in_flight} (each must be "
-                             ">= 1)")
-        keys = tuple(RenderKey(k.key, tuple(int(d) for d in k.shape), numpy_dtype(k.dtype))
-                     for k in m.render_state)
-        return cls(m.task, m.env_id, space_from_proto(m.observation_space),
-                   space_from_proto(m.action_space), int(m.segment_length), keys,
-                   bool(m.true_rewards_required), int(m.max_chunk_segments),
-                   int(m.max_chunks_in_flight), m.oracle_reward)
+def spec_from_proto(m: pb.GetExperienceSpecResponse) -> ExperienceSpec:
+    """GetExperienceSpec's answer as the server's :class:`ExperienceSpec` (Gymnasium spaces,
+    numpy dtypes); ValueError for one no client could follow."""
+    if m.segment_length < 1 or m.max_chunk_segments < 1 or m.max_chunks_in_flight < 1:
+        raise ValueError(f"the server's experience spec is unusable: segment_length "
+                         f"{m.segment_length}, max_chunk_segments {m.max_chunk_segments}, "
+                         f"max_chunks_in_flight {m.max_chunks_in_flight} (each must be >= 1)")
+    keys = tuple(RenderKey(k.key, tuple(int(d) for d in k.shape), numpy_dtype(k.dtype))
+                 for k in m.render_state)
+    return ExperienceSpec(m.task, m.env_id, space_from_proto(m.observation_space),
+                          space_from_proto(m.action_space), int(m.segment_length), keys,
+                          bool(m.true_rewards_required), m.oracle_reward,
+                          max_chunk_segments=int(m.max_chunk_segments),
+                          max_chunks_in_flight=int(m.max_chunks_in_flight))
 
 
 @dataclass(frozen=True)
@@ -146,7 +124,7 @@ class ExperienceClient:
         except grpc.RpcError as e:
             self._channel.close()
             raise RewardServiceError.from_rpc("GetExperienceSpec", e) from None
-        self.spec = ExperienceSpec.from_proto(response)
+        self.spec = spec_from_proto(response)
         self._prefix = uuid.uuid4().hex[:16]  # chunk and episode ids unique across the run
         self._lock = threading.Condition()
         self._queue: collections.deque[_Pending] = collections.deque()
@@ -233,8 +211,8 @@ class ExperienceClient:
     # -- wire format ---------------------------------------------------------------------------
     def _segment_message(self, item: _Pending) -> pb.ExperienceSegment:
         spec = self.spec
-        obs = np.asarray(item.observations, dtype=_space_dtype(spec.observation_space))
-        acts = np.asarray(item.actions, dtype=_space_dtype(spec.action_space))
+        obs = np.asarray(item.observations, dtype=_space_dtype(spec.obs_space))
+        acts = np.asarray(item.actions, dtype=_space_dtype(spec.act_space))
         states = {}
         for key in spec.render_state:
             if key.key not in item.render_state:

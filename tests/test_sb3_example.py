@@ -1,0 +1,45 @@
+"""examples/sb3_ppo.py end to end, on a small budget: `prefdist serve pendulum` in a
+subprocess with its synthetic oracle, Stable-Baselines3 PPO stepping through
+PreferenceVecEnv on r̂ alone, then the trained policy's true return against the random
+policy's on the same episode seeds (both measured here). Skipped without SB3."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+ROOT = Path(__file__).resolve().parent.parent
+STEPS = 40_960  # 10 PPO updates of 4 x 1024 steps
+LABELS = 60
+# Pendulum's random policy scores about -1200 per episode; a policy that has learned to
+# swing up at all scores several hundred above it.
+MARGIN = 300.0
+
+
+def load_example():  # type: ignore[no-untyped-def]
+    spec = importlib.util.spec_from_file_location("sb3_ppo", ROOT / "examples" / "sb3_ppo.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sb3_ppo_learns_pendulum_from_the_synthetic_oracle(tmp_path: Path) -> None:
+    example = load_example()
+    run_dir = tmp_path / "run"
+    with example.serving(run_dir, STEPS, LABELS, seed=0, extra=[]) as process:
+        result = example.train(*example.read_run(run_dir), STEPS, seed=0, eval_episodes=10)
+        process.wait(timeout=60)  # the run finishes at its --steps
+    assert process.returncode == 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_steps"] >= STEPS
+    assert example.labels_in(run_dir) >= LABELS // 2
+    assert result.reward_model_version >= 2  # the replica followed the fits
+    assert result.trained_return > result.random_return + MARGIN, result
