@@ -111,8 +111,9 @@ def true_return(policy: Callable[[np.ndarray], np.ndarray], episodes: int, seed:
 
 
 def train(target: str, token: str, steps: int, seed: int = 0, eval_episodes: int = 10,
-          verbose: int = 0) -> Result:
-    """PPO through PreferenceVecEnv for ``steps`` env steps, then the true returns."""
+          verbose: int = 0, **ppo: Any) -> Result:
+    """PPO through PreferenceVecEnv for ``steps`` env steps, then the true returns.
+    ``ppo``: settings that replace PPO_SETTINGS'."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -123,7 +124,7 @@ def train(target: str, token: str, steps: int, seed: int = 0, eval_episodes: int
                             token=token)
     try:
         model = PPO("MlpPolicy", venv, seed=seed, verbose=verbose, device="cpu",
-                    **PPO_SETTINGS)
+                    **{**PPO_SETTINGS, **ppo})
         model.learn(total_timesteps=steps)
         version = venv.reward_model_version
     finally:
