@@ -267,14 +267,23 @@ def test_the_package_imports_without_sb3(monkeypatch: pytest.MonkeyPatch) -> Non
         integrations.PreferenceVecEnv  # noqa: B018
 
 
-def test_vec_env_handles_auto_reset_and_batches_rewards(run: Run) -> None:
+@pytest.mark.parametrize("state_from", ["envs", "infos"])
+def test_vec_env_handles_auto_reset_and_batches_rewards(run: Run, state_from: str) -> None:
+    """Render state read from the sub-envs (DummyVecEnv), or from their infos as for envs
+    in other processes (SubprocVecEnv with RenderStateInfo), where after an auto-reset it
+    comes from the reset's info."""
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from prefdist.integrations import PreferenceVecEnv
+    from prefdist.integrations import PreferenceVecEnv, RenderStateInfo
 
-    venv = PreferenceVecEnv(DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), run.address,
-                            ORACLE, **FAST)
+    def make() -> gym.Env:
+        env = gym.make("Pendulum-v1")
+        return RenderStateInfo(env) if state_from == "infos" else env
+
+    venv = PreferenceVecEnv(DummyVecEnv([make] * 2), run.address, ORACLE, **FAST)
+    if state_from == "infos":
+        venv._envs = None  # as if the envs were in other processes
     venv.seed(4)
     obs = venv.reset()
     firsts = [obs.copy()]
@@ -299,4 +308,9 @@ def test_vec_env_handles_auto_reset_and_batches_rewards(run: Run) -> None:
     # too, not at the terminal observation).
     starts = sorted(s.obs[0].tolist() for s in run.stored if s.info["start_step"] == 0)
     assert starts == sorted(f[i].tolist() for f in firsts for i in range(2))
+    for segment in run.stored:  # each step's render state (θ, θ') is its observation's
+        theta, speed = segment.truth.render_state["state"].T
+        np.testing.assert_allclose(np.cos(theta), segment.obs[:, 0], atol=1e-5)
+        np.testing.assert_allclose(np.sin(theta), segment.obs[:, 1], atol=1e-5)
+        np.testing.assert_allclose(speed, segment.obs[:, 2], atol=1e-5)
     assert run.steps_in_ledger() == 2 * 231
