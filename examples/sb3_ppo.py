@@ -120,11 +120,12 @@ def train(target: str, token: str, steps: int, seed: int = 0, eval_episodes: int
     from prefdist.integrations import PreferenceVecEnv
 
     started = time.monotonic()
+    settings = {**PPO_SETTINGS, **ppo}
+    # reward_hold: each rollout of n_steps is scored by one version of r̂.
     venv = PreferenceVecEnv(make_vec_env(ENV_ID, n_envs=N_ENVS, seed=seed), target=target,
-                            token=token)
+                            token=token, reward_hold=settings["n_steps"])
     try:
-        model = PPO("MlpPolicy", venv, seed=seed, verbose=verbose, device="cpu",
-                    **{**PPO_SETTINGS, **ppo})
+        model = PPO("MlpPolicy", venv, seed=seed, verbose=verbose, device="cpu", **settings)
         model.learn(total_timesteps=steps)
         version = venv.reward_model_version
     finally:

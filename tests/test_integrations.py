@@ -169,6 +169,23 @@ def test_env_rewards_follow_the_weight_stream(tmp_path: Path) -> None:
     run.stop()
 
 
+def test_reward_hold_takes_new_weights_up_every_n_steps(run: Run) -> None:
+    env = PreferenceEnv(gym.make("Pendulum-v1"), run.address, ORACLE, reward_hold=4, **FAST)
+    env.reset(seed=0)
+    versions = []
+    for t in range(10):
+        if t == 1:
+            run.publish(1)
+            env.feedback.reward.wait_for(1, 10)
+        if t == 2:
+            run.publish(2)
+            env.feedback.reward.wait_for(2, 10)
+        versions.append(env.step(env.action_space.sample())[4][VERSION_KEY])
+    env.close()
+    # The first weights at once; then a newer version only at steps 4, 8, ...
+    assert versions == [0, 1, 1, 1, 2, 2, 2, 2, 2, 2]
+
+
 def test_true_rewards_need_an_oracle_token(run: Run) -> None:
     with pytest.raises(ValueError, match="only an oracle-role token may send them"):
         PreferenceEnv(gym.make("Pendulum-v1"), run.address, AGENT, **FAST)

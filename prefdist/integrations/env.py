@@ -35,17 +35,24 @@ class PreferenceEnv(gym.Wrapper):
     ``wait`` bounds the wait for the run's spec at construction (the only wait there is).
     The env's own reward goes to ``info["env_reward"]``, the version of the weights that
     scored the step to ``info["reward_model_version"]``. :meth:`close` flushes the queued
-    segments for up to ``close_timeout`` seconds."""
+    segments for up to ``close_timeout`` seconds.
+
+    ``reward_hold``: newer weights are taken up only every ``reward_hold`` steps (the first
+    ones at once). Set it to an on-policy learner's rollout length so that each rollout is
+    scored by one version of r̂, as prefdist's own learners score theirs (the weights change
+    every second or so while the run fits); 1 takes each version up at once."""
 
     def __init__(self, env: gym.Env, target: str, token: str, tls_ca: str | None = None, *,
                  send_true_reward: bool | None = None, wait: float = 30.0,
                  queue_segments: int = 1024, backoff: tuple[float, float] = (0.5, 10.0),
-                 close_timeout: float = 10.0, device: str = "cpu") -> None:
+                 close_timeout: float = 10.0, device: str = "cpu",
+                 reward_hold: int = 1) -> None:
         super().__init__(env)
         env_id = env.spec.id if env.spec is not None else None
         self.feedback = Feedback(1, env.observation_space, env.action_space, env_id, target,
                                  token, tls_ca, send_true_reward=send_true_reward, wait=wait,
-                                 queue_segments=queue_segments, backoff=backoff, device=device)
+                                 queue_segments=queue_segments, backoff=backoff, device=device,
+                                 reward_hold=reward_hold)
         self.close_timeout = close_timeout
         self._obs: Any = None
         self._state: dict[str, np.ndarray] = {}

@@ -21,7 +21,7 @@ from prefdist.envs import RENDER_STATE_KEY
 from prefdist.envs.recorder import SegmentRecorder
 from prefdist.envs.tasks import resolve_task
 from prefdist.envs.wrappers import OracleReward, OracleRewardFn, render_state
-from prefdist.services.client import RewardModelClient, _check_space
+from prefdist.services.client import RewardModelClient, _check_space, _wire_array
 from prefdist.services.experience import ExperienceSpec
 from prefdist.services.experience_client import ExperienceClient
 from prefdist.v1 import labeling_pb2
@@ -95,7 +95,7 @@ class Feedback:
                  env_id: str | None, target: str, token: str, tls_ca: str | None = None, *,
                  send_true_reward: bool | None = None, wait: float = 30.0,
                  queue_segments: int = 1024, backoff: tuple[float, float] = (0.5, 10.0),
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", reward_hold: int = 1) -> None:
         self.experience = ExperienceClient(target, token, tls_ca, wait=wait,
                                            queue_segments=queue_segments, backoff=backoff)
         try:
@@ -116,6 +116,11 @@ class Feedback:
         self.oracle = task_oracle(spec) if self.send_true_reward else None
         self.recorder = SegmentRecorder(num_envs, spec.segment_length, hold=False)
         self.episode_ids = [self.experience.new_id("e") for _ in range(num_envs)]
+        if reward_hold < 1:
+            raise ValueError(f"reward_hold must be >= 1, got {reward_hold}")
+        self.reward_hold = reward_hold
+        self._replica: Any = None  # the replica scoring steps now
+        self._calls = 0  # calls of rewards()
         self.reward.follow()  # in the background: r̂ is 0.0 until the first weights
 
     def _true_rewards(self, asked: bool | None) -> bool:
@@ -185,12 +190,18 @@ class Feedback:
         self.episode_ids[index] = self.experience.new_id("e")
 
     def rewards(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, int]:
-        """r̂ of a batch and the version that scored it; zeros and 0 before any weights."""
-        if self.reward.replica is None:
-            if self.reward._fatal is not None:
-                raise self.reward._fatal
+        """r̂ of a batch and the version that scored it; zeros and 0 before any weights.
+        A newer version is taken up only on every ``reward_hold``-th call (the first weights
+        at once), so that each stretch of ``reward_hold`` calls is scored by one version."""
+        if self.reward._fatal is not None:
+            raise self.reward._fatal
+        if self._replica is None or self._calls % self.reward_hold == 0:
+            self._replica = self.reward.replica
+        self._calls += 1
+        replica = self._replica
+        if replica is None:
             return np.zeros(len(obs), dtype=np.float32), 0
-        return self.reward._predict_local(obs, actions)
+        return replica.predict(_wire_array(obs), _wire_array(actions)), replica.version
 
     def close(self, timeout: float = 10.0) -> bool:
         """Flush the experience stream (up to ``timeout`` s) and stop following r̂."""

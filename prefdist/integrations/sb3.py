@@ -41,18 +41,22 @@ class PreferenceVecEnv(VecEnvWrapper):
     :class:`~prefdist.integrations.env.PreferenceEnv`'s. Each info gets the env's own
     reward (``"env_reward"``) and the version of the weights that scored the step
     (``"reward_model_version"``). Put ``VecMonitor`` *inside* it (or ``Monitor`` in each
-    sub-env, as ``make_vec_env`` does) to log the env's returns rather than r̂'s."""
+    sub-env, as ``make_vec_env`` does) to log the env's returns rather than r̂'s.
+    ``reward_hold`` counts vec steps: PPO's and A2C's ``n_steps`` scores each rollout with
+    one version of r̂."""
 
     def __init__(self, venv: VecEnv, target: str, token: str, tls_ca: str | None = None, *,
                  send_true_reward: bool | None = None, wait: float = 30.0,
                  queue_segments: int = 1024, backoff: tuple[float, float] = (0.5, 10.0),
-                 close_timeout: float = 10.0, device: str = "cpu") -> None:
+                 close_timeout: float = 10.0, device: str = "cpu",
+                 reward_hold: int = 1) -> None:
         super().__init__(venv)
         spec = venv.get_attr("spec", [0])[0]
         self.feedback = Feedback(venv.num_envs, venv.observation_space, venv.action_space,
                                  spec.id if spec is not None else None, target, token, tls_ca,
                                  send_true_reward=send_true_reward, wait=wait,
-                                 queue_segments=queue_segments, backoff=backoff, device=device)
+                                 queue_segments=queue_segments, backoff=backoff, device=device,
+                                 reward_hold=reward_hold)
         self.close_timeout = close_timeout
         base = venv.unwrapped
         self._envs = getattr(base, "envs", None)  # DummyVecEnv's sub-envs, in this process
