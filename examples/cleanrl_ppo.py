@@ -109,7 +109,9 @@ def main() -> None:
     # The one prefdist line: PreferenceEnv right around the env, so that it records the
     # observations and executed actions and RecordEpisodeStatistics sees the true reward.
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(args.env_id))
-    preference = env = PreferenceEnv(env, target=target, token=token)
+    # reward_hold: each rollout is scored by one version of r̂ (the run fits continually).
+    preference = env = PreferenceEnv(env, target=target, token=token,
+                                     reward_hold=args.num_steps)
     env = gym.wrappers.ClipAction(env)
     env.action_space.seed(args.seed)
     obs_dim = int(np.prod(env.observation_space.shape))

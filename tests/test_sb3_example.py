@@ -17,7 +17,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ROOT = Path(__file__).resolve().parent.parent
 STEPS = 40_960  # 10 PPO updates of 4 x 1024 steps
-LABELS = 60
+LABELS = 100
 # Pendulum's random policy scores about -1200 per episode; a policy that has learned to
 # swing up at all scores several hundred above it.
 MARGIN = 300.0
