@@ -10,7 +10,7 @@ their clips by the true reward, which the wrapper computes and sends with the or
 token) and replaces the reward with r̂ of a local replica of the run's reward model. The
 rest is CleanRL's ``ppo_continuous_action.py`` with rl-zoo's Pendulum settings (4096 steps
 per update, 64 minibatches, 10 epochs, γ 0.9, λ 0.95, learning rate 1e-3, clip 0.2).
-About 3 min on 2 cores; it prints the true return (the env's reward, which
+A few minutes on 2 cores; it prints the true return (the env's reward, which
 RecordEpisodeStatistics sees inside the wrapper) as it goes.
 """
 

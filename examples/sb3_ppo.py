@@ -9,8 +9,8 @@ Without ``--run-dir`` of a serving run it starts ``prefdist serve pendulum --ste
 address and the oracle token from ``RUN_DIR/services.json`` and ``tokens.json``, trains PPO
 on r̂ through :class:`prefdist.integrations.PreferenceVecEnv` (the run's oracle judges the
 clips by the true reward, which the wrapper computes and sends with the oracle's token),
-then prints the true return of the trained policy against a random policy's. About 3 min
-on 2 cores for the default 100k steps.
+then prints the true return of the trained policy against a random policy's. A few
+minutes on 2 cores (40k steps took 190-230 s on a 2-core machine shared with other jobs).
 
 The hyperparameters are rl-zoo's for Pendulum-v1 PPO (n_envs 4, n_steps 1024, gae_lambda
 0.95, gamma 0.9, n_epochs 10, ent_coef 0, learning rate 1e-3, clip 0.2, gSDE resampled

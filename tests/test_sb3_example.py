@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,7 @@ def load_example():  # type: ignore[no-untyped-def]
     spec = importlib.util.spec_from_file_location("sb3_ppo", ROOT / "examples" / "sb3_ppo.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -42,4 +44,7 @@ def test_sb3_ppo_learns_pendulum_from_the_synthetic_oracle(tmp_path: Path) -> No
     assert summary["env_steps"] >= STEPS
     assert example.labels_in(run_dir) >= LABELS // 2
     assert result.reward_model_version >= 2  # the replica followed the fits
+    print(f"true return: trained {result.trained_return:.1f}, random "
+          f"{result.random_return:.1f}, r̂ v{result.reward_model_version}, "
+          f"{result.seconds:.0f} s")  # shown with -s
     assert result.trained_return > result.random_return + MARGIN, result

@@ -442,7 +442,7 @@ class ExperienceClient:
             self._closing = True
             self._lock.notify_all()
         flushed = self.flush(timeout)
-        if not flushed:
+        if not flushed and not self._dead:  # (a finished run has been told already)
             with self._lock:
                 lost = len(self._queue) + len(self._unacked)
             log.warning("closing the experience stream to %s with %d segments or chunks not "
