@@ -36,12 +36,14 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from prefdist.core.calls import Handle, WorkerLost
-from prefdist.core.memory import reuse_freed_memory
 from prefdist.queries.schedule import LabelSchedule
-from prefdist.runtime.builder import build_reward_role, reward_net_spec, start_services
+from prefdist.runtime.builder import (
+    build_reward_role,
+    fit_duty_cycle,
+    reward_net_spec,
+    start_services,
+)
 from prefdist.runtime.checkpoint import FORMAT, global_rng_state, set_global_rng_state
 from prefdist.runtime.config import RunConfig
 from prefdist.runtime.metrics import MetricsLog
@@ -76,8 +78,6 @@ class ServeRun(Run):
 
     def _run(self, placement: Placement) -> dict[str, Any]:
         cfg, resumed = self.config, self.resume_from
-        torch.set_num_threads(1)
-        reuse_freed_memory()
         reward, schedule = build_reward_role(cfg, self.task, reward_net_spec(cfg, self.task),
                                              placement, self.dir, self.devices or Devices())
         self._schedule = schedule
@@ -111,30 +111,31 @@ class ServeRun(Run):
             first_steps, first_time, saved_update = steps, time.perf_counter(), update
             need = 2 * schedule.initial() + 2  # segments the initial queries are drawn from
             said_waiting = False
+            logged = -1  # the env steps of the latest metrics row
             while not self.stopping:
                 experience = reward.ask(RewardModelRole.experience_status)
-                seen = int(experience["external_env_steps"])
+                steps = int(experience["external_env_steps"])
                 if not pretrained:
                     if experience["segments_buffered"] >= need:
                         self.notice(f"pretraining on {experience['segments_buffered']} "
-                                    f"segments of {seen} external env steps")
+                                    f"segments of {steps} external env steps")
                         self._fit_initial(reward)
                         if self.stopping:  # its checkpoint redoes pretraining
                             break
                         pretrained = True
-                        steps = seen
                         checkpoint()
                         saved_update = update
                     elif not said_waiting:
                         said_waiting = True
                         self.notice(f"waiting for experience: pretraining starts once {need} "
                                     "segments have come in")
-                elif seen != steps or seen >= cfg.steps:
-                    steps = seen
+                elif steps != logged:
+                    logged = steps
                     update += 1
                     status = reward.ask(RewardModelRole.ingest, [], steps,
                                         cfg.fit_rounds_per_update, cfg.fit_epochs_per_round,
-                                        self._status(row, "training"), cfg.await_labels)
+                                        self._status({**row, "env_steps": steps}, "training"),
+                                        cfg.await_labels)
                     now = time.perf_counter()
                     row = {"update": update, "env_steps": steps,
                            "wall_seconds": round(now - start, 2),
@@ -150,11 +151,14 @@ class ServeRun(Run):
                         saved_update = update
                 # At the budget: once its last row is written (or with too few segments
                 # ever to pretrain on).
-                if seen >= cfg.steps and (row or not pretrained):
+                if steps >= cfg.steps and (logged == steps or not pretrained):
                     break
                 self.signals.event.wait(TICK_SECONDS)
             if self.stopping:
                 reward.ask(RewardModelRole.finish)  # no more fitting, leases or experience
+            # Chunks taken in since the last tick count (intake has ended, or the budget is
+            # reached).
+            steps = int(reward.ask(RewardModelRole.experience_status)["external_env_steps"])
             if update != saved_update or self.stopping or not pretrained:
                 checkpoint(pretraining=not pretrained)
             if self.stopping:
@@ -175,8 +179,6 @@ class ServeRun(Run):
                 self.dir.clear_services()
 
     def _duty_cycle(self) -> float:
-        from prefdist.runtime.builder import fit_duty_cycle
-
         return fit_duty_cycle(self.task, self._reward_device)
 
     def _summary(self, row: dict[str, Any], placement: Placement, identity: dict[str, Any],
