@@ -240,19 +240,26 @@ def test_a_killed_service_is_reconnected_and_nothing_is_stored_twice(
 
     step(600)
     wait_until(lambda: env.stats.acked >= 1)
+    # Mid-stream, and at the worst moment: a chunk is in the ledger but not answered.
+    run.hold.clear()
+    step(60)
+    wait_until(lambda: run.ledger.chunks > env.stats.acked)
     with caplog.at_level(logging.WARNING, logger="prefdist.services.experience_client"):
-        run.stop()  # mid-stream: chunks in flight are lost with it
-        before = run.stored  # (a chunk the dying server still takes in lands here too)
+        run.host.stop(grace=0)  # killed: the chunks in flight are never answered
+        before = run.stored  # (the one being taken in lands here)
+        run.stop()
         step(900)  # the service is down: stepping goes on
         run.stored = []
         run.start()  # the same port and ledger
         step(300)
         env.close()
     assert env.stats.reconnects >= 1 and env.stats.refused == env.stats.dropped == 0
+    assert env.stats.duplicates >= 1  # the stored, unanswered chunk was sent again
     broke = [r for r in caplog.records if "broke" in r.getMessage()]
     assert 1 <= len(broke) <= 2, [r.getMessage() for r in broke]  # once per outage
     keys = [(s.info["episode_id"], s.info["start_step"]) for s in before + run.stored]
-    assert len(keys) == len(set(keys)) == steps // 200 * 6  # all of them, each once
+    expected = steps // 200 * 6 + steps % 200 // K  # every segment, each once
+    assert len(keys) == len(set(keys)) == expected
     assert run.steps_in_ledger() == steps
 
 
