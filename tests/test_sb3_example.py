@@ -18,9 +18,10 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ROOT = Path(__file__).resolve().parent.parent
 STEPS = 40_960  # 10 PPO updates of 4 x 1024 steps
-LABELS = 100
-# Pendulum's random policy scores about -1200 per episode; a policy that has learned to
-# swing up at all scores several hundred above it.
+LABELS = 200  # the Pendulum budget: 100 labels learned in some runs, not in others
+# The random policy scores -1091 on the evaluation's episode seeds; runs of this test
+# scored -125 and -146 (on the true reward PPO reaches -134 in these steps), a policy that
+# has not learned to swing up stays within ~200 of random.
 MARGIN = 300.0
 
 
