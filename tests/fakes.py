@@ -1,7 +1,7 @@
 """Stand-ins shared by several test modules: tiny segments, an in-memory clip source, a
 wrapper that records what an env stack returned and a LabelingService that only says who
-is calling. Each used to be copied into every module
-that needed it; one copy here keeps them from drifting apart."""
+is calling. Each used to be copied into every module that needed it; one copy here keeps
+them from drifting apart."""
 
 from __future__ import annotations
 
