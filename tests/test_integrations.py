@@ -57,6 +57,7 @@ class Run:
     ledger_path: Path
     feedback: str = "oracle"
     port: int = 0
+    total_steps: int | None = None  # the run's step budget (prefdist serve's --steps)
     hold: threading.Event = field(default_factory=threading.Event)  # set: chunks go in
     stored: list[Segment] = field(default_factory=list)
 
@@ -77,7 +78,8 @@ class Run:
                             ORACLE: Identity("oracle", Role.ORACLE)})
         self.ledger = ChunkLedger(self.ledger_path)
         self.experience = ExperienceServicer(self.settings.spec, self.ledger, self._add, table,
-                                             version=lambda: self.published.version)
+                                             version=lambda: self.published.version,
+                                             total_steps=self.total_steps)
         self.host = ServiceHost([self.experience, RewardModelServicer(self.published, table),
                                  IdentityOnly(table)],
                                 ServerConfig(listen=f"127.0.0.1:{self.port}", reflection=False,
@@ -280,6 +282,25 @@ def test_a_refused_chunk_is_dropped_and_streaming_goes_on(
     client.close()
     assert len(run.stored) == 1 and client.stats().refused == 1
     assert any("segments[0].actions" in r.getMessage() for r in caplog.records)
+
+
+def test_a_finished_run_takes_no_more_and_stepping_goes_on(tmp_path: Path) -> None:
+    run = Run(tmp_path / "experience.sqlite", total_steps=400)
+    env = PreferenceEnv(gym.make("Pendulum-v1"), run.address, ORACLE, **FAST)
+    env.reset(seed=0)
+    for t in range(1200):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+        if t == 399:
+            assert env.feedback.experience.flush(10)
+            wait_until(lambda: env.stats.finished)
+    started = time.monotonic()
+    env.close()
+    assert time.monotonic() - started < 2  # nothing left to wait for
+    assert env.stats.finished and env.stats.reconnects == 0
+    assert run.steps_in_ledger() == 400 and len(run.stored) == 12
+    run.stop()
 
 
 def test_the_package_imports_without_sb3(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -157,7 +157,8 @@ class ExperienceClient:
         """Count ``n`` env steps that no segment holds (an episode's partial tail): the
         run's step count and budget include them. A segment's steps come with it."""
         with self._lock:
-            self._steps += n
+            if not self._dead:
+                self._steps += n
 
     def put(self, episode_id: str, start_step: int, observations: Any, actions: Any,
             render_state: Mapping[str, Any], true_rewards: Any | None = None,
@@ -279,7 +280,7 @@ class ExperienceClient:
             taken = None
             with self._lock:
                 while True:
-                    if self._session != session or self._stop.is_set():
+                    if self._session != session or self._stop.is_set() or self._dead:
                         return
                     if self._resend:
                         chunk = self._resend.popleft()
@@ -341,8 +342,7 @@ class ExperienceClient:
                     break
                 error = RewardServiceError.from_rpc("StreamExperience", e)
                 self.last_error = error
-                if error.code == grpc.StatusCode.INVALID_ARGUMENT:
-                    self._refused(error)
+                if error.code == grpc.StatusCode.INVALID_ARGUMENT and self._refused(error):
                     continue  # the rest goes again at once
                 if error.code == grpc.StatusCode.FAILED_PRECONDITION:
                     log.warning("the run at %s takes no more experience (%s): stopped "
@@ -368,6 +368,8 @@ class ExperienceClient:
                 with self._lock:
                     self._session += 1  # ends this stream's request iterator
                     self._lock.notify_all()
+            if self._dead:
+                break  # the run takes no more (it said finished)
             if answered:
                 delay = self.backoff[0]
             self._stop.wait(delay)
@@ -394,17 +396,19 @@ class ExperienceClient:
                         "sent", self.target)
             self._die()
 
-    def _refused(self, error: RewardServiceError) -> None:
-        """The stream's first unanswered chunk broke a rule: drop it, keep the rest."""
+    def _refused(self, error: RewardServiceError) -> bool:
+        """The stream's first unanswered chunk broke a rule: drop it, keep the rest. False
+        when no chunk was in flight to blame."""
         with self._lock:
             if not self._unacked:
                 log.error("experience stream to %s refused: %s", self.target, error.details)
-                return
+                return False
             chunk_id, chunk = self._unacked.popitem(last=False)
             self._stats = replace(self._stats, refused=self._stats.refused + 1)
             self._lock.notify_all()
         log.error("the server refused experience chunk %s (%d segments, dropped): %s",
                   chunk_id, len(chunk.segments), error.details)
+        return True
 
     def _die(self) -> None:
         with self._lock:
