@@ -307,7 +307,9 @@ def test_the_package_imports_without_sb3(monkeypatch: pytest.MonkeyPatch) -> Non
     import prefdist.integrations as integrations
 
     monkeypatch.delitem(sys.modules, "prefdist.integrations.sb3", raising=False)
-    monkeypatch.setitem(sys.modules, "stable_baselines3", None)  # import fails
+    for name in [m for m in sys.modules if m.split(".")[0] == "stable_baselines3"] + [
+            "stable_baselines3"]:
+        monkeypatch.setitem(sys.modules, name, None)  # importing it fails
     with pytest.raises(ImportError, match=r"prefdist\[sb3\]"):
         integrations.PreferenceVecEnv  # noqa: B018
 
