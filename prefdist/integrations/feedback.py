@@ -52,11 +52,11 @@ def task_oracle(spec: ExperienceSpec) -> OracleRewardFn:
     return oracle
 
 
-def env_render_state(env: gym.Env) -> dict[str, np.ndarray]:
-    """:func:`~prefdist.envs.wrappers.render_state` of ``env``, plus its frame under
-    ``"frames"`` when it renders ``rgb_array`` frames."""
+def env_render_state(env: gym.Env, frames: bool = True) -> dict[str, np.ndarray]:
+    """:func:`~prefdist.envs.wrappers.render_state` of ``env``, plus (with ``frames``) its
+    frame under ``"frames"`` when it renders ``rgb_array`` frames."""
     state = render_state(env)
-    if env.render_mode == "rgb_array" and FRAMES_KEY not in state:
+    if frames and env.render_mode == "rgb_array" and FRAMES_KEY not in state:
         frame = env.render()
         if frame is not None:
             state[FRAMES_KEY] = np.asarray(frame, dtype=np.uint8)
@@ -138,7 +138,10 @@ class Feedback:
         """The render state of ``env`` now, with the keys the run needs."""
         if not self.spec.render_state:
             return {}
-        return self.pick_state(env_render_state(env))
+        # Draw a frame only for a run that takes frames: SB3's make_vec_env makes every env
+        # with render_mode="rgb_array", and Pendulum's render() costs more than PPO's step.
+        frames = any(k.key == FRAMES_KEY for k in self.spec.render_state)
+        return self.pick_state(env_render_state(env, frames=frames))
 
     def pick_state(self, state: Mapping[str, Any]) -> dict[str, np.ndarray]:
         """The keys the run needs from ``state``; ValueError naming the missing ones."""
