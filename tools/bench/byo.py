@@ -15,8 +15,10 @@ Arms (same SB3 PPO and rl-zoo hyperparameters in all three, see ``byo_common.TAS
 For each it prints ``return`` (mean true return of the final policy, acting
 deterministically, over ``--eval-episodes`` episodes with reset seeds 10,000+), wall-clock
 seconds of training (eval excluded; for ``prefdist`` from the first step, after the service
-is up; for ``imitation`` from building its reward net, after the imports), env steps per
-second (PPO's steps / those seconds) and labels used. Every arm takes the same number of
+is up; for ``imitation`` from building its reward net, after the imports), the CPU seconds
+used meanwhile (for ``prefdist`` the agent's and the service's processes together: a figure
+that moves less than wall-clock time on a loaded machine), env steps per second (PPO's
+steps / wall-clock seconds) and labels used. Every arm takes the same number of
 PPO steps: the budget rounded up to whole updates spread over imitation's training rounds
 (``BenchTask.rl_steps``). The last line is ``key=value`` pairs:
 ``return_ratio = (prefdist - random) / (imitation - random)`` (``random``: the uniformly
@@ -105,31 +107,37 @@ def _normalized(task: BenchTask, venv: Any) -> tuple[Any, Any]:
     return norm, norm
 
 
-def _finish(arm: str, task: BenchTask, model: Any, norm: Any, wall: float, labels: int,
-            args: argparse.Namespace) -> dict[str, Any]:
+def _finish(arm: str, task: BenchTask, model: Any, norm: Any, wall: float, cpu: float,
+            labels: int, args: argparse.Namespace) -> dict[str, Any]:
     if norm is not None:
         norm.training = False
     return {"arm": arm, "return": evaluate(model, task.env_id, args.eval_episodes, 10_000, norm),
-            "wall_s": wall, "steps": int(model.num_timesteps), "labels": labels,
+            "wall_s": wall, "cpu_s": cpu, "steps": int(model.num_timesteps), "labels": labels,
             "env_id": task.env_id}
+
+
+def process_cpu(pid: int) -> float:
+    """CPU seconds (user + system, all threads) that process ``pid`` has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def arm_true(task: BenchTask, args: argparse.Namespace) -> dict[str, Any]:
     venv, norm = _normalized(task, _vec_env(task, args.seed))
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     model = make_ppo(venv, task, args.seed)
     model.learn(total_timesteps=args.steps)
-    wall = time.perf_counter() - started
-    result = _finish("true", task, model, norm, wall, 0, args)
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu
+    result = _finish("true", task, model, norm, wall, cpu, 0, args)
     venv.close()
     return result
 
 
 @contextmanager
 def serving(task: BenchTask, run_dir: Path, args: argparse.Namespace,
-            timeout: float = 180.0) -> Iterator[tuple[str, str]]:
+            timeout: float = 180.0) -> Iterator[tuple[str, str, int]]:
     """``prefdist serve`` on a free port of 127.0.0.1 until the block ends; yields its
-    address and oracle token once it serves."""
+    address, oracle token and pid once it serves."""
     cmd = [sys.executable, "-m", "prefdist", "serve", task.preset, "--steps", str(args.steps),
            "--labels", str(args.labels), "--seed", str(args.seed), "--listen", "127.0.0.1:0",
            "--run-dir", str(run_dir), "--quiet"]
@@ -148,7 +156,7 @@ def serving(task: BenchTask, run_dir: Path, args: argparse.Namespace,
         address = json.loads((run_dir / "services.json").read_text())["address"]
         tokens = json.loads((run_dir / "tokens.json").read_text())["tokens"]
         token = next(t["token"] for t in tokens if t["role"] == "oracle")
-        yield address, token
+        yield address, token, process.pid
     finally:
         if process.poll() is None:
             process.send_signal(signal.SIGTERM)
@@ -171,15 +179,17 @@ def arm_prefdist(task: BenchTask, args: argparse.Namespace, workdir: Path) -> di
     from prefdist.integrations import PreferenceVecEnv
 
     run_dir = workdir / "prefdist-run"
-    with serving(task, run_dir, args) as (address, token):
+    with serving(task, run_dir, args) as (address, token, pid):
         started = time.perf_counter()
+        cpu = time.process_time() + process_cpu(pid)
         pref = PreferenceVecEnv(_vec_env(task, args.seed), target=address, token=token)
         venv, norm = _normalized(task, pref)
         model = make_ppo(venv, task, args.seed)
         model.learn(total_timesteps=args.steps)
         wall = time.perf_counter() - started
+        cpu = time.process_time() + process_cpu(pid) - cpu  # the agent's and the service's
         venv.close()
-    return _finish("prefdist", task, model, norm, wall, labels_in(run_dir), args)
+    return _finish("prefdist", task, model, norm, wall, cpu, labels_in(run_dir), args)
 
 
 def random_return(task: BenchTask, episodes: int, seed: int) -> float:
@@ -247,6 +257,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
             r["sps"] = r["steps"] / r["wall_s"]
             results[arm] = r
             print(f"{arm:>9}: return {r['return']:9.1f}  wall {r['wall_s']:7.1f} s  "
+                  f"cpu {r['cpu_s']:7.1f} s  "
                   f"{r['sps']:7.0f} steps/s  steps {r['steps']}  labels {r['labels']}  "
                   f"({r['env_id']}, load {os.getloadavg()[0]:.1f})", flush=True)
 

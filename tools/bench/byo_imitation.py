@@ -3,8 +3,9 @@
 Runs under imitation's own venv (see ``byo.py``'s docstring for how to make it), never
 under this project's: it imports only imitation, SB3, gymnasium and ``byo_common``. Prints
 one JSON line: ``return`` (mean true return of the final policy over the eval episodes),
-``wall_s`` (from the start of training to its end, eval excluded), ``steps`` (PPO's env
-steps), ``labels`` (comparisons gathered) and the settings it ran with.
+``wall_s`` (from the start of training to its end, eval excluded), ``cpu_s`` (CPU seconds
+meanwhile), ``steps`` (PPO's env steps), ``labels`` (comparisons gathered) and the settings
+it ran with.
 
 The preference machinery is imitation's documented defaults for preference comparisons
 (``imitation.scripts.config.train_preference_comparisons``), except where the bench fixes
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
         venv = obs_norm = VecNormalize(venv, norm_obs=True, norm_reward=False)
 
     tmp = tempfile.mkdtemp(prefix="byo-imitation-")
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     reward_net = NormalizedRewardNet(
         BasicRewardNet(venv.observation_space, venv.action_space,
                        normalize_input_layer=RunningNorm),
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     comparisons.train(total_timesteps=task.imitation_timesteps(args.steps, args.iterations),
                       total_comparisons=args.labels)
-    wall = time.perf_counter() - started
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu
     shutil.rmtree(tmp, ignore_errors=True)
     if obs_norm is not None:
         obs_norm.training = False
@@ -110,6 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
         "return": evaluate(agent, task.legacy_env_id, args.eval_episodes, args.eval_seed,
                            obs_norm),
         "wall_s": wall,
+        "cpu_s": cpu,
         "steps": int(agent.num_timesteps),
         "labels": len(comparisons.dataset),
         "env_id": task.legacy_env_id,
