@@ -18,13 +18,14 @@ seconds of training (eval excluded; for ``prefdist`` from the first step, after 
 is up; for ``imitation`` from building its reward net, after the imports), the CPU seconds
 used meanwhile (for ``prefdist`` the agent's and the service's processes together: a figure
 that moves less than wall-clock time on a loaded machine), env steps per second (PPO's
-steps / wall-clock seconds) and labels used. Every arm takes the same number of
-PPO steps: the budget rounded up to whole updates spread over imitation's training rounds
-(``BenchTask.rl_steps``). The last line is ``key=value`` pairs:
-``return_ratio = (prefdist - random) / (imitation - random)`` (``random``: the uniformly
-random policy's mean return on the same eval episodes, so it reads the same for negative
-rewards), ``sps_ratio = prefdist steps/s / imitation steps/s``, and ``target_met``
-(prefdist's return at least imitation's, at least 2x its steps/s).
+steps / wall-clock seconds) and labels used. Every arm takes the same number of PPO steps:
+the budget rounded up to whole updates spread over imitation's training rounds
+(``BenchTask.rl_steps``). The last line is ``key=value`` pairs: ``return_gap = prefdist -
+imitation``, ``return_ratio = (prefdist - random) / (imitation - random)`` (``random``: the
+uniformly random policy's mean return on the same eval episodes, so it reads the same for
+negative rewards; meaningful once both beat random), ``sps_ratio = prefdist steps/s /
+imitation steps/s``, and ``target_met`` (prefdist's return at least imitation's, at least
+2x its steps/s).
 
 imitation 1.0.1 pins gymnasium 0.29 and SB3 2.2, which conflict with this project's venv
 (gymnasium 1.x), so it gets a venv of its own, with the CPU torch this machine already has
@@ -269,6 +270,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         base = random_return(task, args.eval_episodes, args.seed)
         imit, pref = results["imitation"], results["prefdist"]
         out["random_return"] = base
+        out["return_gap"] = pref["return"] - imit["return"]
         out["return_ratio"] = (pref["return"] - base) / (imit["return"] - base)
         out["sps_ratio"] = pref["sps"] / imit["sps"]
         out["target_met"] = float(pref["return"] >= imit["return"] and out["sps_ratio"] >= 2)
