@@ -23,7 +23,7 @@ the budget rounded up to whole updates spread over imitation's training rounds
 (``BenchTask.rl_steps``). The last line is ``key=value`` pairs: ``return_gap = prefdist -
 imitation``, ``return_ratio = (prefdist - random) / (imitation - random)`` (``random``: the
 uniformly random policy's mean return on the same eval episodes, so it reads the same for
-negative rewards; meaningful once both beat random), ``sps_ratio = prefdist steps/s /
+negative rewards; nan while imitation's is not above random), ``sps_ratio = prefdist steps/s /
 imitation steps/s``, and ``target_met`` (prefdist's return at least imitation's, at least
 2x its steps/s).
 
@@ -271,7 +271,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         imit, pref = results["imitation"], results["prefdist"]
         out["random_return"] = base
         out["return_gap"] = pref["return"] - imit["return"]
-        out["return_ratio"] = (pref["return"] - base) / (imit["return"] - base)
+        out["return_ratio"] = ((pref["return"] - base) / (imit["return"] - base)
+                               if imit["return"] > base else float("nan"))
         out["sps_ratio"] = pref["sps"] / imit["sps"]
         out["target_met"] = float(pref["return"] >= imit["return"] and out["sps_ratio"] >= 2)
     print(" ".join(f"{k}={v:.3f}" if k != "target_met" else f"{k}={bool(v)}"
