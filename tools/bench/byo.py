@@ -33,10 +33,12 @@ imitation 1.0.1 pins gymnasium 0.29 and SB3 2.2, which conflict with this projec
 
     python3 -m venv /work/venv-imitation
     /work/venv-imitation/bin/pip install --dry-run torch==2.13.0 imitation==1.0.1 \
-        'numpy<2' 'mujoco<3.3'
-    /work/venv-imitation/bin/pip install torch==2.13.0 imitation==1.0.1 'numpy<2' 'mujoco<3.3'
+        'numpy<2' 'mujoco<3.3' imageio
+    /work/venv-imitation/bin/pip install torch==2.13.0 imitation==1.0.1 \
+        'numpy<2' 'mujoco<3.3' imageio
 
-(numpy 1.x and mujoco 3.2 for gymnasium 0.29, which predates numpy 2 and MuJoCo 3.3.) The
+(gymnasium 0.29 was released before numpy 2 and MuJoCo 3.3: the pins keep it on versions
+it knew; its MuJoCo envs import imageio, which imitation does not pull in.) The
 bench finds that interpreter by ``--imitation-python PATH`` (default
 ``$PREFDIST_IMITATION_PYTHON``, else ``/work/venv-imitation/bin/python``). In that venv
 HalfCheetah is ``HalfCheetah-v4`` (gymnasium 0.29 has no v5): the same model, observation
