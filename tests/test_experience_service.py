@@ -222,6 +222,19 @@ def test_duplicate_chunks_store_nothing_also_after_reopening(tmp_path: Path) -> 
         again.close()
 
 
+def test_a_stopping_run_sends_agents_back_later_and_a_finished_one_away(served: Served
+                                                                        ) -> None:
+    """A run stopping to be resumed (SIGTERM) answers UNAVAILABLE, which clients retry; only
+    a finished run answers FAILED_PRECONDITION, which ends their streaming."""
+    served.servicer.finish(stopping=True)
+    code, details = refused(served, chunk("s1", [segment(1)]))
+    assert code == CODE.UNAVAILABLE and "until it is resumed" in details
+    assert not served.stored and served.servicer.ledger.chunks == 0
+    served.servicer.finish()
+    code, _ = refused(served, chunk("s1", [segment(1)]))
+    assert code == CODE.FAILED_PRECONDITION and not served.stored
+
+
 def test_discrete_actions_must_be_integers_in_the_space() -> None:
     spec = experience_spec("cartpole", "CartPole-v1", gym.spaces.Box(-5, 5, (4,)),
                            gym.spaces.Discrete(2), 5, {}, False, "env", MAX_MESSAGE_BYTES)

@@ -199,11 +199,12 @@ class RewardModelRole(RoleIdentity):
         """Fit continuously on a thread of this role's (see ContinuousFitter.start)."""
         self.fitting.start(duty_cycle)
 
-    def finish(self) -> None:
-        """The run has finished: no more fitting, no new leases and no more experience
-        (the services stay up)."""
+    def finish(self, stopping: bool = False) -> None:
+        """The run has finished (or, ``stopping``, stops to be resumed): no more fitting,
+        no new leases and no more experience (the services stay up; agents streaming
+        experience are told to come back after a stop, and that a finished run is done)."""
         if self.serving is not None:
-            self.serving.finish_experience()
+            self.serving.finish_experience(stopping)
         self.fitting.stop()
         self.queue.stop_leasing()
 

@@ -299,7 +299,7 @@ class Run:
                     checkpoint(policy)
                     saved_update = update
             if self.stopping and reward is not None:
-                reward.ask(RewardModelRole.finish)  # no more fitting or leases
+                reward.ask(RewardModelRole.finish, True)  # no more fitting or leases
             if update != saved_update:  # always one at the end
                 checkpoint(policy)
             if self.stopping:

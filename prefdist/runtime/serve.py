@@ -159,7 +159,7 @@ class ServeRun(Run):
                     break
                 self.signals.event.wait(TICK_SECONDS)
             if self.stopping:
-                reward.ask(RewardModelRole.finish)  # no more fitting, leases or experience
+                reward.ask(RewardModelRole.finish, True)  # no fitting, leases or experience
             # Chunks taken in since the last tick count (intake has ended, or the budget is
             # reached).
             steps = int(reward.ask(RewardModelRole.experience_status)["external_env_steps"])

@@ -163,9 +163,9 @@ class Serving:
         return {"external_env_steps": ledger.env_steps, "external_chunks": ledger.chunks,
                 "external_segments": ledger.segments}
 
-    def finish_experience(self) -> None:
+    def finish_experience(self, stopping: bool = False) -> None:
         if self.experience is not None:
-            self.experience.finish()
+            self.experience.finish(stopping)
 
     def close(self) -> None:
         if self.host is not None:

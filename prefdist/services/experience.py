@@ -344,6 +344,7 @@ class ExperienceServicer(pb_grpc.ExperienceServiceServicer):
         self.version = version
         self.total_steps = total_steps
         self._finished = False
+        self._stopping = False
         self._take_lock = threading.Lock()
 
     def add_to(self, server: grpc.aio.Server) -> None:
@@ -352,9 +353,14 @@ class ExperienceServicer(pb_grpc.ExperienceServiceServicer):
     async def close(self) -> None:
         pass
 
-    def finish(self) -> None:
-        """Take no more experience (the run has finished)."""
-        self._finished = True
+    def finish(self, stopping: bool = False) -> None:
+        """Take no more experience: the run has finished, or (``stopping``) it is stopping
+        to be resumed, and clients should come back (UNAVAILABLE rather than
+        FAILED_PRECONDITION, and no ``finished`` in the answers)."""
+        if stopping:
+            self._stopping = True
+        else:
+            self._finished = True
 
     @property
     def finished(self) -> bool:
@@ -398,6 +404,10 @@ class ExperienceServicer(pb_grpc.ExperienceServiceServicer):
             if await asyncio.to_thread(self.ledger.seen, chunk.chunk_id):
                 yield self._response(chunk.chunk_id, True, 0)
                 continue
+            if self._stopping and not self.finished:
+                await context.abort(grpc.StatusCode.UNAVAILABLE,
+                                    "the run is stopping (with a checkpoint) and takes no "
+                                    "experience until it is resumed: send the chunk again then")
             if self.finished:
                 await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
                                     f"the run has finished ({self.ledger.env_steps} env steps"
