@@ -30,6 +30,7 @@ from typing import IO, Any
 import numpy as np
 
 from prefdist.core.types import Choice, ClipMeta, Segment, SegmentTruth, validate_mu
+from prefdist.labels.store import ComparisonRecord
 
 FORMAT = "prefdist-labels"
 FORMAT_VERSION = 1
@@ -53,20 +54,10 @@ class LabelFormatError(ValueError):
 
 
 @dataclass(frozen=True)
-class ExportedComparison:
-    """One comparison as the manifest holds it. ``seq``: its order in the run that stored
-    it; ``imported``: that run had imported it from an earlier export."""
+class ExportedComparison(ComparisonRecord):
+    """One comparison as the manifest holds it: the stored label (``seq``: its order in the
+    run that stored it) and whether that run had imported it from an earlier export."""
 
-    seq: int
-    request_id: str
-    query_id: str | None
-    left_id: str
-    right_id: str
-    choice: Choice
-    mu: tuple[float, float] | None
-    labeler: str
-    source: str
-    created_at: float
     imported: bool = False
 
 

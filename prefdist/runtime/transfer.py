@@ -170,11 +170,8 @@ def export_labels(run_dir: Path | str, out: Path | str | None = None,
         order = list(dict.fromkeys(sid for r in records for sid in (r.left_id, r.right_id)))
         index = read_clip_index(rd.clips) if clips else {}
         chosen = {sid: index[sid] for sid in order if sid in index}
-        comparisons = [ExportedComparison(
-            seq=r.seq, request_id=r.request_id, query_id=r.query_id, left_id=r.left_id,
-            right_id=r.right_id, choice=r.choice, mu=r.mu, labeler=r.labeler,
-            source=r.source, created_at=r.created_at, imported=r.seq in imported)
-            for r in records]
+        comparisons = [ExportedComparison(**asdict(r), imported=r.seq in imported)
+                       for r in records]
         path = write_labels(out, header, order, store.get_segment, comparisons, chosen)
     return {"out": str(path), "comparisons": len(comparisons), "segments": len(order),
             "clips": len(chosen)}
