@@ -77,6 +77,9 @@ class ExperienceServiceServicer:
         that is not an oracle, or (in a run labeled by the in-process
         synthetic oracle) no true rewards.
         FAILED_PRECONDITION the run has finished and takes no more experience.
+        UNAVAILABLE        (besides its usual meaning) the run is stopping to be resumed
+        (SIGTERM, with a checkpoint): send the chunk again, under its id,
+        once it serves again.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
