@@ -17,7 +17,7 @@ pytest.importorskip("stable_baselines3")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ROOT = Path(__file__).resolve().parent.parent
-STEPS = 40_960  # 10 PPO updates of 4 x 1024 steps
+STEPS = 32_768  # 8 PPO updates of 4 x 1024 steps
 LABELS = 200  # the Pendulum budget: 100 labels learned in some runs, not in others
 # The random policy scores -1091 on the evaluation's episode seeds; runs of this test
 # scored -125 and -146 (on the true reward PPO reaches -134 in these steps), a policy that
