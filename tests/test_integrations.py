@@ -314,23 +314,30 @@ def test_the_package_imports_without_sb3(monkeypatch: pytest.MonkeyPatch) -> Non
         integrations.PreferenceVecEnv  # noqa: B018
 
 
+def _render_state_pendulum() -> gym.Env:
+    """A SubprocVecEnv's env (module level: pickled into the env's process)."""
+    from prefdist.integrations import RenderStateInfo
+
+    return RenderStateInfo(gym.make("Pendulum-v1"))
+
+
 @pytest.mark.parametrize("state_from", ["envs", "infos"])
 def test_vec_env_handles_auto_reset_and_batches_rewards(run: Run, state_from: str) -> None:
-    """Render state read from the sub-envs (DummyVecEnv), or from their infos as for envs
-    in other processes (SubprocVecEnv with RenderStateInfo), where after an auto-reset it
-    comes from the reset's info."""
+    """Render state read from the sub-envs (DummyVecEnv), or from their infos where the envs
+    run in other processes (a real SubprocVecEnv with RenderStateInfo), where after an
+    auto-reset it comes from the reset's info."""
     pytest.importorskip("stable_baselines3")
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from prefdist.integrations import PreferenceVecEnv, RenderStateInfo
+    from prefdist.integrations import PreferenceVecEnv
 
-    def make() -> gym.Env:
-        env = gym.make("Pendulum-v1")
-        return RenderStateInfo(env) if state_from == "infos" else env
-
-    venv = PreferenceVecEnv(DummyVecEnv([make] * 2), run.address, ORACLE, **FAST)
-    if state_from == "infos":
-        venv._envs = None  # as if the envs were in other processes
+    if state_from == "infos":  # real env processes (forkserver, SB3's default here)
+        venv = PreferenceVecEnv(SubprocVecEnv([_render_state_pendulum] * 2), run.address,
+                                ORACLE, **FAST)
+        assert venv._envs is None
+    else:
+        venv = PreferenceVecEnv(DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2),
+                                run.address, ORACLE, **FAST)
     venv.seed(4)
     obs = venv.reset()
     firsts = [obs.copy()]
