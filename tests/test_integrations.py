@@ -18,6 +18,7 @@ import pytest
 from fakes import IdentityOnly
 
 from prefdist.core.types import Segment
+from prefdist.envs import RENDER_STATE_KEY
 from prefdist.envs.tasks import resolve_task
 from prefdist.integrations import PreferenceEnv
 from prefdist.reward.model import RewardModel, RewardNetSpec
@@ -56,6 +57,7 @@ class Run:
 
     ledger_path: Path
     feedback: str = "oracle"
+    task: str = "pendulum"
     port: int = 0
     total_steps: int | None = None  # the run's step budget (prefdist serve's --steps)
     hold: threading.Event = field(default_factory=threading.Event)  # set: chunks go in
@@ -63,8 +65,8 @@ class Run:
 
     def __post_init__(self) -> None:
         self.hold.set()
-        config = RunConfig(task="pendulum", feedback=self.feedback)
-        self.settings = experience_settings(config, resolve_task("pendulum"),
+        config = RunConfig(task=self.task, feedback=self.feedback)
+        self.settings = experience_settings(config, resolve_task(self.task),
                                             RunDir(self.ledger_path.parent), MAX_MESSAGE_BYTES)
         self.published = PublishedModel(pendulum_model(1).spec)
         self.start()
@@ -150,6 +152,36 @@ def test_env_records_segments_and_scores_with_the_replica(run: Run) -> None:
         np.testing.assert_allclose(segment.truth.render_state["state"], [s[2] for s in steps])
         np.testing.assert_allclose(segment.truth.rewards, [s[3] for s in steps], rtol=1e-5)
     assert run.steps_in_ledger() == 245  # the tail's and the open segment's steps too
+
+
+def test_atari_frames_are_taken_from_the_envs_infos(tmp_path: Path) -> None:
+    """An Atari run's clips are drawn from recorded frames: the wrapper sends the
+    preprocessed frames prefdist's env puts in its infos (what the run's own workers record),
+    which the run then draws as a clip."""
+    from prefdist.envs.tasks import make_env
+    from prefdist.render.frames import FrameRenderer
+
+    run = Run(tmp_path / "experience.sqlite", task="pong")
+    try:
+        assert [k.key for k in run.settings.spec.render_state] == ["frames"]
+        env = PreferenceEnv(make_env(resolve_task("pong")), run.address, ORACLE, **FAST)
+        _, info = env.reset(seed=3)
+        frames = [info[RENDER_STATE_KEY]["frames"]]
+        for _ in range(2 * 25):
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            frames.append(info[RENDER_STATE_KEY]["frames"])
+            assert not (terminated or truncated)
+        env.close()
+    finally:
+        run.stop()
+    assert [s.info["start_step"] for s in run.stored] == [0, 25]
+    for segment in run.stored:
+        start = segment.info["start_step"]
+        recorded = segment.truth.render_state["frames"]
+        assert recorded.shape == (25, 84, 84) and recorded.dtype == np.uint8
+        np.testing.assert_array_equal(recorded, frames[start:start + 25])
+    clip = FrameRenderer(None).frames(run.stored[1].truth.render_state)
+    assert clip.shape[0] == 25 and clip.shape[-1] == 3 and clip.std() > 0
 
 
 def test_env_rewards_follow_the_weight_stream(tmp_path: Path) -> None:

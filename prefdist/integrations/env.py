@@ -74,7 +74,7 @@ class PreferenceEnv(gym.Wrapper):
         if self._obs is not None:  # an episode cut short by the caller
             self.feedback.episode_end(0)
         self._obs = obs
-        self._state = self.feedback.state_of(self.env)
+        self._state = self.feedback.state_of(self.env, info)
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -91,7 +91,7 @@ class PreferenceEnv(gym.Wrapper):
             fb.episode_end(0)
             self._obs, self._state = None, {}
         else:
-            self._obs, self._state = obs, fb.state_of(self.env)
+            self._obs, self._state = obs, fb.state_of(self.env, info)
         info = {**info, ENV_REWARD_KEY: float(env_reward), VERSION_KEY: version}
         return obs, float(rewards[0]), terminated, truncated, info
 

@@ -147,10 +147,17 @@ class Feedback:
     def needs_render_state(self) -> bool:
         return bool(self.spec.render_state)
 
-    def state_of(self, env: gym.Env) -> dict[str, np.ndarray]:
-        """The render state of ``env`` now, with the keys the run needs."""
+    def state_of(self, env: gym.Env, info: Mapping[str, Any] | None = None
+                 ) -> dict[str, np.ndarray]:
+        """The render state of ``env`` now, with the keys the run needs: the one in the
+        step's ``info`` where the env puts it there (prefdist's own envs, e.g. an Atari
+        preset's preprocessed frames, and envs wrapped in :class:`RenderStateInfo`), else
+        read from the env."""
         if not self.spec.render_state:
             return {}
+        given = (info or {}).get(RENDER_STATE_KEY)
+        if given:
+            return self.pick_state(given)
         frames = any(k.key == FRAMES_KEY for k in self.spec.render_state)
         return self.pick_state(env_render_state(env, frames))
 

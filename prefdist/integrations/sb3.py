@@ -86,7 +86,7 @@ class PreferenceVecEnv(VecEnvWrapper):
         if not self.feedback.needs_render_state:
             return {}
         if self._envs is not None:
-            return self.feedback.state_of(self._envs[index])
+            return self.feedback.state_of(self._envs[index], info)
         return self.feedback.pick_state(info.get(RENDER_STATE_KEY, {}))
 
     def reset(self) -> VecEnvObs:
