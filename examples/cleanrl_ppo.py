@@ -17,7 +17,6 @@ RecordEpisodeStatistics sees inside the wrapper) as it goes.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from torch import nn
 from torch.distributions.normal import Normal
 
 from prefdist.integrations import PreferenceEnv
+from prefdist.integrations.runs import join_run
 
 
 def parse_args() -> argparse.Namespace:
@@ -52,19 +52,16 @@ def parse_args() -> argparse.Namespace:
     return p.parse_args()
 
 
-def connect(args: argparse.Namespace, timeout: float = 120.0) -> tuple[str, str]:
+def connect(args: argparse.Namespace) -> tuple[str, str]:
     if args.target and args.token:
         return args.target, args.token
     if args.run_dir is None:
         raise SystemExit("pass --run-dir of a `prefdist serve` run, or --target and --token")
-    deadline = time.monotonic() + timeout
-    while not (args.run_dir / "services.json").exists():  # the run may still be starting
-        if time.monotonic() > deadline:
-            raise SystemExit(f"no run serves in {args.run_dir} (no services.json)")
-        time.sleep(0.5)
-    address = json.loads((args.run_dir / "services.json").read_text())["address"]
-    tokens = json.loads((args.run_dir / "tokens.json").read_text())["tokens"]
-    return address, next(t["token"] for t in tokens if t["role"] == "oracle")
+    try:
+        run = join_run(args.run_dir)  # waits while the run is still starting
+    except RuntimeError as e:
+        raise SystemExit(str(e)) from None
+    return run.address, run.token
 
 
 def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias: float = 0.0) -> nn.Linear:

@@ -21,13 +21,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
-import os
-import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +32,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+
+from prefdist.integrations.runs import SERVICES_FILE, join_run, labels_in, serve_run
 
 ENV_ID = "Pendulum-v1"
 PPO_SETTINGS: dict[str, Any] = {
@@ -51,47 +50,6 @@ class Result:
     steps: int
     reward_model_version: int
     seconds: float
-
-
-def read_run(run_dir: Path) -> tuple[str, str]:
-    """The serving run's address and oracle token."""
-    services = json.loads((run_dir / "services.json").read_text())
-    tokens = json.loads((run_dir / "tokens.json").read_text())["tokens"]
-    oracle = next((t["token"] for t in tokens if t["role"] == "oracle"), None)
-    if oracle is None:
-        raise SystemExit(f"{run_dir}/tokens.json has no oracle token: pass a run started by "
-                         "`prefdist serve` with the synthetic oracle")
-    return services["address"], oracle
-
-
-@contextlib.contextmanager
-def serving(run_dir: Path, steps: int, labels: int, seed: int, extra: list[str],
-            timeout: float = 120.0) -> Iterator[subprocess.Popen[str]]:
-    """``prefdist serve pendulum`` in a subprocess until the block ends, serving on a free
-    port of 127.0.0.1; waits for its services.json."""
-    (run_dir / "services.json").unlink(missing_ok=True)
-    command = [sys.executable, "-m", "prefdist", "serve", "pendulum", "--steps", str(steps),
-               "--labels", str(labels), "--seed", str(seed), "--listen", "127.0.0.1:0",
-               "--run-dir", str(run_dir), "--quiet", *extra]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    try:
-        deadline = time.monotonic() + timeout
-        while not (run_dir / "services.json").exists():
-            if process.poll() is not None:
-                raise SystemExit("prefdist serve exited:\n" + process.communicate()[0])
-            if time.monotonic() > deadline:
-                raise SystemExit(f"prefdist serve did not start serving within {timeout} s")
-            time.sleep(0.1)
-        yield process
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
 
 
 def true_return(policy: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> float:
@@ -140,13 +98,6 @@ def train(target: str, token: str, steps: int, seed: int = 0, eval_episodes: int
     return Result(trained, random, steps, version, seconds)
 
 
-def labels_in(run_dir: Path) -> int:
-    from prefdist.labels.store import LabelStore
-
-    with LabelStore(run_dir / "labels.sqlite") as store:
-        return len(store.comparisons())
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=100_000)
@@ -162,13 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     # prefdist serve's reward fitting.
     torch.set_num_threads(1)
     run_dir = args.run_dir or Path("runs") / f"sb3-ppo-s{args.seed}"
-    if args.run_dir is not None and (run_dir / "services.json").exists():
-        result = train(*read_run(run_dir), args.steps, args.seed, verbose=1)
+    if args.run_dir is not None and (run_dir / SERVICES_FILE).exists():
+        run = join_run(run_dir)
+        result = train(run.address, run.token, args.steps, args.seed, verbose=1)
     else:
-        with serving(run_dir, args.steps, args.labels, args.seed, args.serve_arg) as process:
-            result = train(*read_run(run_dir), args.steps, args.seed, verbose=1)
+        serve_args = ["--steps", str(args.steps), "--labels", str(args.labels),
+                      "--seed", str(args.seed), *args.serve_arg]
+        with serve_run("pendulum", run_dir, *serve_args) as run:
+            result = train(run.address, run.token, args.steps, args.seed, verbose=1)
             with contextlib.suppress(subprocess.TimeoutExpired):
-                process.wait(timeout=60)  # it finishes at --steps, with a checkpoint
+                run.process.wait(timeout=60)  # it finishes at --steps, with a checkpoint
     print(f"true return: trained {result.trained_return:.1f}, random "
           f"{result.random_return:.1f} ({result.steps} steps, {labels_in(run_dir)} labels, "
           f"reward model v{result.reward_model_version}, {result.seconds:.0f} s; run "

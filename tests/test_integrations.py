@@ -400,3 +400,24 @@ def test_vec_env_handles_auto_reset_and_batches_rewards(run: Run, state_from: st
         np.testing.assert_allclose(np.sin(theta), segment.obs[:, 1], atol=1e-5)
         np.testing.assert_allclose(speed, segment.obs[:, 2], atol=1e-5)
     assert run.steps_in_ledger() == 2 * 231
+
+
+def test_join_run_reads_the_run_directory_and_names_what_is_missing(tmp_path: Path) -> None:
+    import json
+    import subprocess
+
+    from prefdist.integrations.runs import join_run
+
+    with pytest.raises(RuntimeError, match=r"no run serves from .* no services.json"):
+        join_run(tmp_path, timeout=0.2)
+    exited = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
+    exited.wait()
+    with pytest.raises(RuntimeError, match="exited with status 3 before serving"):
+        join_run(tmp_path, timeout=30, process=exited)
+    (tmp_path / "services.json").write_text(json.dumps({"address": "127.0.0.1:5"}))
+    (tmp_path / "tokens.json").write_text(json.dumps({"tokens": [
+        {"token": "a" * 32, "labeler": "agent", "role": "agent"}]}))
+    assert join_run(tmp_path, role="agent").token == "a" * 32
+    assert join_run(tmp_path, role="agent").address == "127.0.0.1:5"
+    with pytest.raises(RuntimeError, match=r"no 'oracle' token \(it has \['agent'\]\)"):
+        join_run(tmp_path)

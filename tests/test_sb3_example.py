@@ -14,6 +14,8 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from prefdist.integrations.runs import labels_in, serve_run
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,13 +39,14 @@ def load_example():  # type: ignore[no-untyped-def]
 def test_sb3_ppo_learns_pendulum_from_the_synthetic_oracle(tmp_path: Path) -> None:
     example = load_example()
     run_dir = tmp_path / "run"
-    with example.serving(run_dir, STEPS, LABELS, seed=0, extra=[]) as process:
-        result = example.train(*example.read_run(run_dir), STEPS, seed=0, eval_episodes=10)
-        process.wait(timeout=60)  # the run finishes at its --steps
-    assert process.returncode == 0
+    with serve_run("pendulum", run_dir, "--steps", str(STEPS), "--labels", str(LABELS),
+                   "--seed", "0") as run:
+        result = example.train(run.address, run.token, STEPS, seed=0, eval_episodes=10)
+        run.process.wait(timeout=60)  # the run finishes at its --steps
+    assert run.process.returncode == 0
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] >= STEPS
-    assert example.labels_in(run_dir) >= LABELS // 2
+    assert labels_in(run_dir) >= LABELS // 2
     assert result.reward_model_version >= 2  # the replica followed the fits
     print(f"true return: trained {result.trained_return:.1f}, random "
           f"{result.random_return:.1f}, r̂ v{result.reward_model_version}, "

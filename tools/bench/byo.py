@@ -57,13 +57,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +71,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from byo_common import TASKS, BenchTask, evaluate, make_ppo
+
+from prefdist.integrations.runs import ServedRun, labels_in, serve_run
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_IMITATION_PYTHON = "/work/venv-imitation/bin/python"
@@ -136,53 +136,23 @@ def arm_true(task: BenchTask, args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-@contextmanager
-def serving(task: BenchTask, run_dir: Path, args: argparse.Namespace,
-            timeout: float = 180.0) -> Iterator[tuple[str, str, int]]:
-    """``prefdist serve`` on a free port of 127.0.0.1 until the block ends; yields its
-    address, oracle token and pid once it serves."""
-    cmd = [sys.executable, "-m", "prefdist", "serve", task.preset, "--steps", str(args.steps),
-           "--labels", str(args.labels), "--seed", str(args.seed), "--listen", "127.0.0.1:0",
-           "--run-dir", str(run_dir), "--quiet"]
+def serving(task: BenchTask, run_dir: Path, args: argparse.Namespace
+            ) -> AbstractContextManager[ServedRun]:
+    """``prefdist serve`` on a free port of 127.0.0.1 until the block ends (its output in
+    ``serve.log`` beside the run directory)."""
+    serve_args = ["--steps", str(args.steps), "--labels", str(args.labels),
+                  "--seed", str(args.seed)]
     for kv in args.set:
-        cmd += ["--set", kv]
-    log = open(run_dir.parent / "serve.log", "w")  # noqa: SIM115 - closed below
-    process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + timeout
-        while not (run_dir / "services.json").exists():
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit("prefdist serve did not start:\n"
-                                 + (run_dir.parent / "serve.log").read_text()[-4000:])
-            time.sleep(0.2)
-        time.sleep(0.2)  # services.json and tokens.json are written together
-        address = json.loads((run_dir / "services.json").read_text())["address"]
-        tokens = json.loads((run_dir / "tokens.json").read_text())["tokens"]
-        token = next(t["token"] for t in tokens if t["role"] == "oracle")
-        yield address, token, process.pid
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        log.close()
-
-
-def labels_in(run_dir: Path) -> int:
-    from prefdist.labels.store import LabelStore
-
-    with LabelStore(run_dir / "labels.sqlite") as store:
-        return len(store.comparisons())
+        serve_args += ["--set", kv]
+    return serve_run(task.preset, run_dir, *serve_args, log=run_dir.parent / "serve.log")
 
 
 def arm_prefdist(task: BenchTask, args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     from prefdist.integrations import PreferenceVecEnv
 
     run_dir = workdir / "prefdist-run"
-    with serving(task, run_dir, args) as (address, token, pid):
+    with serving(task, run_dir, args) as run:
+        address, token, pid = run.address, run.token, run.process.pid
         started = time.perf_counter()
         cpu = time.process_time() + process_cpu(pid)
         pref = PreferenceVecEnv(_vec_env(task, args.seed), target=address, token=token)
