@@ -527,13 +527,13 @@ def test_a_store_of_schema_1_is_migrated_atomically_and_keeps_its_rows(
                         ).fetchone()[0] == 0
     conn.close()
     with LabelStore(path) as s:
-        assert s.schema_version == 2 and s.comparison_count() == 20 and s.queries() == []
+        assert s.schema_version == 3 and s.comparison_count() == 20 and s.queries() == []
         first = s.comparisons()[0]
         s.add_queries([query("q", first.left_id, first.right_id)])
-    with LabelStore(path) as s:  # and opens as version 2 from then on
+    with LabelStore(path) as s:  # and opens as version 3 from then on
         assert [q.id for q in s.queries()] == ["q"]
     conn = sqlite3.connect(path)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
     conn.close()
 
 

@@ -346,7 +346,7 @@ def test_queries_restored_from_an_old_checkpoint_are_stored_and_go_first(
     queue.restore([old, new])
     assert [q.id for q in queue.pending_queries()] == ["old", new.id] and queue.offered == 1
     assert [q.id for q in store.queries()] == [new.id, "old"]
-    assert queue.offer_position() == (1, 2)
+    assert queue.offer_position() == (1, 2, 0)
     queue.submit("old", Choice.TIE, "alice", "r", "human")
     assert store.comparisons()[0].query_id == "old"
     with pytest.raises(KeyError, match="segment 'x'"):

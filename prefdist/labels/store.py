@@ -42,7 +42,7 @@ from prefdist.core.types import Choice, Segment, SegmentTruth, validate_mu
 # Written into the SQLite header so that a foreign database is recognised before we touch it.
 APPLICATION_ID = int.from_bytes(b"pfds", "big")
 # Bump on any schema change and add a migration from the previous version to _MIGRATIONS.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 # Level 6 (zlib's default) gets Atari frames to a few percent of their raw size; higher
 # levels cost several times the CPU for a little more.
 _ZLIB_LEVEL = 6
@@ -66,9 +66,18 @@ CREATE TABLE queries (
 );
 """
 
+# Queries withdrawn from offer (schema version 3): no longer leased, nor offered again after a
+# restart, though an answer to one is still stored (see LabelStore.write).
+_WITHDRAWALS_TABLE = """
+CREATE TABLE withdrawals (
+    query_id TEXT PRIMARY KEY REFERENCES queries(id),
+    created_at REAL NOT NULL
+);
+"""
+
 # Each migration takes a store from the version it is keyed by to the next. It runs in one
 # transaction with the version bump, so a crash leaves the old schema or the new one.
-_MIGRATIONS = {1: _QUERIES_TABLE}
+_MIGRATIONS = {1: _QUERIES_TABLE, 2: _WITHDRAWALS_TABLE}
 
 # The column of the labeler's id keeps the British spelling the first stores were written
 # with (renaming it would make every existing store need a migration).
@@ -103,7 +112,7 @@ CREATE TABLE meta (
     key TEXT PRIMARY KEY,
     value TEXT NOT NULL
 );
-""" + _QUERIES_TABLE
+""" + _QUERIES_TABLE + _WITHDRAWALS_TABLE
 
 _COMPARISON_COLUMNS = (
     "id, request_id, query_id, left_id, right_id, choice, mu_left, mu_right, labeller, source,"
@@ -162,10 +171,12 @@ class QueryRecord:
 
 @dataclass(frozen=True)
 class OpenQuery:
-    """A stored query with fewer labels than it takes, and the labels it has (oldest first)."""
+    """A stored query with fewer labels than it takes, and the labels it has (oldest first);
+    ``withdrawn``: withdrawn from offer (answers to it are still taken, it is not leased)."""
 
     query: QueryRecord
     labels: list[ComparisonRecord]
+    withdrawn: bool = False
 
 
 @dataclass(frozen=True)
@@ -712,18 +723,28 @@ class LabelStore:
 
     def write(self, *, segments: Sequence[EncodedSegment] = (),
               queries: Sequence[QueryRecord] = (),
-              comparisons: Sequence[Mapping[str, Any]] = ()) -> WriteResult:
+              comparisons: Sequence[Mapping[str, Any]] = (),
+              withdrawals: Sequence[str] = ()) -> WriteResult:
         """:meth:`put_segments`, :meth:`add_queries` and :meth:`add_comparisons` in one
         transaction and one fsync, all or nothing: new queries can share a group commit
         with labels, so offering them costs the labels no disk flush of their own. The
-        checks and errors are those of the three methods."""
+        checks and errors are those of the three methods. ``withdrawals``: ids of stored
+        queries (or of ``queries``) withdrawn from offer, so that a restarted process does
+        not offer them again (:meth:`open_queries` marks them); labels for them are still
+        stored. Withdrawing a query twice is a no-op; an unknown id is a KeyError."""
         checked_queries = [_check_query(i, q) for i, q in enumerate(queries)]
+        withdrawals = list(dict.fromkeys(withdrawals))
+        for qid in withdrawals:
+            if not isinstance(qid, str) or not qid:
+                raise ValueError(f"withdrawals must be query ids, got {qid!r}")
+        if withdrawals:
+            self._require_withdrawals()
         checked = self._check_comparison_items(comparisons)
         for encoded in segments:
             if not isinstance(encoded, EncodedSegment):
                 raise ValueError("segments must come from encode_segments, got "
                                  f"{type(encoded).__name__}")
-        if not checked_queries and not segments and not checked:
+        if not checked_queries and not segments and not checked and not withdrawals:
             return WriteResult([], [])
         if checked_queries:
             self._require_queries()
@@ -735,6 +756,7 @@ class LabelStore:
         with self._transaction() as conn:  # SQL only in here: labels wait for this lock
             self._insert_segments(conn, [(e.segment, e.row) for e in segments], now)
             stored, seqs = self._insert_queries(conn, checked_queries, params)
+            self._insert_withdrawals(conn, withdrawals, now)
             results = self._insert_comparison_batch(conn, checked, now)
         return WriteResult([stored[q.id] if q.id in stored else QueryRecord(
             q.id, q.left_id, q.right_id, q.created_at, q.disagreement, q.left_return,
@@ -784,6 +806,32 @@ class LabelStore:
             seqs.update((str(row[0]), first + k) for k, row in enumerate(chunk))
         return stored, seqs
 
+    @staticmethod
+    def _insert_withdrawals(conn: sqlite3.Connection, ids: Sequence[str], now: float) -> None:
+        for start in range(0, len(ids), 500):  # SQLite's bound-parameter limit
+            chunk = ids[start:start + 500]
+            found = {row[0] for row in conn.execute(
+                f"SELECT id FROM queries WHERE id IN ({','.join('?' * len(chunk))})", chunk)}
+            unknown = [qid for qid in chunk if qid not in found]
+            if unknown:
+                raise KeyError(f"withdrawal of query {unknown[0]!r}, which is not stored")
+            conn.executemany("INSERT OR IGNORE INTO withdrawals (query_id, created_at)"
+                             " VALUES (?, ?)", [(qid, now) for qid in chunk])
+
+    def withdrawal_count(self) -> int:
+        """How many stored queries were withdrawn from offer (0 for a store of a schema
+        before withdrawals, opened without migrating)."""
+        if self.schema_version < 3:
+            return 0
+        with self._connection() as conn:
+            return int(conn.execute("SELECT count(*) FROM withdrawals").fetchone()[0])
+
+    def _require_withdrawals(self) -> None:
+        if self.schema_version < 3:
+            raise ValueError(f"label store {self.path!r} was opened without migrating its "
+                             f"schema version {self.schema_version}: it cannot record "
+                             "withdrawals; open it with migrate=True")
+
     def queries(self, *, since_seq: int = 0) -> list[QueryRecord]:
         """Every stored query with ``seq > since_seq``, in offer order."""
         self._require_queries()
@@ -800,7 +848,8 @@ class LabelStore:
 
     def open_queries(self, labels_per_query: int) -> list[OpenQuery]:
         """The stored queries with fewer than ``labels_per_query`` labels, in offer order,
-        each with the labels it has: what a restarted process offers again."""
+        each with the labels it has and whether it was withdrawn: what a restarted process
+        offers again (the withdrawn ones it does not offer, but takes answers to)."""
         if labels_per_query < 1:
             raise ValueError(f"labels_per_query must be at least 1, got {labels_per_query}")
         self._require_queries()
@@ -821,10 +870,13 @@ class LabelStore:
                     record = _record(row)
                     assert record.query_id is not None
                     labels.setdefault(record.query_id, []).append(record)
+            withdrawn: set[str] = set()
+            if self.schema_version >= 3:
+                withdrawn = {row[0] for row in conn.execute("SELECT query_id FROM withdrawals")}
         out = []
         for row in rows:
             query = _query_record(row[0:9])
-            out.append(OpenQuery(query, labels.get(query.id, [])))
+            out.append(OpenQuery(query, labels.get(query.id, []), query.id in withdrawn))
         return out
 
     def _require_queries(self) -> None:

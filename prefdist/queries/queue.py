@@ -36,6 +36,13 @@ same rules:
   Counted, not tracked by id: the newest ``offered - limit`` pending queries are ahead, so a
   label taken for one of them (a lease granted before a restart) holds back an older one
   instead, and no more than ``limit`` queries are ever answered or leasable.
+- A run may replace queries nobody has leased or answered with better ones
+  (:meth:`QueryQueue.replace`: fresh queries, chosen by a newer reward model). The queries
+  replaced are *withdrawn*: no longer pending, leased, rendered or offered again after a
+  restart (the withdrawal is stored, in the transaction that stores their replacements),
+  but a label for one is still taken and stored, after a restart too: a labeler whose lease
+  had run out, or who answers without one, loses nothing. A replacement takes its
+  withdrawn query's place in ``offered``, so the schedule's count is unchanged.
 """
 
 from __future__ import annotations
@@ -172,6 +179,7 @@ class _Offer:
     records: list[QueryRecord]
     segments: list[EncodedSegment]
     future: Future[list[Query]] = field(default_factory=Future)
+    withdrawn: list[Query] = field(default_factory=list)  # replace(): withdrawn with these
 
 
 class QueryQueue:
@@ -208,6 +216,10 @@ class QueryQueue:
         self._inflight: dict[str, set[str]] = {}  # labelers whose label is being committed
         self._inflight_requests: dict[str, _Submission] = {}
         self._ready: set[str] = set()  # queries whose clips are rendered
+        # Withdrawn queries still short of labels (see replace()): not pending, answerable.
+        self._withdrawn: dict[str, Query] = {}
+        # Queries withdrawn in this store, ever (a checkpoint keeps the count).
+        self.withdrawn = store.withdrawal_count()
         # Restored queries withheld from new leases until then (on the queue's clock).
         self._held: dict[str, float] = {}
         self._stored_segments: set[str] = set()  # segment ids this queue has stored
@@ -272,14 +284,78 @@ class QueryQueue:
         # segments is done here, on the offering thread.
         offer = _Offer(queries, [_record_of(q) for q in queries],
                        self.store.encode_segments(segments.values()))
+        return self._put_offer(offer)
+
+    def _put_offer(self, offer: _Offer, withdraw: list[str] | None = None) -> list[Query]:
+        """Hand ``offer`` to the label writer and wait until it is durable; with
+        ``withdraw``, first withdraw those of the queries that are still replaceable (see
+        :meth:`replace`) and keep as many of the offer's queries as were withdrawn."""
         if threading.current_thread() is self._committer:
             raise RuntimeError("offer from the label writer thread (an on_label or "
                                "subscriber callback) would wait for itself")
         with self._lock:
             if self._closed:
                 raise RuntimeError("the query queue is closed")
+            if withdraw is not None:
+                replaceable = {q.id for q in self._replaceable()}
+                gone = [qid for qid in dict.fromkeys(withdraw) if qid in replaceable]
+                offer.queries = offer.queries[:len(gone)]
+                offer.records = offer.records[:len(gone)]
+                keep = {sid for q in offer.queries for sid in (q.left_id, q.right_id)}
+                offer.segments = [e for e in offer.segments if e.segment.id in keep]
+                for qid in gone:  # at once: no lease can be granted on them from now on
+                    query = self._pending.pop(qid)
+                    self._free.pop(qid, None)
+                    self._ready.discard(qid)
+                    self._withdrawn[qid] = query
+                    offer.withdrawn.append(query)
+                if not gone:
+                    return []
             self._inbox.put(offer)  # under the lock: close() puts its stop after it
+        if offer.withdrawn:
+            self._notify()
         return offer.future.result()
+
+    def _replaceable(self) -> list[Query]:
+        """Pending queries nobody holds a lease on or is answering, with no label, not
+        withheld after a restart, in offer order. Under the lock."""
+        now = self.clock()
+        self._reclaim(now)
+        return [self._pending[qid] for qid in self._free
+                if qid not in self._labeled_by and qid not in self._inflight
+                and not self._is_held(qid, now)]
+
+    def replaceable(self) -> list[Query]:
+        """The queries :meth:`replace` may withdraw now, in offer order."""
+        with self._lock:
+            return self._replaceable()
+
+    def replace(self, withdraw: list[str], pairs: list[tuple[Segment, Segment]],
+                disagreement: list[float]) -> tuple[list[Query], list[Query]]:
+        """Withdraw the queries ``withdraw`` names that are still replaceable (nobody has
+        leased or answered them since :meth:`replaceable` listed them) and offer as many of
+        ``pairs`` (best first) in their place, in one transaction; returns ``(withdrawn,
+        offered)``, equally long. Answers to the withdrawn queries are still taken (see the
+        module docstring)."""
+        if len(withdraw) != len(pairs):
+            raise ValueError(f"{len(pairs)} replacements for {len(withdraw)} queries")
+        if not pairs:
+            return [], []
+        scores = [math.nan if math.isnan(d) else float(d) for d in disagreement]
+        with self._lock:
+            known = set(self._stored_segments)
+        segments: dict[str, Segment] = {}
+        for seg in (seg for pair in pairs for seg in pair):
+            if seg.id not in known:
+                segments.setdefault(seg.id, seg)
+        now = time.time()
+        queries = [Query(uuid.uuid4().hex, left.id, right.id, now, score,
+                         left.truth.ret, right.truth.ret, len(left))
+                   for (left, right), score in zip(pairs, scores, strict=True)]
+        offer = _Offer(queries, [_record_of(q) for q in queries],
+                       self.store.encode_segments(segments.values()))
+        offered = self._put_offer(offer, withdraw)
+        return list(offer.withdrawn), offered
 
     def restore(self, queries: list[Query]) -> None:
         """Queue again, under their old ids, queries a previous process offered and nobody
@@ -311,7 +387,13 @@ class QueryQueue:
         with self._lock:
             for item in reversed(opened) if front else opened:
                 query = _query_of(item.query)
-                if query.id in self._pending:
+                if query.id in self._pending or query.id in self._withdrawn:
+                    continue
+                if item.withdrawn:  # not offered again, but an answer is taken
+                    self._withdrawn[query.id] = query
+                    for record in item.labels:
+                        self._labeled_by.setdefault(query.id, set()).add(record.labeler)
+                        self._choices.setdefault(query.id, []).append(record.choice)
                     continue
                 self._add(query)
                 if front:
@@ -329,11 +411,12 @@ class QueryQueue:
             self._notify()
         return restored[::-1] if front else restored
 
-    def offer_position(self) -> tuple[int, int]:
-        """``(offered, seq)``, read together: the queries offered so far and the store seq
-        of the latest one, for a checkpoint (a resume counts the queries stored after it)."""
+    def offer_position(self) -> tuple[int, int, int]:
+        """``(offered, seq, withdrawn)``, read together: the queries offered so far (less
+        those withdrawn), the store seq of the latest one and the queries withdrawn, for a
+        checkpoint (a resume counts the queries stored, and withdrawn, after it)."""
         with self._lock:
-            return self.offered, self._last_seq
+            return self.offered, self._last_seq, self.withdrawn
 
     def set_lease_limit(self, limit: int | None) -> None:
         """Let labelers lease only the first ``limit`` queries offered, counting every query
@@ -460,6 +543,8 @@ class QueryQueue:
         that is not pending and LeasedToOther when someone else holds it."""
         with self._lock:
             self._reclaim(self.clock())
+            if query_id in self._withdrawn:
+                return False  # withdrawn: nobody holds a lease on it
             if query_id not in self._pending:
                 raise QueryNotFound(f"query {query_id!r} is not pending (never offered, or "
                                     "already labeled)")
@@ -583,7 +668,7 @@ class QueryQueue:
 
     def _check(self, sub: _Submission) -> QueueError | None:
         qid = sub.query_id
-        if qid not in self._pending:
+        if qid not in self._pending and qid not in self._withdrawn:
             return QueryNotFound(f"query {qid!r} is not pending")  # refined by the committer
         if self._answered_by(qid, sub.labeler):
             return AlreadyLabeled(f"query {qid!r} is already labeled by {sub.labeler!r}")
@@ -635,7 +720,8 @@ class QueryQueue:
             try:  # offers and labels in one transaction
                 written = self.store.write(
                     segments=[e for offer in offers for e in offer.segments],
-                    queries=[r for offer in offers for r in offer.records], comparisons=items)
+                    queries=[r for offer in offers for r in offer.records], comparisons=items,
+                    withdrawals=[q.id for offer in offers for q in offer.withdrawn])
                 start = 0
                 for offer in offers:
                     stored[id(offer)] = written.queries[start:start + len(offer.records)]
@@ -645,8 +731,9 @@ class QueryQueue:
             except Exception:  # find the bad one(s); the rest still commit
                 for offer in offers:
                     try:
-                        stored[id(offer)] = self.store.write(segments=offer.segments,
-                                                             queries=offer.records).queries
+                        stored[id(offer)] = self.store.write(
+                            segments=offer.segments, queries=offer.records,
+                            withdrawals=[q.id for q in offer.withdrawn]).queries
                     except Exception as e:
                         stored[id(offer)] = e
                 for sub, item in zip(to_insert, items, strict=True):
@@ -675,19 +762,25 @@ class QueryQueue:
     def _finish_offer(self, offer: _Offer, result: list[QueryRecord] | BaseException) -> None:
         """Queue an offer's queries once they are durable (or hand the offerer the error)."""
         if isinstance(result, BaseException):
+            with self._lock:  # not withdrawn after all: on offer again
+                for query in offer.withdrawn:
+                    if self._withdrawn.pop(query.id, None) is not None:
+                        self._add(query)
             offer.future.set_exception(result)
             return
         with self._lock:
             self._stored_segments.update(e.segment.id for e in offer.segments)
             for query in offer.queries:
                 self._add(query)
-            self.offered += len(offer.queries)
+            self.offered += len(offer.queries) - len(offer.withdrawn)
+            self.withdrawn += len(offer.withdrawn)
             self._last_seq = max(self._last_seq, *(r.seq for r in result))
         offer.future.set_result(offer.queries)
 
     def _items(self, subs: list[_Submission]) -> list[dict[str, object]]:
         with self._lock:
-            queries = [self._pending.get(sub.query_id) for sub in subs]
+            queries = [self._pending.get(sub.query_id) or self._withdrawn.get(sub.query_id)
+                       for sub in subs]
         items = []
         for sub, query in zip(subs, queries, strict=True):
             assert query is not None  # accepted queries stay pending until their commit ends
@@ -723,7 +816,8 @@ class QueryQueue:
                         inflight.discard(sub.labeler)
                         if not inflight:
                             del self._inflight[sub.query_id]
-                if created and record is not None and record.query_id in self._pending:
+                if created and record is not None and (record.query_id in self._pending
+                                                       or record.query_id in self._withdrawn):
                     self._count_label(record)
                 elif sub.accepted and sub.query_id in self._pending and \
                         sub.query_id not in self._leases and not self._full(sub.query_id):
@@ -761,7 +855,12 @@ class QueryQueue:
         lease = self._leases.get(qid)
         if lease is not None and lease.labeler == record.labeler:
             del self._leases[qid]
-        if len(labelers) >= self.labels_per_query:
+        if qid in self._withdrawn:
+            if len(labelers) >= self.labels_per_query:
+                del self._withdrawn[qid]
+                self._labeled_by.pop(qid, None)
+                self._choices.pop(qid, None)
+        elif len(labelers) >= self.labels_per_query:
             self._pending.pop(qid, None)
             self._free.pop(qid, None)
             self._leases.pop(qid, None)

@@ -98,6 +98,10 @@ class RunConfig:
     # Queries kept rendered ahead of human labelers, also offered (and rendered) ahead of
     # the label schedule for them, leased once it owes them (see builder.query_reserve).
     render_depth: int = 4
+    # Fresh queries (beyond the paper): after each r̂ update, re-score the queries waiting
+    # unleased and replace those no longer among the most informative by better ones (see
+    # prefdist.runtime.query_source). Needs disagreement selection with an ensemble.
+    fresh_queries: bool = False
     # Ray placement, human feedback: render-worker actors that draw the clips (each with
     # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the
     # local placement: the reward model's process draws them on a thread of its own.
@@ -171,6 +175,16 @@ class RunConfig:
             raise ValueError(f"labels_per_query must be >= 1, got {self.labels_per_query}")
         if self.labels_per_query > 1 and self.feedback != "human":
             raise ValueError("labels_per_query > 1 (overlapping labels) needs --feedback human")
+        if self.fresh_queries and self.feedback == "true-reward":
+            raise ValueError("fresh_queries replaces waiting queries; --feedback true-reward "
+                             "asks none")
+        if self.fresh_queries and (self.selection != "disagreement" or self.members < 2
+                                   or self.ablation in ("random-queries", "no-ensemble")):
+            raise ValueError("fresh_queries ranks waiting queries by ensemble disagreement: it "
+                             "needs selection=disagreement and members >= 2 (not the "
+                             "random-queries or no-ensemble ablation); got selection="
+                             f"{self.selection}, members={self.members}, "
+                             f"ablation={self.ablation}")
         if self.render_depth < 1:
             raise ValueError(f"render_depth must be >= 1, got {self.render_depth}")
         self.clip_dimensions()  # raises on a malformed size

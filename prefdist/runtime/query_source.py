@@ -22,6 +22,19 @@ Every offered query is in the label store (see :mod:`prefdist.queries.queue`), s
 checkpoint keeps only the schedule's position: how many queries were offered and the store
 seq of the latest. A resume counts the queries stored after that seq as offered too, and the
 queue offers again every stored query that is not answered, whenever it was offered.
+
+Fresh queries (``RewardRoleConfig.fresh_queries``, beyond the paper): the queries waiting
+were chosen by the model of their time. At the first request after each new r̂ version, the
+unleased ones (:meth:`QueryQueue.replaceable`: nobody holds, answers or answered them) are
+scored again with the current ensemble, by the disagreement selection uses, and
+``n = len(waiting)`` new candidates are selected as a new batch would be (the best ``n`` of
+``oversample * n`` pairs drawn now). Of the waiting and the new together, the ``n`` with
+the highest disagreement are kept (ties keep a waiting one): each waiting query outside
+them is withdrawn and replaced by a new one inside them (:meth:`QueryQueue.replace`, one
+transaction), whose clips the renderer then draws as for any query offered. A withdrawn
+query is neither leased nor offered again after a restart, but an answer to it is stored
+and trained on. ``offered`` does not change: a replacement takes its query's place in the
+schedule.
 """
 
 from __future__ import annotations
@@ -40,7 +53,7 @@ from prefdist.labels.store import ComparisonRecord, LabelStore
 from prefdist.queries.queue import Query, QueryQueue
 from prefdist.queries.schedule import LabelSchedule
 from prefdist.queries.segments import SegmentBuffer
-from prefdist.queries.selection import select_queries
+from prefdist.queries.selection import disagreement, select_queries
 from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardModel
 
@@ -66,6 +79,9 @@ class RewardRoleConfig:
     # Queries offered (and rendered) ahead of the schedule, leased only once it owes them
     # (see the module docstring), where labels come from outside the process; 0: none.
     reserve: int = 0
+    # Re-score waiting queries after each model update and replace those no longer among
+    # the most informative (see the module docstring); beyond the paper.
+    fresh_queries: bool = False
 
     def __post_init__(self) -> None:
         if self.reserve < 0:
@@ -95,6 +111,7 @@ class QuerySource:
         self.rng = np.random.default_rng(seed)
         self._asked: set[frozenset[str]] = set()
         self.env_steps = 0  # of the latest request_labels: the schedule's position
+        self._scored_version = -1  # the r̂ version the waiting queries were last scored by
         if config.reserve:  # nothing leasable until the schedule (or a resume) says
             self.queue.set_lease_limit(0)
 
@@ -116,6 +133,8 @@ class QuerySource:
         many were offered. ``model()`` holds the reward model still while the candidates
         are scored."""
         self.env_steps = env_steps
+        if self.config.fresh_queries:
+            self.refresh(model)
         due = self.schedule.due(env_steps)
         if self.config.reserve:  # before offering: the due ones are leasable at once
             self.queue.set_lease_limit(due)
@@ -126,12 +145,59 @@ class QuerySource:
             pairs = select_queries(scorer, self.buffer, owed, self.rng,
                                    oversample=self.config.oversample,
                                    method=self.config.selection, exclude=self._asked)
+            self._scored_version = scorer.version
         # One transaction for all of them: the store's writes are on the labels' path too.
         self.queue.offer_many([(self.buffer.get(p.left_id), self.buffer.get(p.right_id))
                                for p in pairs], [p.disagreement for p in pairs])
         for pair in pairs:
             self._asked.add(frozenset((pair.left_id, pair.right_id)))
         return len(pairs)
+
+    def refresh(self, model: Callable[[], AbstractContextManager[RewardModel]]) -> int:
+        """Fresh queries (see the module docstring), once per r̂ version: returns how many
+        waiting queries were replaced. ``model()`` holds the model still while the waiting
+        queries and the candidates are scored (one batched forward pass each); segments
+        are read and queries stored outside it."""
+        waiting = self.queue.replaceable()
+        if not waiting or len(self.buffer) < 2:
+            return 0
+        segments = {sid: self._segment(sid) for q in waiting for sid in (q.left_id, q.right_id)}
+        with model() as scorer:
+            if scorer.version == self._scored_version:
+                return 0
+            self._scored_version = scorer.version
+            if scorer.members < 2 or self.config.selection != "disagreement":
+                return 0  # nothing to rank by
+            lo, la, ro, ra = (np.stack([getattr(segments[getattr(q, side)], part)
+                                        for q in waiting])
+                              for side, part in (("left_id", "obs"), ("left_id", "acts"),
+                                                 ("right_id", "obs"), ("right_id", "acts")))
+            old = disagreement(scorer, lo, la, ro, ra)
+            new = select_queries(scorer, self.buffer, len(waiting), self.rng,
+                                 oversample=self.config.oversample, exclude=self._asked)
+        # The n best of both, ties to the waiting: the i-th best new query replaces the
+        # i-th least informative waiting one while it beats it.
+        worst_first = np.argsort(old, kind="stable")
+        swaps = 0
+        while (swaps < min(len(new), len(waiting))
+               and new[swaps].disagreement > old[worst_first[swaps]]):
+            swaps += 1
+        if not swaps:
+            return 0
+        better = new[:swaps]
+        withdrawn, offered = self.queue.replace(
+            [waiting[i].id for i in worst_first[:swaps]],
+            [(self.buffer.get(p.left_id), self.buffer.get(p.right_id)) for p in better],
+            [p.disagreement for p in better])
+        for query in offered:
+            self._asked.add(frozenset((query.left_id, query.right_id)))
+        return len(withdrawn)
+
+    def _segment(self, segment_id: str) -> Segment:
+        """A waiting query's segment: from the buffer, or the store once evicted."""
+        if segment_id in self.buffer:
+            return self.buffer.get(segment_id)
+        return self.queue.store.get_segment(segment_id)
 
     def recent_steps(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Observations and actions of the buffer's latest ``n`` steps (None when empty)."""
@@ -144,21 +210,25 @@ class QuerySource:
 
     def status(self) -> dict[str, Any]:
         """``queries_pending``: offered and unanswered, ``queries_ahead`` of them offered
-        ahead of the schedule (not leasable yet)."""
+        ahead of the schedule (not leasable yet); with fresh queries, ``queries_replaced``."""
         answered = self.queue.statistics()
         counts = self.queue.counts()
         return {"queries_pending": counts.pending + counts.ahead,
                 "queries_ahead": counts.ahead,
                 "queries_offered": self.queue.offered,
                 "labels_answered": answered.labeled,  # incomparable answers too
-                "labels_per_second": round(answered.labels_per_second, 3)}
+                "labels_per_second": round(answered.labels_per_second, 3),
+                # Fresh queries: waiting queries withdrawn and replaced, in the run so far.
+                **({"queries_replaced": self.queue.withdrawn} if self.config.fresh_queries
+                   else {})}
 
     def state_dict(self) -> dict[str, Any]:
         """The schedule's position (env steps, queries offered, and the store seq of the
         latest), the pairs already asked and the selection RNG. The queries themselves are
         in the store."""
-        offered, seq = self.queue.offer_position()
+        offered, seq, withdrawn = self.queue.offer_position()
         return {"env_steps": self.env_steps, "offered": offered, "queries_seq": seq,
+                "withdrawn": withdrawn,
                 "asked": sorted(sorted(pair) for pair in self._asked),
                 "rng": copy.deepcopy(self.rng.bit_generator.state)}
 
@@ -186,7 +256,10 @@ class QuerySource:
                 loose += 1
             elif record.query_id not in legacy_ids and record.query_id not in stored_ids:
                 unstored.add(record.query_id)
-        self.queue.offered = int(state["offered"]) + len(after) + len(unstored) + loose
+        # Each query withdrawn since the checkpoint had its place taken by one stored since.
+        withdrawn = self.queue.withdrawn - int(state.get("withdrawn", 0))
+        self.queue.offered = (int(state["offered"]) + len(after) + len(unstored) + loose
+                              - withdrawn)
         steps = state.get("env_steps")
         self.env_steps = int(steps) if steps is not None else 0
         if self.config.reserve:

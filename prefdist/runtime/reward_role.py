@@ -259,7 +259,8 @@ class RewardModelRole(RoleIdentity):
         return {"model": fitting["model"], "fitter": fitting["fitter"],
                 "label_seqs": fitting["label_seqs"], "env_steps": queries["env_steps"],
                 "offered": queries["offered"],
-                "queries_seq": queries["queries_seq"], "asked": queries["asked"],
+                "queries_seq": queries["queries_seq"], "withdrawn": queries["withdrawn"],
+                "asked": queries["asked"],
                 "rng": queries["rng"],
                 "oracle_rng": self.oracle.oracle.rng_state() if self.oracle else None,
                 "last_fit": fitting["last_fit"]}
