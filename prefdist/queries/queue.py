@@ -330,6 +330,11 @@ class QueryQueue:
         with self._lock:
             return self._replaceable()
 
+    def withdrawn_ids(self) -> set[str]:
+        """The withdrawn queries still short of labels (answers to them are taken)."""
+        with self._lock:
+            return set(self._withdrawn)
+
     def replace(self, withdraw: list[str], pairs: list[tuple[Segment, Segment]],
                 disagreement: list[float]) -> tuple[list[Query], list[Query]]:
         """Withdraw the queries ``withdraw`` names that are still replaceable (nobody has

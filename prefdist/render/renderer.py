@@ -234,10 +234,14 @@ class ClipRenderer:
         """Tell the clip store which clips are needed, and which queries were answered."""
         live = {q.id for q in pending}
         needed = {key for q in pending for key in self._keys(q.left_id, q.right_id)}
+        withdrawn = self.queue.withdrawn_ids()
         with self._lock:
-            # A query leaves the queue's pending set only when it has all its labels.
+            # A query leaves the queue's pending set when it has all its labels, or is
+            # withdrawn (replaced by a fresh query): its clips are not a labeled one's.
             done = [qid for qid in self._ready if qid not in live]
-            labeled = {sid for qid in done for sid in self._ready.pop(qid)} - needed
+            clips = {qid: self._ready.pop(qid) for qid in done}
+            labeled = {sid for qid, sids in clips.items() if qid not in withdrawn
+                       for sid in sids} - needed
             for qid in [q for q in self._attempts if q not in live]:
                 del self._attempts[qid]
             self._skipped &= live
