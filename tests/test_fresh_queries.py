@@ -216,3 +216,34 @@ def test_a_query_leased_meanwhile_is_not_withdrawn(tmp_path: Path) -> None:
                 store.write(withdrawals=["nope"])
         finally:
             queue.close()
+
+
+def test_the_oracle_lag_lets_queries_wait_for_env_steps(tmp_path: Path) -> None:
+    """What fresh queries need to act on with the synthetic oracle: its answers lag behind
+    by env steps (the initial queries, which RL waits for, are answered at once)."""
+    from prefdist.labels.oracle import SyntheticOracle
+    from prefdist.runtime.reward_role import OracleLabeler
+
+    with LabelStore(tmp_path / "l.sqlite") as store:
+        queue = QueryQueue(store)
+        try:
+            oracle = OracleLabeler(queue, SyntheticOracle(seed=0), store, lag=100)
+            pairs = [(_segment(2 * i), _segment(2 * i + 1)) for i in range(5)]
+            queue.offer_many(pairs[:2])
+            assert oracle.drain(0) == 2  # before RL: at once
+            queue.offer_many(pairs[2:4])
+            assert oracle.drain(10) == 0 and oracle.drain(60) == 0
+            queue.offer_many(pairs[4:])
+            assert oracle.drain(109) == 0
+            assert oracle.drain(110) == 2  # waited 100 steps; the one seen at 109 has not
+            assert queue.pending() == 1 and queue.leases_by_labeler() == {}
+            assert oracle.drain(208) == 0
+            assert oracle.drain(209) == 1 and queue.pending() == 0
+            assert OracleLabeler(queue, SyntheticOracle(seed=0), store).drain(5) == 0
+        finally:
+            queue.close()
+    assert override(RunConfig(), ["oracle_lag=5000"]).oracle_lag == 5000
+    with pytest.raises(ValueError, match="needs --feedback oracle"):
+        RunConfig(oracle_lag=10, feedback="human")
+    with pytest.raises(ValueError, match="oracle_lag must be >= 0"):
+        RunConfig(oracle_lag=-1)

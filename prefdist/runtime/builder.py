@@ -242,7 +242,8 @@ def build_reward_role(config: RunConfig, task: TaskSpec, spec: RewardNetSpec,
         buffer_capacity=task.buffer_capacity, norm_steps=task.norm_steps,
         selection=config.selection, lease_seconds=config.lease_seconds,
         labels_per_query=config.labels_per_query, device=devices.reward, amp=config.amp,
-        reserve=query_reserve(config), fresh_queries=config.fresh_queries)
+        reserve=query_reserve(config), fresh_queries=config.fresh_queries,
+        oracle_lag=config.oracle_lag)
     oracle = SyntheticOracle(seed=config.seed) if config.feedback == "oracle" else None
     init_labels = str(init.labels) if init is not None and init.labels else None
     reward = placement.spawn(Kind.REWARD_MODEL, RewardModelRole, spec, role_config, schedule,

@@ -102,6 +102,9 @@ class RunConfig:
     # unleased and replace those no longer among the most informative by better ones (see
     # prefdist.runtime.query_source). Needs disagreement selection with an ensemble.
     fresh_queries: bool = False
+    # The in-process oracle answers a query offered during RL only once it has waited this
+    # many env steps, as people's answers lag behind (what fresh_queries acts on); 0: at once.
+    oracle_lag: int = 0
     # Ray placement, human feedback: render-worker actors that draw the clips (each with
     # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the
     # local placement: the reward model's process draws them on a thread of its own.
@@ -185,6 +188,11 @@ class RunConfig:
                              "random-queries or no-ensemble ablation); got selection="
                              f"{self.selection}, members={self.members}, "
                              f"ablation={self.ablation}")
+        if self.oracle_lag < 0:
+            raise ValueError(f"oracle_lag must be >= 0 env steps, got {self.oracle_lag}")
+        if self.oracle_lag and self.feedback != "oracle":
+            raise ValueError("oracle_lag delays the in-process oracle's answers: it needs "
+                             f"--feedback oracle, got {self.feedback}")
         if self.render_depth < 1:
             raise ValueError(f"render_depth must be >= 1, got {self.render_depth}")
         self.clip_dimensions()  # raises on a malformed size

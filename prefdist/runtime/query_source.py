@@ -82,10 +82,15 @@ class RewardRoleConfig:
     # Re-score waiting queries after each model update and replace those no longer among
     # the most informative (see the module docstring); beyond the paper.
     fresh_queries: bool = False
+    # Env steps the in-process oracle lets a query wait before answering it (see
+    # prefdist.runtime.reward_role.OracleLabeler); 0: at once.
+    oracle_lag: int = 0
 
     def __post_init__(self) -> None:
         if self.reserve < 0:
             raise ValueError(f"reserve must be >= 0, got {self.reserve}")
+        if self.oracle_lag < 0:
+            raise ValueError(f"oracle_lag must be >= 0, got {self.oracle_lag}")
 
 
 class QuerySource:

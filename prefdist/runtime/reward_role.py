@@ -95,7 +95,8 @@ class RewardModelRole(RoleIdentity):
                                    on_label=self.fitting.on_label,
                                    hold_restored=oracle is None)
         self.queries.count_imported(imported)
-        self.oracle = OracleLabeler(self.queries.queue, oracle, self.store) if oracle else None
+        self.oracle = (OracleLabeler(self.queries.queue, oracle, self.store,
+                                     lag=config.oracle_lag) if oracle else None)
         self.serving: Serving | None = None
 
     def _recent_steps(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -178,7 +179,7 @@ class RewardModelRole(RoleIdentity):
         self.add_segments(segments)
         self.request_labels(env_steps)
         if self.oracle is not None:
-            self.oracle.drain()
+            self.oracle.drain(env_steps)
         while await_labels and self.queue.counts().pending:  # answered by labelers elsewhere
             time.sleep(0.01)
         with _torch_threads(len(os.sched_getaffinity(0)) if all_cores else None):
@@ -282,18 +283,40 @@ class RewardModelRole(RoleIdentity):
 
 
 class OracleLabeler:
-    """The in-process synthetic oracle: leases from the same queue a gRPC client would."""
+    """The in-process synthetic oracle: leases from the same queue a gRPC client would.
+
+    ``lag``: a query offered during RL is answered only once it has waited ``lag`` env
+    steps (a labeler's delay, counted in RL progress so that a seeded run stays
+    reproducible), so that queries wait in the queue as they do for people; the initial
+    queries, which RL waits for, are answered at once. Their wait restarts on a resume."""
 
     def __init__(self, queue: QueryQueue, oracle: SyntheticOracle, store: LabelStore,
-                 labeler: str = "oracle") -> None:
+                 labeler: str = "oracle", lag: int = 0) -> None:
         self.queue, self.oracle, self.store, self.labeler = queue, oracle, store, labeler
+        self.lag = lag
+        self._seen: dict[str, int] = {}  # query id -> env steps when first seen pending
 
-    def drain(self) -> int:
-        """Answer every pending query; returns how many were answered. All the answers are
-        submitted before any is awaited, so they share one group commit."""
+    def _due(self, query_id: str, env_steps: int) -> bool:
+        if self.lag == 0 or env_steps == 0:
+            return True
+        return env_steps - self._seen.get(query_id, env_steps) >= self.lag
+
+    def drain(self, env_steps: int = 0) -> int:
+        """Answer every pending query that is due (all of them without a ``lag``); returns
+        how many were answered. All the answers are submitted before any is awaited, so
+        they share one group commit."""
+        if self.lag:
+            pending = self.queue.pending_queries()
+            live = {q.id for q in pending}
+            self._seen = {qid: step for qid, step in self._seen.items() if qid in live}
+            for q in pending:
+                self._seen.setdefault(q.id, env_steps)
         futures = []
         while (lease := self.queue.lease(self.labeler)) is not None:
             query = lease.query
+            if not self._due(query.id, env_steps):  # the oldest is not due: none is
+                self.queue.release(query.id, self.labeler)
+                break
             left = self.store.get_segment(query.left_id)
             right = self.store.get_segment(query.right_id)
             choice = self.oracle.label(left, right)
