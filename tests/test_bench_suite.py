@@ -48,6 +48,9 @@ def test_plan_runs_shared_runs_once_and_filters() -> None:
     assert {r.sets for r in fresh} == {(), (suite.FRESH_SET,)}
     with pytest.raises(ValueError, match="neither a section"):
         suite.select(entries, ["humanoid"])
+    assert suite._task_steps(["reacher=50000"]) == {"reacher": 50000}
+    with pytest.raises(ValueError, match="TASK=STEPS"):
+        suite._task_steps(["reacher:50000"])
     ablated = next(r for r in runs if r.variant == "pref700-target")
     assert ablated.command().endswith("--labels 700 --set ablation=target")
 
@@ -178,6 +181,7 @@ def test_report_tables_not_run_marks_and_kept_notes(tmp_path: Path) -> None:
     fake_results(out, entries, {
         "hopper-pref700": 500.0, "hopper-true": 1000.0,  # ratio (500.5-0)/(1000.5-0) < 0.9
         "swimmer-pref700": 95.0, "swimmer-true": 100.0,
+        "walker2d-pref700": 4.5, "walker2d-true": -5.5,  # true reward below random
         "reacher-pref700": -10.0, "reacher-true": -5.0, "reacher-pref350": -20.0,
         "reacher-pref700-no-ensemble": -30.0, "reacher-pref700-fresh": -8.0})
     randoms = {t: 0.0 for t in suite.TASKS} | {"reacher": -45.0}
@@ -189,6 +193,7 @@ def test_report_tables_not_run_marks_and_kept_notes(tmp_path: Path) -> None:
     assert "| hopper | 500.5 | 1000.5 | 0.0 | 0.500 | 0.500 | 1,000 | 2 |" in text
     assert "| swimmer | 95.5 | 100.5 | 0.0 | 0.950 |" in text
     assert "| ant | not run | not run | 0.0 | not run |" in text
+    assert "| walker2d | 5.0 | -5.0 | 0.0 | -1.000† | -0.818† |" in text
     # reacher: (-9.5 + 45) / (-4.5 + 45) = 0.877 in the tasks table, and the label counts'
     # 350 and 700 columns, 1,400 not run.
     assert "| reacher | -9.5 | -4.5 | -45.0 | 0.877 |" in text
@@ -198,7 +203,7 @@ def test_report_tables_not_run_marks_and_kept_notes(tmp_path: Path) -> None:
     assert "| half-cheetah | 350 | not run | not run | not run |" in text
     assert rows["half-cheetah"]  # rows for the tasks with no results too
     assert "### hopper" in text and "### reacher" in text and "### swimmer" not in text
-    assert text.count(suite.NOTE_PLACEHOLDER) == 2
+    assert text.count(suite.NOTE_PLACEHOLDER) == 3  # hopper, walker2d, reacher
     # Hand-written notes survive a regeneration, also once their task is no longer below 0.9.
     report.write_text(text.replace(
         "<!-- notes:hopper -->\n" + suite.NOTE_PLACEHOLDER,
@@ -216,7 +221,9 @@ def test_report_tables_not_run_marks_and_kept_notes(tmp_path: Path) -> None:
     assert "## Earlier notes" in third and "Hopper falls; see the curves." in third
 
 
-def test_main_runs_reports_with_curves_and_resumes(tmp_path: Path) -> None:
+def test_main_runs_reports_with_curves_and_resumes(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(suite, "RANDOM_CURVE_STEPS", 0)  # no MuJoCo stepping here
     out, report = tmp_path / "out", tmp_path / "docs" / "reproduction.md"
     out.mkdir()
     (out / "random_returns.json").write_text(json.dumps({t: -1.0 for t in suite.TASKS}))

@@ -51,7 +51,8 @@ run: the paper's text gives no MuJoCo step count (its figures' axes are not in t
 and 2·10⁶ is the time scale of its MuJoCo label schedule, 2·10⁶ / (T + 2·10⁶); give
 ``--steps`` or ``--task-steps`` beside it for another budget.
 
-The last line printed is ``key=value`` pairs: runs done, skipped, failed, left (not
+``--list`` prints the plan (``done`` / ``todo`` per run) without running anything. The last
+line printed is ``key=value`` pairs: runs done, skipped, failed, left (not
 started, when stopped), wall seconds.
 """
 
@@ -91,6 +92,7 @@ PAPER_SEEDS = 5
 EVAL_EPISODES = 10
 EVAL_SEED = 10_000
 RATIO_NOTE_BELOW = 0.9
+RANDOM_CURVE_STEPS = 16_000  # the random policy's reward per step drawn in each figure
 SUITE_FILE = "suite.json"  # in each run directory: the settings it was started with
 
 
@@ -455,6 +457,13 @@ def ratio(pref: float, true: float, random: float) -> float:
     return (pref - random) / (true - random) if true != random else math.nan
 
 
+def _ratio(pref: float, true: float, random: float) -> str:
+    """The ratio, marked † where the true-reward run did not beat the random policy (the
+    ratio then says nothing: the budget is too small for the task)."""
+    q = ratio(pref, true, random)
+    return _fmt(q, 3) + ("†" if true <= random else "")
+
+
 def _fmt(x: float | None, digits: int = 1) -> str:
     return "not run" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
@@ -496,6 +505,24 @@ def render_report(data: ReportInput, notes: dict[str, str],
         "(`random_policy_return`, 10 episodes); ratio = (pref − random) / (true − random).",
         "",
         _notes_block("intro", notes, ""),
+        "## How to run",
+        "",
+        "```sh",
+        "# this machine: every section, 2 seeds (results in runs/suite/results, resumable:",
+        "# rerun the same command after an interruption; --only SECTION|TASK for a part)",
+        f"{data.suite_command}",
+        "# the report alone, from the results there are",
+        f"{data.suite_command} --report",
+        f"# a Ray cluster at the paper's scale ({PAPER_SEEDS} seeds, {PAPER_STEPS:,} steps "
+        "per run), 32 runs at a time",
+        "RAY_ADDRESS=HEAD:6379 python tools/bench/suite.py --paper --placement ray --jobs 32",
+        "```",
+        "",
+        "The paper's text gives no MuJoCo step count; `--paper` takes 2·10⁶, the time scale "
+        "of its label schedule 2·10⁶ / (T + 2·10⁶). The fresh-queries runs pass "
+        f"`--set {FRESH_SET}`: a prefdist without that setting fails them, and they stay "
+        "\"not run\".",
+        "",
         "## The eight robotics tasks at 700 labels",
         "",
         "| task | preference return | true-reward return | random return | ratio | eval ratio "
@@ -509,21 +536,26 @@ def render_report(data: ReportInput, notes: dict[str, str],
             continue
         pref, true = gather(v[f"pref{BASE_LABELS}"], r), gather(v["true"], r)
         base = rnd.get(task)
-        cmd = f"`{data.suite_command.split(' --only')[0]} --only tasks --only {task}`"
+        cmd = f"`{data.suite_command} --only tasks --only {task}`"
         if pref and true and base is not None:
-            q, qe = ratio(pref.train, true.train, base), ratio(pref.eval, true.eval, base)
+            q = ratio(pref.train, true.train, base)
             if math.isfinite(q) and q < RATIO_NOTE_BELOW:
                 below.append(task)
             seeds = f"{min(pref.seeds, true.seeds)}"
-            lines.append(f"| {task} | {pref.show()} | {true.show()} | {base:.1f} | {q:.3f} | "
-                         f"{qe:.3f} | {steps[task]:,} | {seeds} | {cmd} |")
+            lines.append(f"| {task} | {pref.show()} | {true.show()} | {base:.1f} | "
+                         f"{_ratio(pref.train, true.train, base)} | "
+                         f"{_ratio(pref.eval, true.eval, base)} | {steps[task]:,} | {seeds} | "
+                         f"{cmd} |")
         else:
             lines.append(f"| {task} | {pref.show() if pref else 'not run'} | "
                          f"{true.show() if true else 'not run'} | {_fmt(base)} | not run | "
                          f"not run | {steps[task]:,} | {data.seeds} | {cmd} |")
     lines += ["", "Each row is `prefdist train TASK --labels 700` (synthetic oracle) and "
-              "`prefdist train TASK --feedback true-reward` at the steps shown, seeds 0 to "
-              f"{data.seeds - 1}; every run's own command is in its result file.", ""]
+              "`prefdist train TASK --feedback true-reward` at the steps shown, "
+              + (f"seeds 0 to {data.seeds - 1}" if data.seeds > 1 else "seed 0")
+              + "; every run's own command is in its result file. † the true-reward run "
+              "did not beat the random policy, so the ratio says nothing (too few steps).",
+              ""]
     lines += [f"![{t}]({figures[f'tasks-{t}']})" for t in TASKS if f"tasks-{t}" in figures]
     lines += ["", "## Label counts (Figure 2: 350, 700 and 1,400 labels)", "",
               "| task | " + " | ".join(f"{n:,} labels" for n in LABEL_COUNTS)
@@ -585,7 +617,7 @@ def _with_ratio(cell: Cell | None, true: Cell | None, base: float | None) -> str
         return "not run"
     if true is None or base is None:
         return cell.show()
-    return f"{cell.show()} ({ratio(cell.train, true.train, base):.3f})"
+    return f"{cell.show()} ({_ratio(cell.train, true.train, base)})"
 
 
 def draw_figures(data: ReportInput, out: Path, fig_dir: Path, report_dir: Path
@@ -609,7 +641,8 @@ def draw_figures(data: ReportInput, out: Path, fig_dir: Path, report_dir: Path
             continue
         window = max(1.0, min(40_000.0, specs[0].steps / 10))
         try:
-            path = write_comparison(dirs, fig_dir / group, window_steps=window)
+            path = write_comparison(dirs, fig_dir / group, window_steps=window,
+                                    random_steps=RANDOM_CURVE_STEPS)
         except (FileNotFoundError, ValueError) as e:
             print(f"suite: no figure for {group}: {e}", file=sys.stderr)
             continue
