@@ -32,11 +32,12 @@ def test_plan_runs_shared_runs_once_and_filters() -> None:
     entries = plan(seeds=2, half_cheetah=5000)
     runs = suite.unique_runs(entries)
     # Per seed: 8 tasks x (700 labels, true reward), and on the two tasks 350 and 1,400
-    # labels, six ablations and two fresh-queries runs: 16 + 2 x (2 + 6 + 2) = 36.
-    assert len(runs) == 72
-    assert len({r.key for r in runs}) == 72
+    # labels, six ablations and four fresh-queries runs (on and off at 350 and 700 labels,
+    # with the oracle's lag): 16 + 2 x (2 + 6 + 4) = 40.
+    assert len(runs) == 80
+    assert len({r.key for r in runs}) == 80
     shared = [e.section for e in entries if e.spec.key == "half-cheetah-pref700-s0"]
-    assert shared == ["tasks", "labels", "ablations", "fresh"]
+    assert shared == ["tasks", "labels", "ablations"]
     assert {r.steps for r in runs if r.task == "half-cheetah"} == {5000}
     assert {r.steps for r in runs if r.task != "half-cheetah"} == {1000}
     reacher_ablations = suite.unique_runs(suite.select(entries, ["ablations", "reacher"]))
@@ -45,7 +46,10 @@ def test_plan_runs_shared_runs_once_and_filters() -> None:
     assert {r.seed for r in reacher_ablations} == {0, 1}
     assert {e.spec.task for e in suite.select(entries, ["swimmer", "ant"])} == {"swimmer", "ant"}
     fresh = suite.unique_runs(suite.select(entries, ["fresh"]))
-    assert {r.sets for r in fresh} == {(), (suite.FRESH_SET,)}
+    assert {r.sets for r in fresh if r.task == "reacher"} == {
+        ("oracle_lag=50",), ("oracle_lag=50", suite.FRESH_SET)}  # 5% of 1,000 steps
+    assert {r.variant for r in fresh} == {"pref350-lag", "pref350-lag-fresh", "pref700-lag",
+                                          "pref700-lag-fresh"}
     with pytest.raises(ValueError, match="neither a section"):
         suite.select(entries, ["humanoid"])
     assert suite._task_steps(["reacher=50000"]) == {"reacher": 50000}
@@ -183,7 +187,8 @@ def test_report_tables_not_run_marks_and_kept_notes(tmp_path: Path) -> None:
         "swimmer-pref700": 95.0, "swimmer-true": 100.0,
         "walker2d-pref700": 4.5, "walker2d-true": -5.5,  # true reward below random
         "reacher-pref700": -10.0, "reacher-true": -5.0, "reacher-pref350": -20.0,
-        "reacher-pref700-no-ensemble": -30.0, "reacher-pref700-fresh": -8.0})
+        "reacher-pref700-no-ensemble": -30.0, "reacher-pref700-lag": -9.0,
+        "reacher-pref700-lag-fresh": -8.0})
     randoms = {t: 0.0 for t in suite.TASKS} | {"reacher": -45.0}
     suite.write_report(entries, out, report, 2, "python tools/bench/suite.py --steps 1000",
                        figures=False, randoms=randoms)
@@ -199,7 +204,7 @@ def test_report_tables_not_run_marks_and_kept_notes(tmp_path: Path) -> None:
     assert "| reacher | -9.5 | -4.5 | -45.0 | 0.877 |" in text
     assert "| reacher | -19.5 (0.630) | -9.5 (0.877) | not run | -4.5 | -45.0 |" in text
     assert "| reacher | -9.5 (0.877) | not run | -29.5 (0.383) | not run |" in text
-    assert "| reacher | 700 | -9.5 | -7.5 | 2.0 |" in text
+    assert "| reacher | 700 | -8.5 | -7.5 | 1.0 |" in text
     assert "| half-cheetah | 350 | not run | not run | not run |" in text
     assert rows["half-cheetah"]  # rows for the tasks with no results too
     assert "### hopper" in text and "### reacher" in text and "### swimmer" not in text

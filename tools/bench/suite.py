@@ -92,6 +92,10 @@ LABEL_COUNTS = (350, 700, 1400)
 FRESH_LABELS = (350, 700)
 BASE_LABELS = 700
 FRESH_SET = "fresh_queries=true"
+# The fresh-queries section's in-process oracle answers each query once it has waited this
+# fraction of the run's steps (both arms): queries wait, as they do for people, which is
+# what fresh queries acts on (without a lag the oracle answers each as it is offered).
+FRESH_LAG_FRACTION = 0.05
 DEFAULT_STEPS = 100_000
 PAPER_STEPS = 2_000_000
 PAPER_SEEDS = 5
@@ -125,6 +129,8 @@ class RunSpec:
                 parts.append(value)
             elif kv == FRESH_SET:
                 parts.append("fresh")
+            elif key == "oracle_lag":
+                parts.append("lag")
             else:
                 parts.append(re.sub(r"[^A-Za-z0-9.]+", "_", kv))
         return "-".join(parts)
@@ -185,10 +191,16 @@ def build_plan(steps_for: Callable[[str], int], seeds: int) -> list[Entry]:
             add("ablations", task, BASE_LABELS, (f"ablation={ablation}",))
         true("ablations", task)
     for task in SECOND_TASKS:
+        lag = f"oracle_lag={fresh_lag(steps_for(task))}"
         for labels in FRESH_LABELS:
-            add("fresh", task, labels)
-            add("fresh", task, labels, (FRESH_SET,))
+            add("fresh", task, labels, (lag,))
+            add("fresh", task, labels, (lag, FRESH_SET))
     return entries
+
+
+def fresh_lag(steps: int) -> int:
+    """The fresh-queries section's oracle lag, in env steps, for a run of ``steps``."""
+    return max(1, int(steps * FRESH_LAG_FRACTION))
 
 
 def select(entries: Iterable[Entry], only: Sequence[str]) -> list[Entry]:
@@ -527,8 +539,7 @@ def render_report(data: ReportInput, notes: dict[str, str],
         "",
         "The paper's text gives no MuJoCo step count; `--paper` takes 2·10⁶, the time scale "
         "of its label schedule 2·10⁶ / (T + 2·10⁶). The fresh-queries runs pass "
-        f"`--set {FRESH_SET}`: a prefdist without that setting fails them, and they stay "
-        "\"not run\".",
+        f"`--set oracle_lag=N` (and `--set {FRESH_SET}` in one arm).",
         "",
         "## The eight robotics tasks at 700 labels",
         "",
@@ -596,13 +607,17 @@ def render_report(data: ReportInput, notes: dict[str, str],
               if f"ablations-{t}" in figures]
     lines += ["", "## Fresh queries (beyond the paper)", "",
               "Queries waiting in the queue re-scored with each new ensemble "
-              f"(`--set {FRESH_SET}`) against the plain method.", "",
+              f"(`--set {FRESH_SET}`) against the plain method. In both arms the "
+              "in-process oracle answers a query only once it has waited "
+              f"{FRESH_LAG_FRACTION:.0%} of the run's steps (`--set oracle_lag=N`), as "
+              "people's answers lag behind; without a lag nothing waits and the switch "
+              "has nothing to act on.", "",
               "| task | labels | fresh queries off | fresh queries on | on − off |",
               "|---|---:|---:|---:|---:|"]
     for task in SECOND_TASKS:
         v = _variants(data.entries, "fresh", task)
         for n in FRESH_LABELS:
-            off, on = gather(v[f"pref{n}"], r), gather(v[f"pref{n}-fresh"], r)
+            off, on = gather(v[f"pref{n}-lag"], r), gather(v[f"pref{n}-lag-fresh"], r)
             diff = _fmt(on.train - off.train) if on and off else "not run"
             lines.append(f"| {task} | {n:,} | {off.show() if off else 'not run'} | "
                          f"{on.show() if on else 'not run'} | {diff} |")
