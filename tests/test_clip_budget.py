@@ -99,16 +99,19 @@ def test_the_fitter_waits_while_clips_are_owed_but_not_for_ever(
                               norm_steps=0)
     rounds: list[float] = []
 
-    def fit_round(epochs: float = 1.0) -> None:  # no labels: the loop polls every 50 ms
+    def fit_round(epochs: float = 1.0, minibatches: int | None = None) -> None:
+        # no labels fitted: the loop polls every 50 ms
         rounds.append(time.monotonic())
 
     fitter.fit_round = fit_round  # type: ignore[method-assign]
+    fitter._trainable = lambda: 1  # type: ignore[method-assign]  # as if there were labels
     owed = threading.Event()
     fitter.yield_while(owed.is_set)
     try:
         owed.set()
         began = time.monotonic()
-        fitter.start()
+        fitter.start(1.0)
+        fitter.progress(FitConfig().batch_size)  # a round's credit, never spent by the stub
         time.sleep(1.0)
         # While clips are owed a round starts only once each MAX_YIELD_SECONDS.
         assert rounds and rounds[0] - began >= 0.39

@@ -103,11 +103,10 @@ class TaskSpec:
     # The reward-model role's per-domain constants: segments kept for query selection, steps
     # r̂'s normalisation is refreshed on after each fit round, the label schedule of Appendix
     # A ("mujoco": a fraction up front, then ∝ 2e6/(T+2e6); "atari": 500 up front, then
-    # ∝ 5e6/(T+5e6) frames) and the share of wall time the fitter may take on a CPU.
+    # ∝ 5e6/(T+5e6) frames).
     buffer_capacity: int = 2000
     norm_steps: int = 20_000
     label_schedule: str = "mujoco"
-    fit_duty_cycle: float = 0.5
 
     def __post_init__(self) -> None:
         # Own copies, so a caller mutating its dict cannot change a frozen spec (plain dicts
@@ -153,8 +152,6 @@ class TaskSpec:
             problems.append(f"buffer_capacity must be >= 2, got {self.buffer_capacity}")
         if self.norm_steps < 1:
             problems.append(f"norm_steps must be >= 1, got {self.norm_steps}")
-        if not 0 < self.fit_duty_cycle <= 1:
-            problems.append(f"fit_duty_cycle must be in (0, 1], got {self.fit_duty_cycle}")
         if self.oracle not in BASE_ORACLE_REWARDS:
             known = sorted(BASE_ORACLE_REWARDS)
             problems.append(f"oracle must be one of {known}, got {self.oracle!r}")
@@ -391,10 +388,6 @@ def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
         # CNN forward passes are costly, and 2,000 stacks already pin a mean and std well.
         norm_steps=2000,
         label_schedule="atari",
-        # Fit rounds of the CNN on CPU are heavy enough that at half they take the env
-        # stepping's core (tools/bench/atari.py: 0.59 of the true-reward steps/s at half,
-        # 0.86 at a quarter, on 2 cores).
-        fit_duty_cycle=0.25,
     )
 
 

@@ -397,9 +397,10 @@ class RewardFitter:
         return loss, correct
 
     # -- training -----------------------------------------------------------------------------
-    def train(self, epochs: float = 1.0) -> FitStats:
+    def train(self, epochs: float = 1.0, minibatches: int | None = None) -> FitStats:
         """Train every member for ``epochs`` passes over its bootstrap sample of the current
-        (capped) data, then adapt the L2 coefficients from training vs validation loss."""
+        (capped) data, or for ``minibatches`` minibatches of ``batch_size`` comparisons
+        where given, then adapt the L2 coefficients from training vs validation loss."""
 
         active = self.data.active(self.config.max_labels)
         if len(active) == 0:
@@ -413,7 +414,8 @@ class RewardFitter:
         empty = weights.sum(dim=1) == 0
         weights[empty] = 1.0  # a member whose sample is empty trains on all (tiny data only)
         bs = self.config.batch_size
-        steps = max(1, math.ceil(epochs * len(active) / bs))
+        steps = max(1, minibatches if minibatches is not None
+                    else math.ceil(epochs * len(active) / bs))
         l2 = to_device(torch.as_tensor(self.l2, dtype=torch.float32), self.model.device)
         self.model.nets.train()
         for _ in range(steps):

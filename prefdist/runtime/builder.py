@@ -147,12 +147,6 @@ def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
     return schedule
 
 
-def fit_duty_cycle(task: TaskSpec, reward_device: str = "cpu") -> float:
-    """The share of wall time the continuous fitter may fit: the task's, or half where a
-    GPU does the fitting's work (``reward_device``, as the placement put it)."""
-    return 0.5 if reward_device.startswith("cuda") else task.fit_duty_cycle
-
-
 @dataclass
 class Roles:
     """The handles of one run's roles."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
@@ -38,9 +39,12 @@ class RunConfig:
     pretrain_epochs: int = 0  # 0: the task's (the paper's 50 MuJoCo... 200 Atari)
     fit_epochs_per_round: float = 1.0
     # 0: fit continuously on the reward model's own thread (the paper's asynchronous
-    # processes). N > 0: instead run N fit rounds after each policy update, which makes a
-    # seeded run exactly reproducible and independent of machine load.
+    # processes), fit_ratio comparisons (per ensemble member) per RL env step: the paper's
+    # "1 label per 10 RL timesteps" (Appendix A.2). N > 0: instead run N fit rounds after
+    # each policy update, which makes a seeded run exactly reproducible and independent of
+    # machine load.
     fit_rounds_per_update: int = 0
+    fit_ratio: float = 0.1
     selection: str = "disagreement"
     members: int = 3
     # One of the paper's ablations (ABLATIONS; "none": the full method). The builder turns
@@ -160,6 +164,9 @@ class RunConfig:
         if not 0 <= self.worker_gpus <= 1:
             raise ValueError(f"worker_gpus is a share of one GPU per env worker, from 0 to 1; "
                              f"got {self.worker_gpus}")
+        if not (math.isfinite(self.fit_ratio) and self.fit_ratio > 0):
+            raise ValueError(f"fit_ratio is comparisons fitted per RL env step (the paper's "
+                             f"0.1), a finite number > 0; got {self.fit_ratio}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if self.labels < 2 and self.feedback != "true-reward":
@@ -260,20 +267,29 @@ def override(config: RunConfig, pairs: list[str]) -> RunConfig:
 # Settings renamed since run directories were first written (old name: new name), so that
 # their config.json and checkpoint still resume.
 RENAMED_SETTINGS = {"keep_labelled_clips": "keep_labeled_clips"}
+# Task settings since removed, dropped from stored overrides: fit_duty_cycle (the fitter's
+# share of wall time) gave way to fit_ratio, fitting paced by RL's env steps.
+REMOVED_TASK_SETTINGS = ("fit_duty_cycle",)
 
 
 def upgrade_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """``settings`` (a stored ``asdict(RunConfig)``) under the current names, with the
     defaults of settings added since it was stored."""
     defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
-    return {**defaults, **{RENAMED_SETTINGS.get(k, k): v for k, v in settings.items()}}
+    upgraded = {**defaults, **{RENAMED_SETTINGS.get(k, k): v for k, v in settings.items()}}
+    overrides = upgraded.get("task_overrides")
+    if isinstance(overrides, dict) and any(k in REMOVED_TASK_SETTINGS for k in overrides):
+        upgraded["task_overrides"] = {k: v for k, v in overrides.items()
+                                      if k not in REMOVED_TASK_SETTINGS}
+    return upgraded
 
 
 # Settings a resume may change: how long, how many labels, and where and how the work runs
 # (devices included: a run started on a GPU resumes on a CPU-only machine and the reverse).
 # The others fix what the checkpointed state means (task, seed, nets, selection, ...).
 RESUME_SETTINGS = ("steps", "labels", "pretrain_epochs", "checkpoint_every",
-                   "fit_rounds_per_update", "fit_epochs_per_round", "placement", "address",
+                   "fit_rounds_per_update", "fit_epochs_per_round", "fit_ratio", "placement",
+                   "address",
                    "workers", "worker_cpus", "learner_device", "reward_device",
                    "worker_device", "role_gpus", "worker_gpus", "amp",
                    "listen", "tokens_file", "tls_cert", "tls_key", "insecure", "reflection",

@@ -4,7 +4,11 @@ Labels arrive on the label queue's writer thread and are only queued here (their
 waits for its acknowledgement); each fit round takes them in, trains the ensemble, renormalises
 r̂ on recent steps and takes a new snapshot of the weights, which env workers read at once
 (even while the next round runs) and listeners (the RewardModelService) are handed.
-:meth:`ContinuousFitter.start` fits round after round on a thread of its own.
+:meth:`ContinuousFitter.start` fits on a thread of its own, paced by RL's progress (the paper,
+Appendix A.2: "trained asynchronously from the RL agent, [...] typically processes 1 label per
+10 RL timesteps"): each env step reported (:meth:`ContinuousFitter.progress`) grants
+``fit_ratio`` comparisons of credit, which rounds spend; with none the thread waits. Fitting thus
+keeps pace with RL whatever the machine's load, and a slower RL fits less, not the reverse.
 """
 
 from __future__ import annotations
@@ -26,6 +30,13 @@ from prefdist.reward.model import RewardModel
 
 # The continuous fitter's rounds aim at this length (see ContinuousFitter.start).
 MAX_ROUND_SECONDS = 0.5
+# Unspent credit is capped at this many passes over the labels trained on (and at least one
+# minibatch): see ContinuousFitter.progress.
+BANK_EPOCHS = 1.0
+# Between rounds the thread rests this long at least, so that callers waiting on the lock
+# (query selection, label counts, checkpoints) get it: a lock is not fair, and a thread
+# releasing it may take it straight back.
+REST_SECONDS = 0.005
 # The longest a round waits for work it yields to (see ContinuousFitter.yield_while), so
 # the fitter keeps fitting however busy the others are.
 MAX_YIELD_SECONDS = 2.0
@@ -65,12 +76,21 @@ class ContinuousFitter:
         self._snapshot = model.get_weights()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # Pacing (see start and progress): comparisons per env step, the env steps credited
+        # so far (None: not started), and the credit not yet spent.
+        self._credit_cv = threading.Condition()
+        self._ratio = 0.0
+        self._steps: int | None = None
+        self._credit = 0.0
+        self.fitted = 0  # comparisons fitted per member, every round (pretraining's too)
 
     # -- labels -----------------------------------------------------------------------------
     def on_label(self, record: ComparisonRecord) -> None:
         """A durable label (called on the queue's writer thread): queued, taken in by the next
         round, since the fitting thread may hold the lock for a whole round."""
         self._incoming.append(record)
+        with self._credit_cv:  # a thread waiting for its first labels may fit now
+            self._credit_cv.notify_all()
 
     def _absorb(self) -> None:
         """Take queued labels into the fitter (the caller holds ``self._lock``)."""
@@ -110,13 +130,15 @@ class ContinuousFitter:
         accuracy = float(np.mean(fit.val_accuracy)) if fit and fit.val_accuracy else math.nan
         publish(self.weights(), self.fitter.data.total, accuracy)
 
-    def fit_round(self, epochs: float = 1.0) -> FitStats | None:
-        """One round of fitting over the current labels, then new normalised weights."""
+    def fit_round(self, epochs: float = 1.0, minibatches: int | None = None) -> FitStats | None:
+        """One round of fitting over the current labels (``epochs`` passes, or
+        ``minibatches`` minibatches where given), then new normalised weights."""
         with self._lock:
             self._absorb()
             if len(self.fitter.data) == 0:
                 return None
-            stats = self.fitter.train(epochs)
+            stats = self.fitter.train(epochs, minibatches)
+            self.fitted += stats.steps * self.fitter.config.batch_size
             recent = self.recent_steps(self.norm_steps)
             if recent is not None:
                 self.model.update_normalisation(*recent, reset=True)
@@ -142,6 +164,7 @@ class ContinuousFitter:
         fit = self.last_fit
         return {"reward_version": self.model.version,
                 "fit_rounds": self.fitter.rounds,
+                "fit_comparisons": self.fitted,
                 "heldout_accuracy": _mean(fit.val_accuracy) if fit else math.nan,
                 "val_train_loss_ratio": _mean(fit.loss_ratio) if fit else math.nan,
                 "l2": _mean(fit.l2) if fit else math.nan}
@@ -157,35 +180,88 @@ class ContinuousFitter:
                and not self._stop.is_set()):
             self._stop.wait(0.02)
 
-    def start(self, duty_cycle: float = 0.5) -> None:
-        """Fit round after round on a background thread, resting between rounds so that
-        fitting takes at most ``duty_cycle`` of the wall clock: Python-side work holds the
-        GIL, and on two cores an unthrottled fitter would starve env stepping. Before each
-        round it yields to :meth:`yield_while`'s work."""
+    def progress(self, env_steps: int) -> None:
+        """RL has taken ``env_steps`` env steps in all (its learner's, or those agents
+        streamed to ``prefdist serve``): once :meth:`start` has run, each step since the last
+        report grants ``fit_ratio`` comparisons of credit.
+
+        Unspent credit banks only up to BANK_EPOCHS passes over the labels trained on (and at
+        least a minibatch): credit earned while there was little to fit (labels late, a
+        human labeling slower than the schedule, a fitter slower than RL) is not owed later.
+        A backlog would then fit the same labels many times over at once, starving RL of
+        the CPU for as long, and add nothing that one pass over them does not."""
+        with self._credit_cv:
+            if self._steps is None:
+                return
+            if env_steps > self._steps:
+                bank = max(BANK_EPOCHS * self._trainable(), self.fitter.config.batch_size)
+                self._credit = min(self._credit + (env_steps - self._steps) * self._ratio,
+                                   max(bank, self._credit))
+                self._steps = env_steps
+                self._credit_cv.notify_all()
+
+    def _trainable(self) -> int:
+        """Labels a round trains on, those queued included (read without the lock: it is
+        held through rounds, and an estimate does)."""
+        n = len(self.fitter.data) + len(self._incoming)
+        cap = self.fitter.config.max_labels
+        return n if cap is None else min(n, cap)
+
+    @property
+    def credit(self) -> float:
+        """Comparisons (per member) the fitter may still fit before RL earns it more."""
+        with self._credit_cv:
+            return self._credit
+
+    def start(self, fit_ratio: float, env_steps: int = 0) -> None:
+        """Fit on a background thread, ``fit_ratio`` comparisons per env step that
+        :meth:`progress` reports beyond ``env_steps`` (RL's steps now). A round starts once
+        the credit covers a minibatch and there are labels, and spends what it can of the
+        credit in about MAX_ROUND_SECONDS (a round holds the lock that queries, labels and
+        status wait on); before each round it yields to :meth:`yield_while`'s work. A
+        resumed run starts afresh with no credit: what a checkpoint would carry is at most
+        BANK_EPOCHS of fitting."""
+        if not (math.isfinite(fit_ratio) and fit_ratio > 0):
+            raise ValueError(f"fit_ratio must be a finite number > 0, got {fit_ratio}")
         if self._thread is not None:
             return
+        with self._credit_cv:
+            self._ratio, self._steps, self._credit = fit_ratio, env_steps, 0.0
+        batch = self.fitter.config.batch_size
+
+        def ready() -> bool:
+            return self._stop.is_set() or (self._credit >= batch and self._trainable() > 0)
 
         def loop() -> None:
-            epochs = 1.0
-            while not self._stop.is_set():
+            # Minibatches a round may train: one at first, then as many as the latest
+            # round's pace fits in MAX_ROUND_SECONDS (a fraction of an epoch for the
+            # Atari CNN on a CPU, whole epochs for the MLPs).
+            limit = 1
+            while True:
+                with self._credit_cv:
+                    self._credit_cv.wait_for(ready)
+                    if self._stop.is_set():
+                        return
+                    minibatches = min(int(self._credit // batch), limit)
                 self._yield()
                 started = time.perf_counter()
-                if self.fit_round(epochs) is None:
+                stats = self.fit_round(minibatches=minibatches)
+                if stats is None:  # the labels were incomparable answers: wait for more
                     self._stop.wait(0.05)
                     continue
                 busy = time.perf_counter() - started
-                # A round holds the lock (queries, labels, status wait on it): keep it near
-                # MAX_ROUND_SECONDS by fitting a fraction of an epoch per round where an
-                # epoch is slow (the Atari CNN), whole epochs where it is not.
-                epochs = float(np.clip(epochs * MAX_ROUND_SECONDS / max(busy, 1e-3),
-                                       0.02, 1.0))
-                self._stop.wait(busy * (1.0 - duty_cycle) / duty_cycle)
+                with self._credit_cv:
+                    self._credit -= stats.steps * batch
+                limit = max(1, int(stats.steps * MAX_ROUND_SECONDS / max(busy, 1e-3)))
+                self._stop.wait(REST_SECONDS)
 
         self._thread = threading.Thread(target=loop, daemon=True, name="reward-fit")
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
+        with self._credit_cv:
+            self._credit_cv.notify_all()
         if self._thread is not None:
             self._thread.join()
             self._thread = None

@@ -168,13 +168,15 @@ class RewardModelRole(RoleIdentity):
                epochs: float = 1.0, run_status: Mapping[str, Any] | None = None,
                await_labels: bool = False, all_cores: bool = False) -> dict[str, Any]:
         """After a rollout, in order: take the driver's run status (for TrainerService),
-        keep the rollout's segments, offer the queries now owed, let the in-process oracle
-        answer them, optionally fit; returns :meth:`status`. One call, so a remote reward
-        model sees the steps in this order (actor calls may interleave). ``all_cores``:
-        the fit rounds use every core this process may run on, not the one thread a role
-        keeps while RL runs beside it (pretraining, which RL waits for)."""
+        credit the continuous fitter with RL's progress (``env_steps`` in all), keep the
+        rollout's segments, offer the queries now owed, let the in-process oracle answer
+        them, optionally fit ``fit_rounds`` rounds here; returns :meth:`status`. One call,
+        so a remote reward model sees the steps in this order (actor calls may interleave).
+        ``all_cores``: the fit rounds use every core this process may run on, not the one
+        thread a role keeps while RL runs beside it (pretraining, which RL waits for)."""
         if run_status is not None:
             self.report(run_status)
+        self.fitting.progress(env_steps)
         self.add_segments(segments)
         self.request_labels(env_steps)
         if self.oracle is not None:
@@ -195,9 +197,10 @@ class RewardModelRole(RoleIdentity):
         return {"labels": self.labels, **self.queries.status(), **self.fitting.figures(),
                 **(self.serving.renderer_status() if self.serving is not None else {})}
 
-    def start_fitting(self, duty_cycle: float = 0.5) -> None:
-        """Fit continuously on a thread of this role's (see ContinuousFitter.start)."""
-        self.fitting.start(duty_cycle)
+    def start_fitting(self, fit_ratio: float, env_steps: int = 0) -> None:
+        """Fit continuously on a thread of this role's, ``fit_ratio`` comparisons per env
+        step that :meth:`ingest` reports beyond ``env_steps`` (see ContinuousFitter.start)."""
+        self.fitting.start(fit_ratio, env_steps)
 
     def finish(self, stopping: bool = False) -> None:
         """The run has finished (or, ``stopping``, stops to be resumed): no more fitting,

@@ -38,7 +38,6 @@ from prefdist.runtime.builder import (
     ablated,
     build_roles,
     check_init_sources,
-    fit_duty_cycle,
     learner_preset,
     make_placement,
     render_workers,
@@ -254,13 +253,12 @@ class Run:
                     # so far (the initial labels are the costliest to redo) and asks only
                     # for the rest.
                     checkpoint(policy, pretraining=True)
-                self._pretrain(roles, policy)
+                self._pretrain(roles, policy, steps)
                 if self.stopping:  # its checkpoint redoes pretraining on the stored labels
                     self._interrupted("pretraining")
                 checkpoint(policy)
             elif reward is not None and cfg.fit_rounds_per_update == 0:
-                reward.ask(RewardModelRole.start_fitting,
-                           fit_duty_cycle(self.task, self._reward_device))
+                reward.ask(RewardModelRole.start_fitting, cfg.fit_ratio, steps)
             first_steps, saved_update = steps, update
             rl_start = time.perf_counter()
             rates: deque[float] = deque(maxlen=max(1, int(RATE_WINDOW_STEPS // max(
@@ -342,10 +340,6 @@ class Run:
         finally:
             reloader.close()
 
-    @property
-    def _reward_device(self) -> str:
-        return self.devices.reward if self.devices is not None else "cpu"
-
     def _linger(self, seconds: float) -> None:
         """Keep serving the finished run ``seconds`` (-1: until SIGTERM or Ctrl-C)."""
         where = (self.services or {}).get("address")
@@ -397,9 +391,10 @@ class Run:
     def _label_schedule(self) -> LabelSchedule | None:
         return self.roles.schedule if self.roles is not None else None
 
-    def _pretrain(self, roles: Roles, policy: dict[str, Any]) -> None:
-        """Label segments of the untrained policy and fit on them before RL starts; with
-        human feedback, first wait until every query offered so far is answered."""
+    def _pretrain(self, roles: Roles, policy: dict[str, Any], env_steps: int) -> None:
+        """Label segments of the untrained policy and fit on them before RL starts (at
+        ``env_steps``); with human feedback, first wait until every query offered so far is
+        answered."""
         reward = roles.reward
         assert reward is not None and roles.schedule is not None
         need, have = 2 * roles.schedule.initial() + 2, 0
@@ -407,12 +402,13 @@ class Run:
             segments = [s for r in roles.workers.rollout(policy, None) for s in r.segments]
             reward.ask(RewardModelRole.add_segments, segments)
             have += len(segments)
-        self._fit_initial(reward)
+        self._fit_initial(reward, env_steps)
 
-    def _fit_initial(self, reward: Handle[RewardModelRole]) -> None:
+    def _fit_initial(self, reward: Handle[RewardModelRole], env_steps: int) -> None:
         """Pretraining on the segments in the reward model's buffer: offer the initial
         queries, with human feedback wait until those due are answered, fit
-        ``pretrain_epochs`` rounds on them, then start continuous fitting."""
+        ``pretrain_epochs`` rounds on them, then start continuous fitting, paced by RL's
+        env steps from ``env_steps`` (those taken so far) on."""
         cfg = self.config
         human = cfg.feedback == "human"
         epochs = cfg.pretrain_epochs or self.task.pretrain_epochs
@@ -445,8 +441,7 @@ class Run:
                                 f"{status['labels']} labels, held-out accuracy "
                                 f"{status['heldout_accuracy']:.2f}")
         if cfg.fit_rounds_per_update == 0:
-            reward.ask(RewardModelRole.start_fitting,
-                       fit_duty_cycle(self.task, self._reward_device))
+            reward.ask(RewardModelRole.start_fitting, cfg.fit_ratio, env_steps)
 
     def _restore(self, roles: Roles) -> None:
         """Load the checkpoint into the freshly built roles. After building them: building

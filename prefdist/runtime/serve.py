@@ -40,7 +40,6 @@ from prefdist.core.calls import Handle, WorkerLost
 from prefdist.queries.schedule import LabelSchedule
 from prefdist.runtime.builder import (
     build_reward_role,
-    fit_duty_cycle,
     reward_net_spec,
     start_services,
 )
@@ -111,7 +110,7 @@ class ServeRun(Run):
             if resumed is None:
                 checkpoint(pretraining=not pretrained)
             if pretrained and cfg.fit_rounds_per_update == 0:
-                reward.ask(RewardModelRole.start_fitting, self._duty_cycle())
+                reward.ask(RewardModelRole.start_fitting, cfg.fit_ratio, steps)
             first_steps, first_time, saved_update = steps, time.perf_counter(), update
             need = 2 * schedule.initial() + 2  # segments the initial queries are drawn from
             said_waiting = False
@@ -123,7 +122,7 @@ class ServeRun(Run):
                     if experience["segments_buffered"] >= need:
                         self.notice(f"pretraining on {experience['segments_buffered']} "
                                     f"segments of {steps} external env steps")
-                        self._fit_initial(reward)
+                        self._fit_initial(reward, steps)
                         if self.stopping:  # its checkpoint redoes pretraining
                             break
                         pretrained = True
@@ -181,9 +180,6 @@ class ServeRun(Run):
                 reward.ask(RewardModelRole.close)
             if self.services is not None:
                 self.dir.clear_services()
-
-    def _duty_cycle(self) -> float:
-        return fit_duty_cycle(self.task, self._reward_device)
 
     def _summary(self, row: dict[str, Any], placement: Placement, identity: dict[str, Any],
                  wall: float) -> dict[str, Any]:
