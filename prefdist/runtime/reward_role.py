@@ -168,15 +168,16 @@ class RewardModelRole(RoleIdentity):
                epochs: float = 1.0, run_status: Mapping[str, Any] | None = None,
                await_labels: bool = False, all_cores: bool = False) -> dict[str, Any]:
         """After a rollout, in order: take the driver's run status (for TrainerService),
-        credit the continuous fitter with RL's progress (``env_steps`` in all), keep the
-        rollout's segments, offer the queries now owed, let the in-process oracle answer
-        them, optionally fit ``fit_rounds`` rounds here; returns :meth:`status`. One call,
-        so a remote reward model sees the steps in this order (actor calls may interleave).
-        ``all_cores``: the fit rounds use every core this process may run on, not the one
-        thread a role keeps while RL runs beside it (pretraining, which RL waits for)."""
+        keep the rollout's segments, offer the queries now owed, let the in-process oracle
+        answer them, optionally fit ``fit_rounds`` rounds here, and last credit the
+        continuous fitter with RL's progress (``env_steps`` in all), so that the round it
+        starts overlaps the next rollout rather than this call, which waits on its lock;
+        returns :meth:`status`. One call, so a remote reward model sees the steps in this
+        order (actor calls may interleave). ``all_cores``: the fit rounds use every core
+        this process may run on, not the one thread a role keeps while RL runs beside it
+        (pretraining, which RL waits for)."""
         if run_status is not None:
             self.report(run_status)
-        self.fitting.progress(env_steps)
         self.add_segments(segments)
         self.request_labels(env_steps)
         if self.oracle is not None:
@@ -186,7 +187,9 @@ class RewardModelRole(RoleIdentity):
         with _torch_threads(len(os.sched_getaffinity(0)) if all_cores else None):
             for _ in range(fit_rounds):
                 self.fitting.fit_round(epochs)
-        return self.status()
+        status = self.status()
+        self.fitting.progress(env_steps)
+        return status
 
     def weights(self) -> dict[str, Any]:
         """The latest published weights (at once, even while a fit round runs)."""
