@@ -99,7 +99,9 @@ def test_serve_learns_from_streamed_experience_and_resumes(tmp_path: Path) -> No
     run_dir = tmp_path / "run"
     process = start_serve("pendulum", "--steps", "4000", "--labels", "20", "--listen",
                           "127.0.0.1:0", "--run-dir", str(run_dir), "--quiet",
-                          "--set", "pretrain_epochs=2", "--set", "checkpoint_every=3")
+                          "--set", "pretrain_epochs=2", "--set", "checkpoint_every=3",
+                          # an episode's 200 steps grant 200 comparisons: a fit round
+                          "--set", "fit_ratio=1")
     sent: dict[tuple[str, int], np.ndarray] = {}
     try:
         address, tokens = wait_for_services(run_dir, process)
@@ -109,13 +111,17 @@ def test_serve_learns_from_streamed_experience_and_resumes(tmp_path: Path) -> No
         follower = RewardModelClient(address, tokens["agent"])
         follower.follow()
         versions: list[int] = []
-        # 19 episodes in, no wait on the server: pretraining and labels happen meanwhile.
+        # 17 episodes in, no wait on the server: pretraining and labels happen meanwhile.
         answers = list(stream(stub, tokens["oracle"],
-                              [episode_chunk(seed, sent) for seed in range(19)]))
-        assert [a.run_env_steps for a in answers] == [EPISODE * (i + 1) for i in range(19)]
+                              [episode_chunk(seed, sent) for seed in range(17)]))
+        assert [a.run_env_steps for a in answers] == [EPISODE * (i + 1) for i in range(17)]
         assert all(a.segments_stored == 6 and not a.finished for a in answers)
-        for _ in range(2):  # the replica follows the versions the fitter publishes
-            versions.append(follower.wait_for((versions[-1] if versions else 0) + 1, 60))
+        # The replica follows the versions the fitter publishes: pretraining's, then those
+        # fitted on the credit that more experience grants (fitting is paced by it).
+        versions.append(follower.wait_for(1, 60))
+        list(stream(stub, tokens["oracle"], [episode_chunk(17, sent)]))
+        versions.append(follower.wait_for(versions[-1] + 1, 60))
+        list(stream(stub, tokens["oracle"], [episode_chunk(18, sent)]))
         (last,) = stream(stub, tokens["oracle"], [episode_chunk(19, sent)])
         assert last.finished and last.run_env_steps == 4000
         assert versions[1] > versions[0] >= 1
