@@ -17,7 +17,7 @@ from prefdist.core.types import Choice, Segment, SegmentTruth
 from prefdist.labels.store import LabelStore
 from prefdist.reward.fitting import FitConfig
 from prefdist.reward.model import RewardModel, RewardNetSpec
-from prefdist.runtime.config import RunConfig
+from prefdist.runtime.config import RunConfig, upgrade_settings
 from prefdist.runtime.continuous_fitter import ContinuousFitter
 
 BATCH = 16
@@ -131,3 +131,10 @@ def test_stop_ends_a_fitter_waiting_for_credit(paced: tuple) -> None:
     time.sleep(0.1)
     assert fitter.fitted == 0
     fitter.stop()  # twice is fine
+
+
+def test_a_stored_duty_cycle_override_is_dropped_on_resume() -> None:
+    """Run directories written before the pacing overrode task.fit_duty_cycle (the Atari
+    runs in docs/atari.md): they still resume."""
+    stored = {"task": "qbert", "task_overrides": {"fit_duty_cycle": 0.4, "fit_batch_size": 16}}
+    assert upgrade_settings(stored)["task_overrides"] == {"fit_batch_size": 16}

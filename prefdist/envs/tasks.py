@@ -103,10 +103,12 @@ class TaskSpec:
     # The reward-model role's per-domain constants: segments kept for query selection, steps
     # r̂'s normalisation is refreshed on after each fit round, the label schedule of Appendix
     # A ("mujoco": a fraction up front, then ∝ 2e6/(T+2e6); "atari": 500 up front, then
-    # ∝ 5e6/(T+5e6) frames).
+    # ∝ 5e6/(T+5e6) frames), and the comparisons (per member) the continuous fitter fits
+    # per RL env step: the paper's "1 label per 10 RL timesteps" (Appendix A.2).
     buffer_capacity: int = 2000
     norm_steps: int = 20_000
     label_schedule: str = "mujoco"
+    fit_ratio: float = 0.1
 
     def __post_init__(self) -> None:
         # Own copies, so a caller mutating its dict cannot change a frozen spec (plain dicts
@@ -152,6 +154,8 @@ class TaskSpec:
             problems.append(f"buffer_capacity must be >= 2, got {self.buffer_capacity}")
         if self.norm_steps < 1:
             problems.append(f"norm_steps must be >= 1, got {self.norm_steps}")
+        if not (math.isfinite(self.fit_ratio) and self.fit_ratio > 0):
+            problems.append(f"fit_ratio must be a finite number > 0, got {self.fit_ratio}")
         if self.oracle not in BASE_ORACLE_REWARDS:
             known = sorted(BASE_ORACLE_REWARDS)
             problems.append(f"oracle must be one of {known}, got {self.oracle!r}")
@@ -388,6 +392,12 @@ def _atari_spec(name: str, env_id: str, penalise_game_over: bool) -> TaskSpec:
         # CNN forward passes are costly, and 2,000 stacks already pin a mean and std well.
         norm_steps=2000,
         label_schedule="atari",
+        # A minibatch step of the reward CNN costs ~4.3 s of one core for 64 comparisons
+        # (docs/benchmarks.md): the paper's 0.1 at A2C's ~240 steps/s would need 1.6 of this
+        # machine's 2 cores, and RL stalls (tools/bench/atari.py: 0.15 of the true-reward
+        # steps/s). A fifth of it is about what a quarter of the wall clock fitted before
+        # (0.86-0.90); on a GPU, --set fit_ratio=0.1.
+        fit_ratio=0.02,
     )
 
 

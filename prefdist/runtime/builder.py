@@ -147,6 +147,12 @@ def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
     return schedule
 
 
+def fit_ratio(config: RunConfig, task: TaskSpec) -> float:
+    """Comparisons (per member) the continuous fitter fits per RL env step: the run's
+    setting, else the task's (the paper's 0.1; less for Atari's reward CNN on a CPU)."""
+    return config.fit_ratio or task.fit_ratio
+
+
 @dataclass
 class Roles:
     """The handles of one run's roles."""

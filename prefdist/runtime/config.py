@@ -39,12 +39,12 @@ class RunConfig:
     pretrain_epochs: int = 0  # 0: the task's (the paper's 50 MuJoCo... 200 Atari)
     fit_epochs_per_round: float = 1.0
     # 0: fit continuously on the reward model's own thread (the paper's asynchronous
-    # processes), fit_ratio comparisons (per ensemble member) per RL env step: the paper's
-    # "1 label per 10 RL timesteps" (Appendix A.2). N > 0: instead run N fit rounds after
-    # each policy update, which makes a seeded run exactly reproducible and independent of
-    # machine load.
+    # processes), fit_ratio comparisons (per ensemble member) per RL env step (0: the
+    # task's, the paper's "1 label per 10 RL timesteps" of Appendix A.2 but for Atari on a
+    # CPU). N > 0: instead run N fit rounds after each policy update, which makes a seeded
+    # run exactly reproducible and independent of machine load.
     fit_rounds_per_update: int = 0
-    fit_ratio: float = 0.1
+    fit_ratio: float = 0.0
     selection: str = "disagreement"
     members: int = 3
     # One of the paper's ablations (ABLATIONS; "none": the full method). The builder turns
@@ -164,9 +164,10 @@ class RunConfig:
         if not 0 <= self.worker_gpus <= 1:
             raise ValueError(f"worker_gpus is a share of one GPU per env worker, from 0 to 1; "
                              f"got {self.worker_gpus}")
-        if not (math.isfinite(self.fit_ratio) and self.fit_ratio > 0):
+        if not (math.isfinite(self.fit_ratio) and self.fit_ratio >= 0):
             raise ValueError(f"fit_ratio is comparisons fitted per RL env step (the paper's "
-                             f"0.1), a finite number > 0; got {self.fit_ratio}")
+                             f"0.1; 0: the task's), a finite number >= 0; got "
+                             f"{self.fit_ratio}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if self.labels < 2 and self.feedback != "true-reward":

@@ -38,6 +38,7 @@ from prefdist.runtime.builder import (
     ablated,
     build_roles,
     check_init_sources,
+    fit_ratio,
     learner_preset,
     make_placement,
     render_workers,
@@ -258,7 +259,7 @@ class Run:
                     self._interrupted("pretraining")
                 checkpoint(policy)
             elif reward is not None and cfg.fit_rounds_per_update == 0:
-                reward.ask(RewardModelRole.start_fitting, cfg.fit_ratio, steps)
+                reward.ask(RewardModelRole.start_fitting, fit_ratio(cfg, self.task), steps)
             first_steps, saved_update = steps, update
             rl_start = time.perf_counter()
             rates: deque[float] = deque(maxlen=max(1, int(RATE_WINDOW_STEPS // max(
@@ -441,7 +442,7 @@ class Run:
                                 f"{status['labels']} labels, held-out accuracy "
                                 f"{status['heldout_accuracy']:.2f}")
         if cfg.fit_rounds_per_update == 0:
-            reward.ask(RewardModelRole.start_fitting, cfg.fit_ratio, env_steps)
+            reward.ask(RewardModelRole.start_fitting, fit_ratio(cfg, self.task), env_steps)
 
     def _restore(self, roles: Roles) -> None:
         """Load the checkpoint into the freshly built roles. After building them: building

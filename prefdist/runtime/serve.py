@@ -40,6 +40,7 @@ from prefdist.core.calls import Handle, WorkerLost
 from prefdist.queries.schedule import LabelSchedule
 from prefdist.runtime.builder import (
     build_reward_role,
+    fit_ratio,
     reward_net_spec,
     start_services,
 )
@@ -110,7 +111,7 @@ class ServeRun(Run):
             if resumed is None:
                 checkpoint(pretraining=not pretrained)
             if pretrained and cfg.fit_rounds_per_update == 0:
-                reward.ask(RewardModelRole.start_fitting, cfg.fit_ratio, steps)
+                reward.ask(RewardModelRole.start_fitting, fit_ratio(cfg, self.task), steps)
             first_steps, first_time, saved_update = steps, time.perf_counter(), update
             need = 2 * schedule.initial() + 2  # segments the initial queries are drawn from
             said_waiting = False
