@@ -147,10 +147,10 @@ def label_schedule(config: RunConfig, task: TaskSpec) -> LabelSchedule:
     return schedule
 
 
-def fit_duty_cycle(task: TaskSpec, reward_device: str = "cpu") -> float:
-    """The share of wall time the continuous fitter may fit: the task's, or half where a
-    GPU does the fitting's work (``reward_device``, as the placement put it)."""
-    return 0.5 if reward_device.startswith("cuda") else task.fit_duty_cycle
+def fit_ratio(config: RunConfig, task: TaskSpec) -> float:
+    """Comparisons (per member) the continuous fitter fits per RL env step: the run's
+    setting, else the task's (the paper's 0.1; less for Atari's reward CNN on a CPU)."""
+    return config.fit_ratio or task.fit_ratio
 
 
 @dataclass
