@@ -1,0 +1,379 @@
+"""The paper's novel MuJoCo behaviours (Section 3.2), learned from a scripted oracle: train,
+then show the final policy and measure how far it got.
+
+For a preset (``hopper-backflip`` or ``half-cheetah-one-leg``) this
+
+1. trains ``prefdist train PRESET --feedback oracle --labels N --steps S --seed K`` into
+   ``RUNS/PRESET-oracle-sK`` (skipped when that run directory already holds a finished run,
+   so a second call only measures), and with ``--reference`` the same steps on the oracle's
+   reward itself (``--feedback true-reward``, into ``RUNS/PRESET-true-reward-sK``): what RL
+   reaches in the budget when the reward is known, which separates "too few RL steps" from
+   "the preferences did not teach it";
+2. plays ``--episodes`` deterministic episodes of each policy, and as many of uniformly
+   random actions, recording per step the simulator's state and which geoms touch the
+   floor, and measures the behaviour from them (what the preset's oracle scores, in units a
+   reader can check against the clip: see :func:`backflip_measure`, :func:`one_leg_measure`);
+3. writes ``OUT/PRESET.webm`` (the first ``--video-seconds`` of the trained policy's first
+   episode, ``--size`` pixels, in real time, showing at most ``--video-fps`` frames a second:
+   every step of HalfCheetah, every 5th of Hopper), ``OUT/PRESET.png`` (a strip of
+   ``--strip-frames`` frames evenly spaced over that clip, side by side) and
+   ``OUT/PRESET.json`` (the figures and the commands), and prints the figures as a table.
+
+Examples (``MUJOCO_GL=egl`` renders headless)::
+
+    python tools/bench/novel.py hopper-backflip --labels 900 --steps 200000 --reference
+    python tools/bench/novel.py half-cheetah-one-leg --labels 800 --steps 200000 --reference
+    # the paper's budget, e.g. on a cluster node:
+    python tools/bench/novel.py hopper-backflip --labels 900 --steps 2000000 --reference
+
+The measures are computed from the same state the oracle reads (``qpos``, ``qvel`` and
+:func:`prefdist.envs.wrappers.floor_contacts`), but counted as a person would count them in
+the video (whole flips, share of steps on one leg), not as the oracle's pro-rata points.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from prefdist.envs import TRUE_REWARD_KEY  # noqa: E402
+from prefdist.envs.tasks import TaskSpec, make_env, resolve_task  # noqa: E402
+from prefdist.envs.wrappers import (  # noqa: E402
+    _HOPPER_BODY_GEOMS,
+    BACKFLIP_UPRIGHT_HEIGHT,
+    BACKFLIP_UPRIGHT_RADIANS,
+    ONE_LEG_OFF_GROUND,
+    floor_contacts,
+)
+
+PAPER_LABELS = {"hopper-backflip": 900, "half-cheetah-one-leg": 800}
+
+
+@dataclass
+class Trajectory:
+    """One episode, step by step: ``qpos``/``qvel`` after the reset and after each step
+    (T + 1 rows), the geoms touching the floor after each step and the oracle's reward for
+    it (T each)."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    contacts: list[frozenset[str]]
+    rewards: np.ndarray
+    frames: list[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        steps = len(self.contacts)
+        if self.qpos.shape[0] != steps + 1 or self.qvel.shape[0] != steps + 1:
+            raise ValueError(f"a trajectory of {steps} steps needs {steps + 1} states, got "
+                             f"{self.qpos.shape[0]} qpos and {self.qvel.shape[0]} qvel rows")
+        if self.rewards.shape != (steps,):
+            raise ValueError(f"a trajectory of {steps} steps needs {steps} rewards, got "
+                             f"shape {self.rewards.shape}")
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return np.arctan2(np.sin(angle), np.cos(angle))
+
+
+def backflip_measure(traj: Trajectory) -> dict[str, float]:
+    """Hopper: ``flips_landed``, the whole backward turns of the torso between two moments
+    standing (the foot on the floor, the torso within BACKFLIP_UPRIGHT_RADIANS of vertical
+    and its centre at least BACKFLIP_UPRIGHT_HEIGHT up) with no fall (torso or thigh on the
+    floor) between; ``backward_turns``, the torso's net backward rotation over the episode
+    in turns (landed or not; rolling on the ground counts here); the shares of steps
+    ``fallen`` and ``upright`` (the oracle's bonus: as standing, foot down or not); and the
+    oracle's return."""
+    pitch, height = traj.qpos[:, 2], traj.qpos[:, 1]  # rooty turns about +y: backward < 0
+    fallen = np.array([bool(c & _HOPPER_BODY_GEOMS) for c in traj.contacts], bool)
+    upright = (np.abs(_wrap(pitch[1:])) < BACKFLIP_UPRIGHT_RADIANS) & \
+        (height[1:] >= BACKFLIP_UPRIGHT_HEIGHT) & ~fallen
+    standing = upright & np.array(["foot_geom" in c for c in traj.contacts], bool)
+    landed, since = 0, None  # the pitch when last standing, since when no fall
+    for t in range(len(fallen)):
+        if fallen[t]:
+            since = None  # a fall ends the attempt; the next one starts standing again
+        elif standing[t]:
+            if since is not None:
+                landed += max(0, round((since - float(pitch[t + 1])) / (2 * math.pi)))
+            since = float(pitch[t + 1])
+    return {
+        "flips_landed": float(landed),
+        "backward_turns": float((pitch[0] - pitch[-1]) / (2 * math.pi)),
+        "fallen": float(fallen.mean()) if fallen.size else 0.0,
+        "upright": float(upright.mean()) if upright.size else 0.0,
+        "oracle_return": float(traj.rewards.sum()),
+    }
+
+
+def one_leg_measure(traj: Trajectory) -> dict[str, float]:
+    """HalfCheetah: ``one_leg``, the share of steps on which neither the front leg nor the
+    torso nor the head touches the floor (only the back leg does, or nothing, mid-hop: the
+    steps the oracle pays forward speed on); ``back_foot_only``, those on which the back
+    foot touches and nothing else does; ``speed_one_leg``, the mean forward speed (m/s)
+    on the ``one_leg`` steps; ``distance`` (m, along +x, over the episode); and the
+    oracle's return."""
+    off = np.array([not (c & ONE_LEG_OFF_GROUND) for c in traj.contacts])
+    back_only = np.array([c == frozenset({"bfoot"}) for c in traj.contacts])
+    speed = traj.qvel[1:, 0]
+    return {
+        "one_leg": float(off.mean()) if off.size else 0.0,
+        "back_foot_only": float(back_only.mean()) if back_only.size else 0.0,
+        "speed_one_leg": float(speed[off].mean()) if off.any() else 0.0,
+        "distance": float(traj.qpos[-1, 0] - traj.qpos[0, 0]),
+        "oracle_return": float(traj.rewards.sum()),
+    }
+
+
+MEASURES: dict[str, Callable[[Trajectory], dict[str, float]]] = {
+    "hopper-backflip": backflip_measure,
+    "half-cheetah-one-leg": one_leg_measure,
+}
+
+
+def frame_strip(frames: Sequence[np.ndarray], count: int, height: int) -> np.ndarray:
+    """``count`` frames evenly spaced over ``frames`` (the first and the last included),
+    each scaled to ``height`` pixels high, side by side with a 2-pixel white gap: one RGB
+    image."""
+    import cv2
+
+    if count < 1 or height < 1:
+        raise ValueError(f"a strip needs at least 1 frame and 1 pixel, got {count} and {height}")
+    if len(frames) < count:
+        raise ValueError(f"a strip of {count} frames needs at least as many, got {len(frames)}")
+    picks = np.linspace(0, len(frames) - 1, count).round().astype(int)
+    tiles = []
+    for i in picks:
+        frame = np.asarray(frames[i])
+        if frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"frame {i} is not an RGB image (shape {frame.shape})")
+        width = max(1, round(frame.shape[1] * height / frame.shape[0]))
+        tiles.append(cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA))
+    gap = np.full((height, 2, 3), 255, np.uint8)
+    parts: list[np.ndarray] = []
+    for tile in tiles:
+        parts += [tile.astype(np.uint8), gap]
+    return np.concatenate(parts[:-1], axis=1)
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+                       [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise RuntimeError(f"could not write {path}")
+
+
+def play(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None, episodes: int,
+         seed: int, record_frames: int = 0, record_every: int = 1,
+         size: tuple[int, int] = (320, 240)) -> list[Trajectory]:
+    """``episodes`` episodes of ``act`` (observation -> action; None: uniformly random
+    actions), episode k from ``reset(seed=seed + k)``; the first episode is also rendered
+    (``size`` = width, height): the frame after the reset and one every ``record_every``
+    steps, ``record_frames`` in all (or fewer, if the episode ends first)."""
+    if record_every < 1:
+        raise ValueError(f"record_every must be at least 1, got {record_every}")
+    render = record_frames > 0
+    if render:
+        from prefdist.render.gl import ensure_gl
+
+        ensure_gl()
+        task = replace(task, env_kwargs={**task.env_kwargs, "width": size[0], "height": size[1]})
+    env = make_env(task, render_mode="rgb_array" if render else None, episode_ends=True)
+    env.action_space.seed(seed)
+    out = []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            data = env.unwrapped.data  # type: ignore[attr-defined]
+            qpos, qvel = [np.array(data.qpos)], [np.array(data.qvel)]
+            contacts: list[frozenset[str]] = []
+            rewards: list[float] = []
+            frames = [env.render()] if render and k == 0 else []
+            done = False
+            while not done:
+                action = env.action_space.sample() if act is None else act(np.asarray(obs))
+                obs, _, terminated, truncated, info = env.step(action)
+                qpos.append(np.array(data.qpos))
+                qvel.append(np.array(data.qvel))
+                contacts.append(floor_contacts(env))
+                rewards.append(float(info[TRUE_REWARD_KEY]))
+                if frames and len(frames) < record_frames and len(rewards) % record_every == 0:
+                    frames.append(env.render())
+                done = terminated or truncated
+            out.append(Trajectory(np.array(qpos), np.array(qvel), contacts,
+                                  np.array(rewards), frames))
+    finally:
+        env.close()
+    return out
+
+
+def policy_actor(run_dir: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """The run's final policy, acting deterministically (as ``prefdist eval`` plays it)."""
+    from prefdist.runtime.evaluate import build_policy, load_policy_weights, load_task
+
+    policy = build_policy(load_task(run_dir), load_policy_weights(run_dir))
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        actions, _, _ = policy.act(obs[None], deterministic=True)
+        return policy.clip_actions(actions)[0]
+
+    return act
+
+
+def train_command(preset: str, feedback: str, labels: int, steps: int, seed: int,
+                  run_dir: Path) -> list[str]:
+    cmd = ["prefdist", "train", preset, "--feedback", feedback, "--steps", str(steps),
+           "--seed", str(seed), "--run-dir", str(run_dir), "--quiet"]
+    return [*cmd[:4], "--labels", str(labels), *cmd[4:]] if feedback == "oracle" else cmd
+
+
+def checkpoint_steps(run_dir: Path) -> int:
+    """The env steps of RL behind the run's latest checkpoint (the policy measured)."""
+    import torch
+
+    from prefdist.runtime.checkpoint import numpy_globals
+
+    with torch.serialization.safe_globals(numpy_globals()):
+        state = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
+    return int(state["env_steps"])
+
+
+def train(cmd: list[str], run_dir: Path, as_is: bool = False) -> dict[str, Any]:
+    """Run ``cmd`` (a ``prefdist train`` command) unless ``run_dir`` holds a finished run,
+    or with ``as_is`` any run with a checkpoint (one stopped early: its summary is then what
+    its metrics say so far); the run's summary."""
+    summary = run_dir / "summary.json"
+    if not summary.is_file() and as_is and (run_dir / "checkpoint.pt").is_file():
+        rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()
+                if line.strip()]
+        last = rows[-1] if rows else {}
+        return {"stopped_early": True, "labels": last.get("labels"),
+                "wall_seconds": last.get("wall_seconds")}
+    if not summary.is_file():
+        if (run_dir / "config.json").exists():
+            raise SystemExit(f"{run_dir} holds an unfinished run: resume it (prefdist train "
+                             f"--resume {run_dir}), measure it as it stands (--as-is) or "
+                             "remove it")
+        print("$ " + " ".join(cmd), flush=True)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)}
+        subprocess.run([sys.executable, "-m", "prefdist", *cmd[1:]], check=True, env=env)
+    return json.loads(summary.read_text())
+
+
+def summarise(measures: list[dict[str, float]]) -> dict[str, float]:
+    return {k: float(np.mean([m[k] for m in measures])) for k in measures[0]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("preset", choices=sorted(MEASURES))
+    parser.add_argument("--labels", type=int, help="label budget (default: the paper's, "
+                        "900 for the backflip, 800 for one leg)")
+    parser.add_argument("--steps", type=int, default=200_000, help="env steps of RL")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--reference", action="store_true",
+                        help="also train (and measure) RL on the oracle's reward itself")
+    parser.add_argument("--runs", type=Path, default=Path("runs/novel"),
+                        help="where the run directories go")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "novel",
+                        help="where the WebM, the frame strip and the figures go")
+    parser.add_argument("--as-is", action="store_true",
+                        help="measure runs already in RUNS as they stand, finished or not "
+                        "(stopped early with SIGTERM: their latest checkpoint)")
+    parser.add_argument("--episodes", type=int, default=5, help="episodes measured per policy")
+    parser.add_argument("--video-seconds", type=float, default=6.0)
+    parser.add_argument("--video-fps", type=float, default=25.0,
+                        help="at most this many frames a second of simulated time")
+    parser.add_argument("--strip-frames", type=int, default=8)
+    parser.add_argument("--strip-height", type=int, default=120)
+    parser.add_argument("--size", default="320x240", help="video WIDTHxHEIGHT")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.video_seconds <= 0 or args.video_fps <= 0:
+        parser.error("--episodes must be at least 1, --video-seconds and --video-fps positive")
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        assert len(size) == 2 and min(size) > 0
+    except (ValueError, AssertionError):
+        parser.error(f"--size must be WIDTHxHEIGHT in pixels, got {args.size!r}")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    labels = args.labels if args.labels is not None else PAPER_LABELS[args.preset]
+    task = resolve_task(args.preset)
+    measure = MEASURES[args.preset]
+
+    arms: dict[str, Any] = {}
+    for feedback in ("oracle", "true-reward") if args.reference else ("oracle",):
+        run_dir = args.runs / f"{args.preset}-{feedback}-s{args.seed}"
+        cmd = train_command(args.preset, feedback, labels, args.steps, args.seed, run_dir)
+        summary = train(cmd, run_dir, args.as_is)
+        arms[feedback] = {"command": " ".join(cmd), "run_dir": str(run_dir),
+                          "env_steps": checkpoint_steps(run_dir),
+                          "stopped_early": bool(summary.get("stopped_early", False)),
+                          "wall_seconds": summary.get("wall_seconds"),
+                          "labels": summary.get("labels"), "actor": policy_actor(run_dir)}
+
+    # Software GL renders a 320x240 MuJoCo frame in ~0.2-1 s of a core: the video shows
+    # every step up to --video-fps, and every k-th step of faster tasks (Hopper: 125 steps/s).
+    every = max(1, round(1.0 / (float(task.dt or 0.05) * args.video_fps)))
+    fps = 1.0 / (float(task.dt or 0.05) * every)
+    record = max(args.strip_frames, round(args.video_seconds * fps))
+    eval_seed = 10_000
+    figures: dict[str, dict[str, float]] = {}
+    frames: list[np.ndarray] = []
+    for name, arm in [*arms.items(), ("random", {"actor": None})]:
+        trajs = play(task, arm["actor"], args.episodes, eval_seed,
+                     record_frames=record if name == "oracle" else 0, record_every=every,
+                     size=size)  # type: ignore[arg-type]
+        figures[name] = summarise([measure(t) for t in trajs])
+        frames = frames or trajs[0].frames
+
+    from prefdist.render.encode import WebmWriter
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    video, strip = args.out / f"{args.preset}.webm", args.out / f"{args.preset}.png"
+    writer = WebmWriter(video, fps, (frames[0].shape[1], frames[0].shape[0]))
+    try:
+        for frame in frames:
+            writer.write(frame)
+    finally:
+        writer.close()
+    write_png(strip, frame_strip(frames, args.strip_frames, args.strip_height))
+    result = {
+        "preset": args.preset, "labels": labels, "steps": args.steps, "seed": args.seed,
+        "episodes": args.episodes, "eval_seed": eval_seed,
+        "arms": {k: {kk: vv for kk, vv in v.items() if kk != "actor"} for k, v in arms.items()},
+        "figures": figures,
+        "video": {"path": str(video), "frames": len(frames), "fps": fps, "every": every,
+                  "bytes": video.stat().st_size},
+        "strip": {"path": str(strip), "bytes": strip.stat().st_size},
+    }
+    (args.out / f"{args.preset}.json").write_text(json.dumps(result, indent=2) + "\n")
+    keys = list(next(iter(figures.values())))
+    print(f"{args.preset}: {labels} labels, {args.steps} steps asked, seed {args.seed}, "
+          f"mean of {args.episodes} episodes; measured at "
+          + ", ".join(f"{k} {v['env_steps']} steps" for k, v in arms.items()))
+    print(f"{'policy':<12}" + "".join(f"{k:>16}" for k in keys))
+    for name, row in figures.items():
+        print(f"{name:<12}" + "".join(f"{row[k]:>16.3f}" for k in keys))
+    print(f"video {video} ({video.stat().st_size} bytes, {len(frames)} frames), "
+          f"strip {strip} ({strip.stat().st_size} bytes)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
