@@ -115,3 +115,12 @@ def test_write_png_round_trips(novel: ModuleType, tmp_path: Path) -> None:
     novel.write_png(tmp_path / "s.png", image)
     back = cv2.cvtColor(cv2.imread(str(tmp_path / "s.png")), cv2.COLOR_BGR2RGB)
     assert np.array_equal(back, image)
+
+
+def test_train_command(novel: ModuleType) -> None:
+    run = Path("runs/x")
+    assert novel.train_command("hopper-backflip", "oracle", 900, 1000, 2, run) == [
+        "prefdist", "train", "hopper-backflip", "--feedback", "oracle", "--labels", "900",
+        "--steps", "1000", "--seed", "2", "--run-dir", "runs/x", "--quiet"]
+    assert "--labels" not in novel.train_command("hopper-backflip", "true-reward", 900, 1000,
+                                                 2, run)

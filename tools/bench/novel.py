@@ -239,7 +239,7 @@ def train_command(preset: str, feedback: str, labels: int, steps: int, seed: int
                   run_dir: Path) -> list[str]:
     cmd = ["prefdist", "train", preset, "--feedback", feedback, "--steps", str(steps),
            "--seed", str(seed), "--run-dir", str(run_dir), "--quiet"]
-    return [*cmd[:4], "--labels", str(labels), *cmd[4:]] if feedback == "oracle" else cmd
+    return [*cmd[:5], "--labels", str(labels), *cmd[5:]] if feedback == "oracle" else cmd
 
 
 def checkpoint_steps(run_dir: Path) -> int:
