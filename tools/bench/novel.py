@@ -14,10 +14,12 @@ For a preset (``hopper-backflip`` or ``half-cheetah-one-leg``) this
    floor, and measures the behaviour from them (what the preset's oracle scores, in units a
    reader can check against the clip: see :func:`backflip_measure`, :func:`one_leg_measure`);
 3. writes ``OUT/PRESET.webm`` (the first ``--video-seconds`` of the trained policy's first
-   episode, ``--size`` pixels, in real time, showing at most ``--video-fps`` frames a second:
-   every step of HalfCheetah, every 5th of Hopper), ``OUT/PRESET.png`` (a strip of
-   ``--strip-frames`` frames evenly spaced over that clip, side by side) and
-   ``OUT/PRESET.json`` (the figures and the commands), and prints the figures as a table.
+   episode, ``--size`` pixels, filmed as the labelers' clips are (the model's ``track``
+   camera, :class:`prefdist.render.frames.RenderSettings`), in real time, showing at most
+   ``--video-fps`` frames a second: every step of HalfCheetah, every 5th of Hopper),
+   ``OUT/PRESET.png`` (a strip of ``--strip-frames`` frames evenly spaced over that clip,
+   side by side) and ``OUT/PRESET.json`` (the figures and the commands), and prints the
+   figures as a table.
 
 Examples (``MUJOCO_GL=egl`` renders headless)::
 
@@ -40,7 +42,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -187,13 +189,12 @@ def play(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None, episode
     steps, ``record_frames`` in all (or fewer, if the episode ends first)."""
     if record_every < 1:
         raise ValueError(f"record_every must be at least 1, got {record_every}")
-    render = record_frames > 0
-    if render:
-        from prefdist.render.gl import ensure_gl
+    from prefdist.render.frames import RenderSettings, close_render_env, make_render_env
 
-        ensure_gl()
-        task = replace(task, env_kwargs={**task.env_kwargs, "width": size[0], "height": size[1]})
-    env = make_env(task, render_mode="rgb_array" if render else None, episode_ends=True)
+    render = record_frames > 0
+    # Drawn as the labelers' clips are: the model's tracking camera, light shadows.
+    env = make_render_env(task, RenderSettings(width=size[0], height=size[1])) if render \
+        else make_env(task, episode_ends=True)
     env.action_space.seed(seed)
     out = []
     try:
@@ -218,7 +219,7 @@ def play(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None, episode
             out.append(Trajectory(np.array(qpos), np.array(qvel), contacts,
                                   np.array(rewards), frames))
     finally:
-        env.close()
+        close_render_env(env) if render else env.close()
     return out
 
 
