@@ -210,8 +210,10 @@ def test_eval_video_decodes(video_run_dir: Path, tmp_path: Path,
         frames.append(frame)
     capture.release()
     assert len(frames) == 16  # the frame after reset and one per step
-    assert frames[0].shape == (480, 480, 3)
+    assert frames[0].shape == (240, 320, 3)  # filmed as clips are drawn (their size, camera)
     assert frames[0].std() > 5  # a rendered scene, not a blank frame
+    # Filming changes nothing the policy sees: the same episodes as without a video.
+    assert evaluate(video_run_dir, episodes=2, seed=0).returns == result["returns"]
 
 
 def test_eval_video_of_pendulum_renders_headless(

@@ -128,11 +128,16 @@ def fit_frames(frames: np.ndarray, width: int, height: int) -> np.ndarray:
     return resize_frames(frames, *size)
 
 
-def make_render_env(spec: TaskSpec, settings: RenderSettings = DEFAULT_RENDER_SETTINGS) -> gym.Env:
-    """An ``rgb_array`` env of ``spec`` that draws frames as clips show them.
+def make_render_env(spec: TaskSpec, settings: RenderSettings = DEFAULT_RENDER_SETTINGS, *,
+                    seed: int | None = None, episode_ends: bool = False,
+                    reset: bool = True) -> gym.Env:
+    """An ``rgb_array`` env of ``spec`` that draws frames as clips show them (MuJoCo: the
+    model's tracking camera, the clip size and quality).
 
-    The same construction serves the clip renderer and anyone who wants live frames that
-    match replayed ones (tests). Close it with :func:`close_render_env`.
+    The same construction serves the clip renderer, ``prefdist eval --video`` and anyone who
+    wants live frames that match replayed ones (tests). ``seed`` and ``episode_ends`` are
+    :func:`~prefdist.envs.tasks.make_env`'s; ``reset=False`` leaves the first reset (and
+    its seed) to the caller. Close it with :func:`close_render_env`.
     """
     # Classic-control tasks draw with pygame, whose SDL would look for a display (and print
     # an error without one); offscreen drawing needs none. SDL would also install its own
@@ -147,7 +152,7 @@ def make_render_env(spec: TaskSpec, settings: RenderSettings = DEFAULT_RENDER_SE
             # A name the model lacks resolves to -1, Gymnasium's default free camera.
             kwargs["camera_name"] = settings.camera
         spec = replace(spec, env_kwargs=kwargs)
-    env = make_env(spec, render_mode="rgb_array")
+    env = make_env(spec, seed=seed, render_mode="rgb_array", episode_ends=episode_ends)
     if mujoco:
         quality = env.unwrapped.model.vis.quality  # type: ignore[attr-defined]
         # Read when the GL context is made, on the first render: set them before it.
@@ -155,7 +160,8 @@ def make_render_env(spec: TaskSpec, settings: RenderSettings = DEFAULT_RENDER_SE
         quality.offsamples = settings.multisamples
         if not settings.reflection:
             env.unwrapped.model.mat_reflectance[:] = 0  # type: ignore[attr-defined]
-    env.reset(seed=_RESET_SEED)
+    if reset:
+        env.reset(seed=_RESET_SEED)
     return env
 
 

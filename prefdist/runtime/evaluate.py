@@ -174,8 +174,12 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
             raise RuntimeError(str(e)) from None
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame (classic control)
     # Atari: a game is an episode here (in training the agent plays one endless game).
-    env = make_env(task, seed=seed, render_mode="rgb_array" if video_path else None,
-                   episode_ends=True)
+    if video_path is not None:  # filmed as clips are: MuJoCo's tracking camera, clip size
+        from prefdist.render.frames import make_render_env
+
+        env = make_render_env(task, seed=seed, episode_ends=True, reset=False)
+    else:
+        env = make_env(task, seed=seed, episode_ends=True)
     writer: WebmWriter | None = None
     video_frames = 0
 
@@ -199,7 +203,12 @@ def evaluate(run_dir: Path | str, episodes: int = 10, seed: int = 0,
     finally:
         if writer is not None:
             writer.close()
-        env.close()
+        if video_path is not None:
+            from prefdist.render.frames import close_render_env
+
+            close_render_env(env)
+        else:
+            env.close()
     returns, lengths = played.returns, played.lengths
     return EvalResult(task=task.name, episodes=episodes, seed=seed, returns=returns,
                       lengths=lengths, policy_version=int(weights.get("version", 0)),
