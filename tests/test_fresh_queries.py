@@ -219,8 +219,8 @@ def test_a_query_leased_meanwhile_is_not_withdrawn(tmp_path: Path) -> None:
 
 
 def test_the_oracle_lag_lets_queries_wait_for_env_steps(tmp_path: Path) -> None:
-    """What fresh queries need to act on with the synthetic oracle: its answers lag behind
-    by env steps (the initial queries, which RL waits for, are answered at once)."""
+    """What fresh queries need to act on with the synthetic oracle: its answers lag the
+    offers by env steps (the initial queries, which RL waits for, are answered at once)."""
     from prefdist.labels.oracle import SyntheticOracle
     from prefdist.runtime.reward_role import OracleLabeler
 
@@ -239,6 +239,13 @@ def test_the_oracle_lag_lets_queries_wait_for_env_steps(tmp_path: Path) -> None:
             assert queue.pending() == 1 and queue.leases_by_labeler() == {}
             assert oracle.drain(208) == 0
             assert oracle.drain(209) == 1 and queue.pending() == 0
+            # A replacement takes the withdrawn query's turn: no later than it would have.
+            (waiting,) = queue.offer_many([(_segment(20), _segment(21))])
+            assert oracle.drain(300) == 0
+            withdrawn, (new,) = queue.replace([waiting.id], [(_segment(22), _segment(23))],
+                                              [0.5])
+            assert withdrawn == [waiting] and oracle.drain(399) == 0
+            assert oracle.drain(400) == 1 and store.comparisons()[-1].left_id == new.left_id
             assert OracleLabeler(queue, SyntheticOracle(seed=0), store).drain(5) == 0
         finally:
             queue.close()

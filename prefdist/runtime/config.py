@@ -106,8 +106,8 @@ class RunConfig:
     # unleased and replace those no longer among the most informative by better ones (see
     # prefdist.runtime.query_source). Needs disagreement selection with an ensemble.
     fresh_queries: bool = False
-    # The in-process oracle answers a query offered during RL only once it has waited this
-    # many env steps, as people's answers lag behind (what fresh_queries acts on); 0: at once.
+    # The in-process oracle's answers lag the offers made during RL by this many env steps,
+    # as people's answers do (what fresh_queries acts on); 0: at once.
     oracle_lag: int = 0
     # Ray placement, human feedback: render-worker actors that draw the clips (each with
     # worker_cpus CPUs and render_gpus of a GPU, which puts them on GPU nodes). 0, and the

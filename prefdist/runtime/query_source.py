@@ -82,7 +82,7 @@ class RewardRoleConfig:
     # Re-score waiting queries after each model update and replace those no longer among
     # the most informative (see the module docstring); beyond the paper.
     fresh_queries: bool = False
-    # Env steps the in-process oracle lets a query wait before answering it (see
+    # Env steps the in-process oracle's answers lag the offers by (see
     # prefdist.runtime.reward_role.OracleLabeler); 0: at once.
     oracle_lag: int = 0
 

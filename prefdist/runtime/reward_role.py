@@ -18,6 +18,7 @@ import contextlib
 import os
 import time
 import uuid
+from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
@@ -291,38 +292,48 @@ class RewardModelRole(RoleIdentity):
 class OracleLabeler:
     """The in-process synthetic oracle: leases from the same queue a gRPC client would.
 
-    ``lag``: a query offered during RL is answered only once it has waited ``lag`` env
-    steps (a labeler's delay, counted in RL progress so that a seeded run stays
-    reproducible), so that queries wait in the queue as they do for people; the initial
-    queries, which RL waits for, are answered at once. Their wait restarts on a resume."""
+    ``lag``: its answers lag ``lag`` env steps behind the offers, as a labeler working
+    through a backlog does: the k-th answer is given once the k-th query offered during RL
+    has waited ``lag`` env steps, to the oldest query waiting then (one that fresh queries
+    put in place of a withdrawn one takes the withdrawn one's turn, since a replacement does
+    not count as an offer). Counted in RL progress, so that a seeded run stays
+    reproducible. The initial queries, which RL waits for, are answered at once; on a
+    resume the queries waiting then start their wait again."""
 
     def __init__(self, queue: QueryQueue, oracle: SyntheticOracle, store: LabelStore,
                  labeler: str = "oracle", lag: int = 0) -> None:
         self.queue, self.oracle, self.store, self.labeler = queue, oracle, store, labeler
         self.lag = lag
-        self._seen: dict[str, int] = {}  # query id -> env steps when first seen pending
+        self._turns: deque[int] = deque()  # env steps of each unanswered offer, oldest first
+        self._offered: int | None = None  # the queue's offer count at the last drain
 
-    def _due(self, query_id: str, env_steps: int) -> bool:
+    def _count_offers(self, env_steps: int) -> None:
+        offered = self.queue.offered
+        if self._offered is None:
+            self._turns.extend([env_steps] * self.queue.pending())
+        else:
+            self._turns.extend([env_steps] * max(0, offered - self._offered))
+        self._offered = offered
+
+    def _due(self, env_steps: int) -> bool:
         if self.lag == 0 or env_steps == 0:
             return True
-        return env_steps - self._seen.get(query_id, env_steps) >= self.lag
+        return bool(self._turns) and env_steps - self._turns[0] >= self.lag
 
     def drain(self, env_steps: int = 0) -> int:
         """Answer every pending query that is due (all of them without a ``lag``); returns
         how many were answered. All the answers are submitted before any is awaited, so
         they share one group commit."""
         if self.lag:
-            pending = self.queue.pending_queries()
-            live = {q.id for q in pending}
-            self._seen = {qid: step for qid, step in self._seen.items() if qid in live}
-            for q in pending:
-                self._seen.setdefault(q.id, env_steps)
+            self._count_offers(env_steps)
         futures = []
         while (lease := self.queue.lease(self.labeler)) is not None:
             query = lease.query
-            if not self._due(query.id, env_steps):  # the oldest is not due: none is
+            if not self._due(env_steps):
                 self.queue.release(query.id, self.labeler)
                 break
+            if self._turns:
+                self._turns.popleft()
             left = self.store.get_segment(query.left_id)
             right = self.store.get_segment(query.right_id)
             choice = self.oracle.label(left, right)
