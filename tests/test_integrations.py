@@ -406,7 +406,12 @@ def test_join_run_reads_the_run_directory_and_names_what_is_missing(tmp_path: Pa
     import json
     import subprocess
 
+    from prefdist.integrations import runs
     from prefdist.integrations.runs import join_run
+    from prefdist.runtime import run_dir
+
+    assert (runs.SERVICES_FILE, runs.TOKENS_FILE) == (run_dir.SERVICES_FILE,
+                                                      run_dir.TOKENS_FILE)
 
     with pytest.raises(RuntimeError, match=r"no run serves from .* no services.json"):
         join_run(tmp_path, timeout=0.2)

@@ -23,9 +23,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from prefdist.runtime.run_dir import TOKENS_FILE
-
+# The run directory's files (prefdist.runtime.run_dir's layout, on the same import floor as
+# this package, so not imported from there; tests/test_integrations.py checks they agree).
 SERVICES_FILE = "services.json"
+TOKENS_FILE = "tokens.json"
 
 
 @dataclass(frozen=True)
