@@ -264,10 +264,18 @@ class QueryQueue:
             return []
         scores = ([float(disagreement)] * len(pairs) if isinstance(disagreement, float | int)
                   else [float(d) for d in disagreement])
-        # NaN as math.nan, the store's: a query restored after a restart compares equal.
-        scores = [math.nan if math.isnan(d) else d for d in scores]
         if len(scores) != len(pairs):
             raise ValueError(f"{len(scores)} disagreements for {len(pairs)} pairs")
+        # Written by the label writer thread, in the transaction of the labels waiting then
+        # (if any): offering costs the labels no disk flush of their own.
+        return self._put_offer(self._new_offer(pairs, scores, segments_stored))
+
+    def _new_offer(self, pairs: list[tuple[Segment, Segment]], scores: list[float],
+                   segments_stored: bool = False) -> _Offer:
+        """New queries of ``pairs`` and the segments of theirs not stored yet (compressed
+        here, on the offering thread), for :meth:`_put_offer`."""
+        # NaN as math.nan, the store's: a query restored after a restart compares equal.
+        scores = [math.nan if math.isnan(d) else d for d in scores]
         segments: dict[str, Segment] = {}
         if not segments_stored:
             with self._lock:
@@ -279,12 +287,8 @@ class QueryQueue:
         queries = [Query(uuid.uuid4().hex, left.id, right.id, now, score,
                          left.truth.ret, right.truth.ret, len(left))
                    for (left, right), score in zip(pairs, scores, strict=True)]
-        # Written by the label writer thread, in the transaction of the labels waiting then
-        # (if any): offering costs the labels no disk flush of their own. Compressing the
-        # segments is done here, on the offering thread.
-        offer = _Offer(queries, [_record_of(q) for q in queries],
-                       self.store.encode_segments(segments.values()))
-        return self._put_offer(offer)
+        return _Offer(queries, [_record_of(q) for q in queries],
+                      self.store.encode_segments(segments.values()))
 
     def _put_offer(self, offer: _Offer, withdraw: list[str] | None = None) -> list[Query]:
         """Hand ``offer`` to the label writer and wait until it is durable; with
@@ -346,19 +350,7 @@ class QueryQueue:
             raise ValueError(f"{len(pairs)} replacements for {len(withdraw)} queries")
         if not pairs:
             return [], []
-        scores = [math.nan if math.isnan(d) else float(d) for d in disagreement]
-        with self._lock:
-            known = set(self._stored_segments)
-        segments: dict[str, Segment] = {}
-        for seg in (seg for pair in pairs for seg in pair):
-            if seg.id not in known:
-                segments.setdefault(seg.id, seg)
-        now = time.time()
-        queries = [Query(uuid.uuid4().hex, left.id, right.id, now, score,
-                         left.truth.ret, right.truth.ret, len(left))
-                   for (left, right), score in zip(pairs, scores, strict=True)]
-        offer = _Offer(queries, [_record_of(q) for q in queries],
-                       self.store.encode_segments(segments.values()))
+        offer = self._new_offer(pairs, [float(d) for d in disagreement])
         offered = self._put_offer(offer, withdraw)
         return list(offer.withdrawn), offered
 
