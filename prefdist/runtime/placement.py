@@ -212,15 +212,26 @@ def start_local_ray(**options: Any) -> None:
     2-core machine that has run out (CI, 2026-12-18: "The current node timed out during
     startup"). The half-started node is shut down and started once more.
     """
+    _init_twice("timed out during startup", include_dashboard=False, **options)
+
+
+def join_ray(address: str) -> None:
+    """``ray.init`` joining the cluster at ``address``, tried twice: through Ray Client
+    (``ray://``) the cluster's proxier starts a server for each client, which on a loaded
+    machine can die while starting (CI, 2026-12-18: "Initialization failure from server")."""
+    _init_twice("Initialization failure from server", address=address)
+
+
+def _init_twice(transient: str, **options: Any) -> None:
+    """``ray.init(**options)``; once more after a failure whose message holds ``transient``."""
     import ray
 
     for attempt in (1, 2):
         try:
-            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False,
-                     **options)
+            ray.init(log_to_driver=False, configure_logging=False, **options)
             return
         except Exception as e:
-            if attempt == 2 or "timed out during startup" not in str(e):
+            if attempt == 2 or transient not in str(e):
                 raise
             ray.shutdown()
 
@@ -366,7 +377,7 @@ class RayPlacement:
                     start_local_ray(num_cpus=num_cpus or os.cpu_count())
                 else:
                     check_reachable(address)
-                    ray.init(address=address, log_to_driver=False, configure_logging=False)
+                    join_ray(address)
             except ClusterUnreachable:
                 raise
             except (ConnectionError, RuntimeError, ValueError) as e:
