@@ -454,16 +454,71 @@ def test_presets_build_the_atari_stack_with_frames_for_clips() -> None:
     env.close()
 
 
-def test_enduro_even_prefers_neither_passing_nor_being_passed() -> None:
+def _enduro_frame(ground: tuple[int, int, int] = (0, 68, 0)) -> np.ndarray:
+    """A hand-built Enduro console frame: ground, the black border, the road's edges (one
+    pixel wide, the player's colour) and the player's car at its slowest position."""
+    frame = np.zeros((210, 160, 3), np.uint8)
+    frame[51:155, 8:] = ground
+    for y in range(100, 155):
+        frame[y, 130 - y // 2] = frame[y, 40 + y // 2] = (192, 192, 192)
+    frame[139:150, 84:100] = (192, 192, 192)
+    return frame
+
+
+class _Screen:
+    """What stay_even_reward reads of an env: the console's current frame."""
+
+    def __init__(self, frame: np.ndarray) -> None:
+        self.unwrapped = self
+        self.ale = self
+        self.frame = frame
+
+    def getScreenRGB(self) -> np.ndarray:  # the ALE's name
+        return self.frame
+
+
+def test_enduro_even_scores_cars_level_with_the_players() -> None:
+    from prefdist.envs.wrappers import car_level_with_player
+
+    for ground in [(0, 68, 0), (236, 236, 236), (74, 74, 74), (0, 0, 0)]:  # day, snow, fog, night
+        empty = _enduro_frame(ground)
+        assert not car_level_with_player(empty)  # the player's car and the road's edges alone
+        beside = empty.copy()
+        beside[144:155, 40:52] = (110, 156, 66)  # a car in the left lane, level with ours
+        assert car_level_with_player(beside)
+        ahead = empty.copy()
+        ahead[110:120, 60:70] = (110, 156, 66)  # a car further up the road
+        assert not car_level_with_player(ahead)
+    lights = _enduro_frame((0, 0, 0))
+    lights[146:148, 110:112] = lights[146:148, 116:118] = (214, 92, 214)  # tail lights at night
+    assert car_level_with_player(lights)
+    with pytest.raises(ValueError, match="210, 160, 3"):
+        car_level_with_player(np.zeros((84, 84), np.uint8))
+
+
+def test_enduro_even_prefers_the_clip_that_holds_level_with_a_car() -> None:
     from prefdist.envs.tasks import make_env, resolve_task
-    from prefdist.envs.wrappers import stay_even_reward
+    from prefdist.envs.wrappers import ENDURO_LEVEL_BONUS, stay_even_reward
 
     spec = resolve_task("enduro-even")
     assert spec.env_id == resolve_task("enduro").env_id and spec.oracle == "stay_even"
-    assert [stay_even_reward(None, None, r, {}) for r in (1.0, -1.0, 0.0)] == [-1.0, -1.0, 0.0]  # type: ignore[arg-type]
+    empty = _enduro_frame()
+    beside = empty.copy()
+    beside[144:155, 40:52] = (110, 156, 66)
+
+    def clip(frames: list[np.ndarray], scores: list[float]) -> float:
+        return sum(stay_even_reward(_Screen(f), None, r, {}) for f, r in zip(frames, scores,
+                                                                             strict=True))
+
+    even = clip([beside] * 25, [0.0] * 25)  # alongside a car the whole clip
+    still = clip([empty] * 25, [0.0] * 25)  # no car near, nothing passed (standing still)
+    passing = clip([beside] * 3 + [empty] * 22, [0.0, 0.0, 1.0] + [0.0] * 22)  # draws level, passes
+    passed = clip([beside] * 3 + [empty] * 22, [0.0, 0.0, -1.0] + [0.0] * 22)  # is passed
+    assert even == pytest.approx(25 * ENDURO_LEVEL_BONUS)
+    assert even > still == 0.0 > passing == passed
     env = make_env(spec, seed=0)
     env.reset()
     for _ in range(20):
         _, _, _, _, info = env.step(env.action_space.sample())
-        assert info[TRUE_REWARD_KEY] <= 0.0
+        assert info[TRUE_REWARD_KEY] <= ENDURO_LEVEL_BONUS
     env.close()

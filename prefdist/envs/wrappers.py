@@ -75,11 +75,51 @@ def healthy_forward_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[
     return forward + _info_term(info, "reward_survive", "healthy_forward")
 
 
+# Enduro keeping level with other cars (Section 3.2's novel Atari behaviour, scripted): the
+# console frame's rows that the player's car covers at every speed (its 11 rows start at
+# y = 139-144 as it speeds up), the columns left of the playfield (the console's black
+# border), the colour of the player's car and of the road's edges (both drawn in it), how
+# many other-coloured pixels in those rows make a car level with the player's, and what
+# each step with one there earns.
+ENDURO_LEVEL_ROWS = slice(144, 150)
+ENDURO_PLAYFIELD_LEFT = 8
+ENDURO_PLAYER_RGB = (192, 192, 192)
+ENDURO_LEVEL_MIN_PIXELS = 4
+ENDURO_LEVEL_BONUS = 0.1
+
+
+def car_level_with_player(frame: np.ndarray) -> bool:
+    """Whether another car is level with the player's in an Enduro console frame
+    (``(210, 160, 3)`` RGB): some of its pixels lie in the rows the player's car covers.
+
+    In those rows each row's most common colour is the ground (grass, snow, fog or night),
+    the player's car and the road's edges are :data:`ENDURO_PLAYER_RGB`, and anything else
+    is another car (by day its body, at night its tail lights): at least
+    :data:`ENDURO_LEVEL_MIN_PIXELS` such pixels count as one beside the player's."""
+    band = np.asarray(frame, dtype=np.int32)[ENDURO_LEVEL_ROWS, ENDURO_PLAYFIELD_LEFT:]
+    if band.ndim != 3 or band.shape[-1] != 3:
+        raise ValueError(f"an Enduro frame is (210, 160, 3) RGB, got {np.shape(frame)}")
+    colours = (band[..., 0] << 16) | (band[..., 1] << 8) | band[..., 2]
+    r, g, b = ENDURO_PLAYER_RGB
+    other = colours != ((r << 16) | (g << 8) | b)
+    for row, row_other in zip(colours, other, strict=True):
+        values, counts = np.unique(row, return_counts=True)
+        row_other &= row != values[counts.argmax()]
+    return int(other.sum()) >= ENDURO_LEVEL_MIN_PIXELS
+
+
 def stay_even_reward(env: gym.Env, obs: Any, reward: float, info: Mapping[str, Any]) -> float:
-    """Enduro's novel behaviour, "ride alongside other cars": every pass costs one, whoever
-    passes (Enduro scores +1 for a car passed and -1 for being passed), so the best a
-    driver can do is hold the other cars' speed beside them."""
-    return -abs(float(reward))
+    """Enduro's novel behaviour, "keep alongside other cars", as what a person can check in
+    a clip: every step with another car level with the player's earns
+    :data:`ENDURO_LEVEL_BONUS` (:func:`car_level_with_player`, on the console's current
+    frame), and every pass the game scores costs 1, either way (Enduro scores +1 for a car
+    passed and -1 for being passed by one passed before). So the best a driver can do is
+    draw level with a car and hold its speed there. Crawling along, as a random policy does,
+    earns only the moments in which faster cars overtake it (about 11% of steps, and the
+    game does not score those), racing earns a charge per car."""
+    frame = env.unwrapped.ale.getScreenRGB()  # type: ignore[attr-defined]
+    level = ENDURO_LEVEL_BONUS if car_level_with_player(frame) else 0.0
+    return level - abs(float(reward))
 
 
 def floor_contacts(env: gym.Env) -> frozenset[str]:
