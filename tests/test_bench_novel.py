@@ -124,3 +124,32 @@ def test_train_command(novel: ModuleType) -> None:
         "--steps", "1000", "--seed", "2", "--run-dir", "runs/x", "--quiet"]
     assert "--labels" not in novel.train_command("hopper-backflip", "true-reward", 900, 1000,
                                                  2, run)
+    assert novel.train_command("enduro-even", "oracle", 500, 10, 0, run,
+                               ["initial_labels=150", "pretrain_epochs=30"])[-4:] == [
+        "--set", "initial_labels=150", "--set", "pretrain_epochs=30"]
+
+
+def test_stay_even_measure(novel: ModuleType) -> None:
+    level = np.array([False] * 10 + [True] * 30 + [False] * 60)
+    passes = np.zeros(100, int)
+    passes[[45, 70]] = 1
+    rewards = 0.1 * level - passes
+    m = novel.stay_even_measure(novel.ConsoleTrajectory(level, passes, rewards))
+    assert m["level"] == pytest.approx(0.3) and m["passes_per_1k"] == pytest.approx(20.0)
+    assert m["steps"] == 100 and m["oracle_return"] == pytest.approx(3.0 - 2.0)
+    with pytest.raises(ValueError, match="one value per step"):
+        novel.ConsoleTrajectory(level, passes[:-1], rewards)
+
+
+def test_play_console_reads_passes_back_from_the_oracle(novel: ModuleType) -> None:
+    """A real Enduro game at full throttle: what the measure counts matches what the oracle
+    paid, step by step, and frames are the console's, twice its size."""
+    from prefdist.envs.tasks import resolve_task
+
+    task = resolve_task("enduro-even")
+    (traj,) = novel.play_console(task, lambda obs: 1, 1, 0, record_frames=3,  # accelerate
+                                 max_steps=800)
+    assert len(traj.level) == 800
+    assert np.allclose(0.1 * traj.level - traj.passes, traj.rewards)
+    assert traj.passes.sum() > 0 and traj.level.any()  # at full speed it passes cars
+    assert len(traj.frames) == 3 and traj.frames[0].shape == (420, 320, 3)

@@ -106,8 +106,9 @@ NOVEL_GUIDES: dict[str, str] = {
                             "Any moment the front leg, the body or the head touches the "
                             "ground is bad, however fast it goes; when neither clip does, "
                             "the faster one to the right is better.",
-    "enduro-even": "Enduro, stay even: keep level with the other cars, neither passing them "
-                   "nor being passed. Every pass, either way, is bad.",
+    "enduro-even": "Enduro, stay even: drive level with another car, beside it, and stay "
+                   "there, neither passing it nor being passed. The more of the clip a car "
+                   "is level with yours, the better; every pass, either way, is bad.",
 }
 
 _NO_GUIDE = ("The paper gives no guide for this task: ask the run's operator what counts as "

@@ -1,22 +1,25 @@
-"""The paper's novel MuJoCo behaviours (Section 3.2), learned from a scripted oracle: train,
-then show the final policy and measure how far it got.
+"""The paper's novel behaviours (Section 3.2), learned from a scripted oracle: train, then
+show the final policy and measure how far it got.
 
-For a preset (``hopper-backflip`` or ``half-cheetah-one-leg``) this
+For a preset (``hopper-backflip``, ``half-cheetah-one-leg`` or ``enduro-even``) this
 
-1. trains ``prefdist train PRESET --feedback oracle --labels N --steps S --seed K`` into
-   ``RUNS/PRESET-oracle-sK`` (skipped when that run directory already holds a finished run,
-   so a second call only measures), and with ``--reference`` the same steps on the oracle's
-   reward itself (``--feedback true-reward``, into ``RUNS/PRESET-true-reward-sK``): what RL
-   reaches in the budget when the reward is known, which separates "too few RL steps" from
-   "the preferences did not teach it";
+1. trains ``prefdist train PRESET --feedback oracle --labels N --steps S --seed K`` (and
+   any ``--set KEY=VALUE``) into ``RUNS/PRESET-oracle-sK`` (skipped when that run directory
+   already holds a finished run, so a second call only measures), and with ``--reference``
+   the same steps on the oracle's reward itself (``--feedback true-reward``, into
+   ``RUNS/PRESET-true-reward-sK``): what RL reaches in the budget when the reward is known,
+   which separates "too few RL steps" from "the preferences did not teach it";
 2. plays ``--episodes`` deterministic episodes of each policy, and as many of uniformly
-   random actions, recording per step the simulator's state and which geoms touch the
-   floor, and measures the behaviour from them (what the preset's oracle scores, in units a
-   reader can check against the clip: see :func:`backflip_measure`, :func:`one_leg_measure`);
+   random actions, recording per step what the preset's oracle reads (MuJoCo: the
+   simulator's state and which geoms touch the floor; Enduro: whether a car is level with
+   the player's on the console frame, and the passes scored), and measures the behaviour
+   from them in units a reader can check against the clip (:func:`backflip_measure`,
+   :func:`one_leg_measure`, :func:`stay_even_measure`);
 3. writes ``OUT/PRESET.webm`` (the first ``--video-seconds`` of the trained policy's first
-   episode, ``--size`` pixels, filmed as the labelers' clips are (the model's ``track``
-   camera, :class:`prefdist.render.frames.RenderSettings`), in real time, showing at most
-   ``--video-fps`` frames a second: every step of HalfCheetah, every 5th of Hopper),
+   episode: MuJoCo at ``--size`` pixels, filmed as the labelers' clips are (the model's
+   ``track`` camera, :class:`prefdist.render.frames.RenderSettings`), in real time, showing
+   at most ``--video-fps`` frames a second: every step of HalfCheetah, every 5th of Hopper;
+   Atari every agent step, the console's frame at twice its size),
    ``OUT/PRESET.png`` (a strip of ``--strip-frames`` frames evenly spaced over that clip,
    side by side) and ``OUT/PRESET.json`` (the figures and the commands), and prints the
    figures as a table.
@@ -27,10 +30,14 @@ Examples (``MUJOCO_GL=egl`` renders headless)::
     python tools/bench/novel.py half-cheetah-one-leg --labels 800 --steps 200000 --reference
     # the paper's budget, e.g. on a cluster node:
     python tools/bench/novel.py hopper-backflip --labels 900 --steps 2000000 --reference
+    # Enduro on a CPU: fewer labels up front and shorter pretraining than the Atari defaults
+    python tools/bench/novel.py enduro-even --labels 500 --steps 250000 \
+        --set initial_labels=150 --set pretrain_epochs=30
 
 The measures are computed from the same state the oracle reads (``qpos``, ``qvel`` and
-:func:`prefdist.envs.wrappers.floor_contacts`), but counted as a person would count them in
-the video (whole flips, share of steps on one leg), not as the oracle's pro-rata points.
+:func:`prefdist.envs.wrappers.floor_contacts`; the console frame), but counted as a person
+would count them in the video (whole flips, share of steps on one leg, share of steps beside
+a car and passes), not as the oracle's pro-rata points.
 """
 
 from __future__ import annotations
@@ -62,7 +69,7 @@ from prefdist.envs.wrappers import (  # noqa: E402
     floor_contacts,
 )
 
-PAPER_LABELS = {"hopper-backflip": 900, "half-cheetah-one-leg": 800}
+PAPER_LABELS = {"hopper-backflip": 900, "half-cheetah-one-leg": 800, "enduro-even": 1300}
 
 
 @dataclass
@@ -140,9 +147,43 @@ def one_leg_measure(traj: Trajectory) -> dict[str, float]:
     }
 
 
-MEASURES: dict[str, Callable[[Trajectory], dict[str, float]]] = {
+@dataclass
+class ConsoleTrajectory:
+    """One Atari game, step by step (T each): whether another car was level with the
+    player's (:func:`~prefdist.envs.wrappers.car_level_with_player` on the console frame)
+    and the passes the game scored (either way) after each step, and the oracle's reward."""
+
+    level: np.ndarray
+    passes: np.ndarray
+    rewards: np.ndarray
+    frames: list[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not (self.level.shape == self.passes.shape == self.rewards.shape) or \
+                self.level.ndim != 1:
+            raise ValueError(f"level, passes and rewards must be one value per step, got "
+                             f"shapes {self.level.shape}, {self.passes.shape}, "
+                             f"{self.rewards.shape}")
+
+
+def stay_even_measure(traj: ConsoleTrajectory) -> dict[str, float]:
+    """Enduro: ``level``, the share of steps with another car level with the player's (what
+    the oracle pays for); ``passes_per_1k``, the passes the game scored, either way, per
+    1,000 steps (what it charges); ``steps``, the game's length (a day, 13,000-odd frames,
+    unless enough cars are passed); and the oracle's return."""
+    steps = len(traj.level)
+    return {
+        "level": float(traj.level.mean()) if steps else 0.0,
+        "passes_per_1k": float(1000.0 * traj.passes.sum() / steps) if steps else 0.0,
+        "steps": float(steps),
+        "oracle_return": float(traj.rewards.sum()),
+    }
+
+
+MEASURES: dict[str, Callable[[Any], dict[str, float]]] = {
     "hopper-backflip": backflip_measure,
     "half-cheetah-one-leg": one_leg_measure,
+    "enduro-even": stay_even_measure,
 }
 
 
@@ -223,6 +264,49 @@ def play(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None, episode
     return out
 
 
+def play_console(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None,
+                 episodes: int, seed: int, record_frames: int = 0, scale: int = 2,
+                 max_steps: int | None = None) -> list[ConsoleTrajectory]:
+    """``episodes`` games of an Atari task (each to its game over, as ``prefdist eval``
+    plays them, or for ``max_steps``), game k from ``reset(seed=seed + k)``; the first
+    game's first ``record_frames`` console frames are kept, ``scale`` times the console's
+    size.
+
+    The passes are read back from the oracle's reward, which is ``ENDURO_LEVEL_BONUS`` for a
+    car level minus one per pass (an evaluation game charges no game over); four frames
+    rarely hold two passes, and the oracle's clip to [-1, 1] would count those as one."""
+    import cv2
+
+    from prefdist.envs.wrappers import ENDURO_LEVEL_BONUS, car_level_with_player
+
+    env = make_env(task, episode_ends=True)
+    env.action_space.seed(seed)
+    out = []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            level: list[bool] = []
+            rewards: list[float] = []
+            frames: list[np.ndarray] = []
+            done = False
+            while not done:
+                action = env.action_space.sample() if act is None else act(np.asarray(obs))
+                obs, _, terminated, truncated, info = env.step(action)
+                screen = env.unwrapped.ale.getScreenRGB()  # type: ignore[attr-defined]
+                level.append(car_level_with_player(screen))
+                rewards.append(float(info[TRUE_REWARD_KEY]))
+                if k == 0 and len(frames) < record_frames:
+                    frames.append(cv2.resize(screen, None, fx=scale, fy=scale,
+                                             interpolation=cv2.INTER_NEAREST))
+                done = terminated or truncated or len(level) == max_steps
+            lv, rw = np.array(level, bool), np.array(rewards)
+            passes = np.round(ENDURO_LEVEL_BONUS * lv - rw).astype(int)
+            out.append(ConsoleTrajectory(lv, passes, rw, frames))
+    finally:
+        env.close()
+    return out
+
+
 def policy_actor(run_dir: Path) -> Callable[[np.ndarray], np.ndarray]:
     """The run's final policy, acting deterministically (as ``prefdist eval`` plays it)."""
     from prefdist.runtime.evaluate import build_policy, load_policy_weights, load_task
@@ -237,9 +321,10 @@ def policy_actor(run_dir: Path) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def train_command(preset: str, feedback: str, labels: int, steps: int, seed: int,
-                  run_dir: Path) -> list[str]:
+                  run_dir: Path, sets: Sequence[str] = ()) -> list[str]:
     cmd = ["prefdist", "train", preset, "--feedback", feedback, "--steps", str(steps),
            "--seed", str(seed), "--run-dir", str(run_dir), "--quiet"]
+    cmd += [arg for kv in sets for arg in ("--set", kv)]
     return [*cmd[:5], "--labels", str(labels), *cmd[5:]] if feedback == "oracle" else cmd
 
 
@@ -288,6 +373,9 @@ def main(argv: list[str] | None = None) -> int:
                         "900 for the backflip, 800 for one leg)")
     parser.add_argument("--steps", type=int, default=200_000, help="env steps of RL")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="sets", action="append", default=[],
+                        metavar="KEY=VALUE", help="a run setting for both arms' training "
+                        "(prefdist train --set), e.g. initial_labels=150")
     parser.add_argument("--reference", action="store_true",
                         help="also train (and measure) RL on the oracle's reward itself")
     parser.add_argument("--runs", type=Path, default=Path("runs/novel"),
@@ -320,7 +408,8 @@ def main(argv: list[str] | None = None) -> int:
     arms: dict[str, Any] = {}
     for feedback in ("oracle", "true-reward") if args.reference else ("oracle",):
         run_dir = args.runs / f"{args.preset}-{feedback}-s{args.seed}"
-        cmd = train_command(args.preset, feedback, labels, args.steps, args.seed, run_dir)
+        cmd = train_command(args.preset, feedback, labels, args.steps, args.seed, run_dir,
+                            args.sets)
         summary = train(cmd, run_dir, args.as_is)
         arms[feedback] = {"command": " ".join(cmd), "run_dir": str(run_dir),
                           "env_steps": checkpoint_steps(run_dir),
@@ -330,16 +419,22 @@ def main(argv: list[str] | None = None) -> int:
 
     # Software GL renders a 320x240 MuJoCo frame in ~0.2-1 s of a core: the video shows
     # every step up to --video-fps, and every k-th step of faster tasks (Hopper: 125 steps/s).
-    every = max(1, round(1.0 / (float(task.dt or 0.05) * args.video_fps)))
-    fps = 1.0 / (float(task.dt or 0.05) * every)
+    # An Atari video shows every agent step (4 console frames: 15 a second), console frames
+    # at twice their size.
+    dt = float(task.dt or 0.05)
+    every = 1 if task.is_atari else max(1, round(1.0 / (dt * args.video_fps)))
+    fps = 1.0 / (dt * every)
     record = max(args.strip_frames, round(args.video_seconds * fps))
     eval_seed = 10_000
     figures: dict[str, dict[str, float]] = {}
     frames: list[np.ndarray] = []
     for name, arm in [*arms.items(), ("random", {"actor": None})]:
-        trajs = play(task, arm["actor"], args.episodes, eval_seed,
-                     record_frames=record if name == "oracle" else 0, record_every=every,
-                     size=size)  # type: ignore[arg-type]
+        recording = record if name == "oracle" else 0
+        trajs: Sequence[Any] = (
+            play_console(task, arm["actor"], args.episodes, eval_seed, recording)
+            if task.is_atari else
+            play(task, arm["actor"], args.episodes, eval_seed, record_frames=recording,
+                 record_every=every, size=size))  # type: ignore[arg-type]
         figures[name] = summarise([measure(t) for t in trajs])
         frames = frames or trajs[0].frames
 
