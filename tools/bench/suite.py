@@ -588,7 +588,7 @@ def render_report(data: ReportInput, notes: dict[str, str],
             cells.append(_with_ratio(c, true, base))
         lines.append(f"| {task} | " + " | ".join(cells) + f" | {true.show() if true else 'not run'}"
                      f" | {_fmt(base)} |")
-    lines += ["", "Cells: return (ratio).", ""]
+    lines += ["", "Cells: return (ratio), mean over seeds; curves: seed 0.", ""]
     lines += [f"![{t}]({figures[f'labels-{t}']})" for t in SECOND_TASKS
               if f"labels-{t}" in figures]
     lines += ["", "## Ablations (Figure 5) at 700 labels", "",
@@ -601,8 +601,8 @@ def render_report(data: ReportInput, notes: dict[str, str],
         cells += [_with_ratio(gather(v[f"pref{BASE_LABELS}-{a}"], r), true, base)
                   for a in ABLATIONS]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    lines += ["", "Cells: return (ratio against the true-reward runs of the tasks table). "
-              "What each ablation sets: docs/fidelity.md.", ""]
+    lines += ["", "Cells: return (ratio against the true-reward runs of the tasks table), mean "
+              "over seeds; curves: seed 0. What each ablation sets: docs/fidelity.md.", ""]
     lines += [f"![{t}]({figures[f'ablations-{t}']})" for t in SECOND_TASKS
               if f"ablations-{t}" in figures]
     lines += ["", "## Fresh queries (beyond the paper)", "",
