@@ -267,7 +267,7 @@ def play(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None, episode
 def play_console(task: TaskSpec, act: Callable[[np.ndarray], np.ndarray] | None,
                  episodes: int, seed: int, record_frames: int = 0, scale: int = 2,
                  max_steps: int | None = None) -> list[ConsoleTrajectory]:
-    """``episodes`` games of an Atari task (each to its game over, as ``prefdist eval``
+    """``episodes`` games of an Enduro task (each to its game over, as ``prefdist eval``
     plays them, or for ``max_steps``), game k from ``reset(seed=seed + k)``; the first
     game's first ``record_frames`` console frames are kept, ``scale`` times the console's
     size.
@@ -370,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("preset", choices=sorted(MEASURES))
     parser.add_argument("--labels", type=int, help="label budget (default: the paper's, "
-                        "900 for the backflip, 800 for one leg)")
+                        "900 for the backflip, 800 for one leg, 1,300 for Enduro)")
     parser.add_argument("--steps", type=int, default=200_000, help="env steps of RL")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", dest="sets", action="append", default=[],
