@@ -96,9 +96,10 @@ def car_level_with_player(frame: np.ndarray) -> bool:
     the player's car and the road's edges are :data:`ENDURO_PLAYER_RGB`, and anything else
     is another car (by day its body, at night its tail lights): at least
     :data:`ENDURO_LEVEL_MIN_PIXELS` such pixels count as one beside the player's."""
-    band = np.asarray(frame, dtype=np.int32)[ENDURO_LEVEL_ROWS, ENDURO_PLAYFIELD_LEFT:]
-    if band.ndim != 3 or band.shape[-1] != 3:
-        raise ValueError(f"an Enduro frame is (210, 160, 3) RGB, got {np.shape(frame)}")
+    frame = np.asarray(frame)
+    if frame.ndim != 3 or frame.shape[-1] != 3:
+        raise ValueError(f"an Enduro frame is (210, 160, 3) RGB, got {frame.shape}")
+    band = frame[ENDURO_LEVEL_ROWS, ENDURO_PLAYFIELD_LEFT:].astype(np.int32)
     colours = (band[..., 0] << 16) | (band[..., 1] << 8) | band[..., 2]
     r, g, b = ENDURO_PLAYER_RGB
     other = colours != ((r << 16) | (g << 8) | b)
