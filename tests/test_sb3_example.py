@@ -19,11 +19,12 @@ from prefdist.integrations.runs import labels_in, serve_run
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ROOT = Path(__file__).resolve().parent.parent
-STEPS = 32_768  # 8 PPO updates of 4 x 1024 steps
+STEPS = 40_960  # 10 PPO updates of 4 x 1024 steps
 LABELS = 200  # the Pendulum budget: 100 labels learned in some runs, not in others
-# The random policy scores -1091 on the evaluation's episode seeds; runs of this test
-# scored -125 and -146 (on the true reward PPO reaches -134 in these steps), a policy that
-# has not learned to swing up stays within ~200 of random.
+# The random policy scores -1091 on the evaluation's episode seeds; a policy that has not
+# learned to swing up stays within ~200 of random. At 32,768 steps (8 updates) 5 runs
+# scored -186, -754, -187, -133 and, once in CI, -847 (failing); at 40,960 ten runs scored
+# -152 to -231, 4-8 s longer each.
 MARGIN = 300.0
 
 
