@@ -429,10 +429,13 @@ class QueryQueue:
 
     def _ahead(self) -> set[str]:
         """The pending queries ahead of the lease limit: the newest ``offered - limit``.
-        Under the lock."""
+        Under the lock. Queries restored from the store are pending before the caller has
+        counted them in ``offered`` (a resume does so next): until then at least every
+        pending query counts as offered, so none of them is leasable past the limit."""
         if self._lease_limit is None:
             return set()
-        n = min(len(self._pending), self.offered - self._lease_limit)
+        n = min(len(self._pending),
+                max(self.offered, len(self._pending)) - self._lease_limit)
         return set(itertools.islice(reversed(self._pending), n)) if n > 0 else set()
 
     def _add(self, query: Query) -> None:
