@@ -45,7 +45,7 @@ from hypothesis.stateful import (  # noqa: E402
 )
 
 from prefdist.labels.store import LabelStore  # noqa: E402
-from prefdist.queries.queue import QueryQueue  # noqa: E402
+from prefdist.queries.queue import LEASES_AT_CLOSE, QueryQueue  # noqa: E402
 from prefdist.services.auth import Identity, Role, TokenTable, metadata  # noqa: E402
 from prefdist.services.labeling import LabelingServicer  # noqa: E402
 from prefdist.services.server import ServerConfig, ServiceHost  # noqa: E402
@@ -305,10 +305,30 @@ class LabelingMachine(RuleBasedStateMachine):
     @rule()
     def restart(self) -> None:
         """The server stops and starts again over the same store: leases are gone; labels,
-        request ids and every query offered are kept (an answer to any of them is taken)."""
+        request ids and every query offered are kept (an answer to any of them is taken).
+        The queries under a live lease at the stop (or still held back) are held back for
+        what was left of it."""
         assert self.server is not None
         self.server.close()
         self.server = None
+        m, now = self.model, self.clock.now
+        ends = [*((q, until) for q, (_, until) in m.leases.items()), *m.held.items()]
+        m.held = {}
+        for q, until in ends:
+            if until > now and q not in m.done:
+                m.held[q] = max(m.held.get(q, 0.0), until)
+        m.leases.clear()
+        self.server = Server(self.path, self.table, self.clock)
+
+    @rule()
+    def crash(self) -> None:
+        """As :meth:`restart`, but the process dies: it leaves no record of its leases, so
+        every query offered and unanswered is held back for a lease period."""
+        assert self.server is not None
+        self.server.close()
+        self.server = None
+        with LabelStore(self.path) as store:
+            store.take_meta(LEASES_AT_CLOSE)  # what a process that never closed leaves
         m = self.model
         m.leases.clear()
         m.held = {q: self.clock.now + LEASE_SECONDS for q in m.offered - m.done}

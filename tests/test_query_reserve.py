@@ -170,7 +170,7 @@ def test_a_resume_holds_the_restored_queries_beyond_the_schedule(tmp_path: Path)
     state = before.state_dict()
     assert (state["env_steps"], state["offered"]) == (150, 7)
     assert before.request_labels(300) == 1  # after the checkpoint: due(300) = 4, 8 offered
-    before.close()  # the process dies here
+    before.close()  # the process stops here, holding no lease
 
     after = _role(tmp_path / "l.sqlite", reserve=4)
     try:
@@ -179,9 +179,11 @@ def test_a_resume_holds_the_restored_queries_beyond_the_schedule(tmp_path: Path)
         assert after.queue.offered == 8 and after.queue.pending() == 6
         counts = after.queue.counts("alice")
         assert (counts.pending, counts.ahead) == (1, 5)  # due(150) - 2 answered
-        # Withheld for a lease period as restored queries too; labels are taken meanwhile.
-        assert counts.held == 6 and after.queue.lease("alice") is None
+        # Nobody held a lease at the stop, so none is withheld: the one query due can be
+        # leased at once (after a crash it would wait a lease period), none ahead of it.
+        assert (counts.held, counts.available) == (0, 1)
         oldest = after.queue.pending_queries()[0]
+        assert after.queue.lease("alice").query == oldest and after.queue.lease("bob") is None
         _answer(after, [oldest], "b")
         assert after.request_labels(300) == 0 and after.queue.counts().pending == 1
         assert after.request_labels(1000) == 2 and after.queue.counts().ahead == 0

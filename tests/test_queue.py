@@ -13,6 +13,7 @@ from fakes import fake_segment
 from prefdist.core.types import Choice
 from prefdist.labels.store import LabelStore
 from prefdist.queries.queue import (
+    LEASES_AT_CLOSE,
     AlreadyLabeled,
     LeasedToOther,
     Query,
@@ -316,6 +317,96 @@ def test_a_restart_takes_the_answer_to_a_query_leased_before_it_exactly_once(
         clock.now = 10  # a lease period later, bob's query is offered again, as before
         assert after.lease("dave").query == q2 and after.counts("x").held == 0
         after.close()
+
+
+def test_after_a_clean_stop_only_the_queries_under_a_live_lease_are_held(
+        tmp_path: Path) -> None:
+    """A queue that closes records its live leases: the next one holds back only those,
+    for what was left of them, and leases the rest at once."""
+    path = tmp_path / "l.sqlite"
+    clock = Clock()
+    with LabelStore(path) as store:
+        before = make_queue(store, lease_seconds=10, clock=clock)
+        q1 = before.offer(fake_segment("a"), fake_segment("b"))
+        q2 = before.offer(fake_segment("c"), fake_segment("d"))
+        q3 = before.offer(fake_segment("e"), fake_segment("f"))
+        assert before.lease("alice").query == q1 and before.lease("bob").query == q2
+        clock.now = 6  # alice's lease has 4 s left; bob's lease was given back
+        before.release(q2.id, "bob")
+        before.close()
+    clock.now = 100  # another process: its own clock
+    with LabelStore(path) as store:
+        after = make_queue(store, lease_seconds=10, clock=clock, hold_restored_seconds=10)
+        assert after.restored == [q1, q2, q3]
+        assert after.counts("dave") == QueueCounts(3, 0, 2, held=1)
+        assert after.lease("dave").query == q2 and after.lease("dave").query == q3
+        assert after.lease("dave") is None  # alice may still be answering q1
+        assert 3 < after.seconds_until_a_lease_ends() <= 4  # ... for 4 s more
+        after.submit(q1.id, Choice.LEFT, "alice", "r1", "human")  # ... and it is taken
+        after.close()
+
+
+def test_a_crash_after_a_clean_start_holds_every_restored_query(tmp_path: Path) -> None:
+    """The record is taken as it is read, so a process that then dies is not mistaken
+    for one that closed; a store changed since the record was written holds every query."""
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        first = make_queue(store, lease_seconds=10)
+        q1 = first.offer(fake_segment("a"), fake_segment("b"))
+        first.close()
+    with LabelStore(path) as store:
+        second = make_queue(store, lease_seconds=10, hold_restored_seconds=10)
+        assert second.lease("alice").query == q1  # nothing was leased at the close
+        assert store.get_meta(LEASES_AT_CLOSE) is None  # taken: a crash leaves no record
+        # (the process dies here: its queue is never closed)
+    with LabelStore(path) as store:
+        third = make_queue(store, lease_seconds=10, hold_restored_seconds=10)
+        assert third.counts("bob").held == 1 and third.lease("bob") is None
+        third.close()
+    with LabelStore(path) as store:
+        store.put_segments([fake_segment("g"), fake_segment("h")])
+        store.add_comparison(left_id="g", right_id="h", choice=Choice.LEFT, labeler="x",
+                             source="human", request_id="other-program")  # another program
+        fourth = make_queue(store, lease_seconds=10, hold_restored_seconds=10)
+        assert fourth.counts("bob").held == 1  # the record no longer describes the store
+        fourth.close()
+    second.close()
+
+
+def test_a_restored_query_still_held_at_a_second_stop_stays_held(tmp_path: Path) -> None:
+    """Crash, restart, a clean stop within the hold, restart: the old holder's time left is
+    carried over the second restart instead of being lost or starting again."""
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        before = make_queue(store, lease_seconds=10)
+        q1 = before.offer(fake_segment("a"), fake_segment("b"))
+        assert before.lease("alice").query == q1
+        # dies: no record
+    clock = Clock()
+    with LabelStore(path) as store:
+        middle = make_queue(store, lease_seconds=10, clock=clock, hold_restored_seconds=10)
+        assert middle.counts("bob").held == 1
+        clock.now = 7
+        middle.close()
+    with LabelStore(path) as store:
+        after = make_queue(store, lease_seconds=10, clock=clock, hold_restored_seconds=10)
+        assert after.counts("bob").held == 1 and 2 < after.seconds_until_a_lease_ends() <= 3
+        clock.now = 10
+        assert after.lease("bob").query == q1
+        after.close()
+    before.close()
+
+
+def test_an_unreadable_close_record_holds_every_restored_query(tmp_path: Path) -> None:
+    path = tmp_path / "l.sqlite"
+    with LabelStore(path) as store:
+        first = make_queue(store, lease_seconds=10)
+        first.offer(fake_segment("a"), fake_segment("b"))
+        first.close()
+        store.set_meta(LEASES_AT_CLOSE, '{"held": [1, 2]')
+        second = make_queue(store, lease_seconds=10, hold_restored_seconds=10)
+        assert second.counts("bob").held == 1
+        second.close()
 
 
 def test_a_restart_keeps_the_labels_a_query_has(tmp_path: Path) -> None:

@@ -173,14 +173,16 @@ def test_a_query_offered_after_the_checkpoint_and_leased_at_the_crash_is_trained
     leases = [before.queue.lease("alice") for _ in range(4)]
     held = leases[-1].query  # the 4th offered: after the checkpoint
     assert held == offered[3]
-    before.close()  # the process dies here, alice's leases with it
+    before.close()  # the process stops here, alice's leases with it (the store notes them)
 
     after, _ = tiny_reward_role(tmp_path / "l.sqlite", budget=6)
     try:
         assert after.load_state_dict(state) == 0
         assert after.queue.offered == 6  # the schedule counts the queries stored after it
         assert [q.id for q in after.queue.pending_queries()] == [q.id for q in offered]
-        assert after.queue.lease("bob") is None  # withheld for their old holders a while
+        # alice's four are withheld for her a while; the two nobody leased are not
+        assert [after.queue.lease("bob").query for _ in range(2)] == offered[4:]
+        assert after.queue.lease("bob") is None
         assert len(after.queries.buffer) == 0
         record = after.queue.submit(held.id, Choice.LEFT, "alice", "late", "human")
         assert (record.left_id, record.right_id) == (held.left_id, held.right_id)

@@ -983,6 +983,15 @@ class LabelStore:
             row = conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return default if row is None else row[0]
 
+    def take_meta(self, key: str) -> str | None:
+        """A meta key's value, deleted in the same transaction (None if it was not set): a
+        record meant to be read once, by the next process over the store."""
+        with self._transaction() as conn:
+            row = conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+            if row is not None:
+                conn.execute("DELETE FROM meta WHERE key = ?", (key,))
+        return None if row is None else row[0]
+
 
 # ---------------------------------------------------------------------------------- helpers
 

@@ -24,9 +24,14 @@ same rules:
   always be trained on. A queue opened over a store offers again, under their ids, every
   stored query that still lacks labels (with the labels it has), so an answer to any query
   ever offered is accepted after a crash and restart. Leases do not survive a restart; so
-  that a labeler who held one at the crash can still answer, the restored queries may be
-  withheld from new leases for a while (``hold_restored_seconds``), normally one lease
-  period: every lease granted before the crash has ended by then.
+  that a labeler who held one can still answer, restored queries may be withheld from new
+  leases for a while (``hold_restored_seconds``, normally one lease period). A queue that
+  is closed records in the store the queries under a live lease at that moment (and those
+  still withheld), each with the time left to it; the next queue over the store withholds
+  only those, for that time, so after a clean stop the other queries can be leased at once.
+  Without that record (a crash), or with one the store has moved on from, every restored
+  query is withheld for the whole period: every lease granted before the crash has ended by
+  then.
 - A run may offer queries ahead of its label schedule, so that their clips are drawn before
   anyone asks, and still hand them out only when the schedule owes them: with a lease limit
   (:meth:`QueryQueue.set_lease_limit`) only the first ``limit`` queries offered (answered
@@ -49,8 +54,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import json
+import logging
 import math
 import queue as queue_module
+import sqlite3
 import threading
 import time
 import uuid
@@ -67,6 +75,10 @@ from prefdist.labels.store import (
     OpenQuery,
     QueryRecord,
 )
+
+# The meta key of the record a closing queue leaves for the next one (see the docstring).
+LEASES_AT_CLOSE = "leases_at_close"
+_log = logging.getLogger(__name__)
 
 # A submission batch is capped so that one huge burst cannot hold the store's lock for long.
 _MAX_BATCH = 512
@@ -244,7 +256,8 @@ class QueryQueue:
         self._lease_limit: int | None = None  # set_lease_limit(); None: no limit
         # The queries restored from the store (see the module docstring), oldest first.
         self.restored: list[Query] = self._reopen(store.open_queries(labels_per_query),
-                                                  hold_restored_seconds)
+                                                  hold_restored_seconds,
+                                                  held_at_close=self._take_close_record())
 
     # -- offering ----------------------------------------------------------------------------
     def offer(self, left: Segment, right: Segment, disagreement: float = float("nan")) -> Query:
@@ -374,12 +387,54 @@ class QueryQueue:
         restored = self._reopen(opened, self._hold_seconds, front=True)
         self.restored += [q for q in restored if q.id in by_id]
 
-    def _reopen(self, opened: list[OpenQuery], hold_seconds: float,
-                front: bool = False) -> list[Query]:
+    def _take_close_record(self) -> dict[str, float] | None:
+        """The record the last queue over the store left as it closed: the queries it had
+        under a live lease or withheld, each with the wall-clock time it was held until.
+        None where there is none (the last process died) or the store has changed since
+        (another program wrote to it): then every restored query is held. Deleted as it is
+        read, so a crash of this process is never taken for a clean close."""
+        text = self.store.take_meta(LEASES_AT_CLOSE)
+        if text is None:
+            return None
+        try:
+            record = json.loads(text)
+            position = [self.store.last_query_seq(), self.store.comparison_count()]
+            if record["position"] != position:
+                return None
+            return {str(qid): float(until) for qid, until in record["held"].items()}
+        except (ValueError, TypeError, KeyError, AttributeError) as e:
+            _log.warning("the label store's record of the leases at the last close cannot "
+                         "be read (%s): every query offered before is held back", e)
+            return None
+
+    def _record_leases_at_close(self) -> None:
+        """For the next queue over the store: the pending queries under a live lease or
+        still withheld now, with the wall-clock time each is held until (what is left of it
+        on this queue's clock, from now)."""
+        with self._lock:
+            now, wall = self.clock(), time.time()
+            held: dict[str, float] = {}
+            ends = [(qid, entry.expires_at) for qid, entry in self._leases.items()]
+            for qid, until in [*ends, *self._held.items()]:
+                if until > now and qid in self._pending:
+                    held[qid] = max(held.get(qid, 0.0), wall + (until - now))
+        try:  # the writer thread has stopped: nothing of this queue's moves the position
+            position = [self.store.last_query_seq(), self.store.comparison_count()]
+            self.store.set_meta(LEASES_AT_CLOSE, json.dumps({"held": held,
+                                                              "position": position}))
+        except (sqlite3.Error, ValueError) as e:  # e.g. the store was closed first
+            _log.warning("could not record the live leases in the label store (%s): the "
+                         "next start holds back every query offered before", e)
+
+    def _reopen(self, opened: list[OpenQuery], hold_seconds: float, front: bool = False,
+                held_at_close: dict[str, float] | None = None) -> list[Query]:
         """Queue stored queries again with the labels they have, withheld from new leases
-        for ``hold_seconds`` (at the front of the pool with ``front``); returns them."""
+        for ``hold_seconds`` (at the front of the pool with ``front``); returns them. With
+        ``held_at_close`` (see :meth:`_take_close_record`) only the queries in it are
+        withheld, until the wall-clock time it gives (``hold_seconds`` at most)."""
         self._hold_seconds = hold_seconds
-        until = self.clock() + hold_seconds
+        now, wall = self.clock(), time.time()
+        until = now + hold_seconds
         restored = []
         with self._lock:
             for item in reversed(opened) if front else opened:
@@ -397,7 +452,10 @@ class QueryQueue:
                     self._pending.move_to_end(query.id, last=False)
                     self._free.move_to_end(query.id, last=False)
                 if hold_seconds > 0:
-                    self._held[query.id] = until
+                    if held_at_close is None:
+                        self._held[query.id] = until
+                    elif (left := held_at_close.get(query.id, wall) - wall) > 0:
+                        self._held[query.id] = now + min(hold_seconds, left)
                 for record in item.labels:
                     self._labeled_by.setdefault(query.id, set()).add(record.labeler)
                     self._choices.setdefault(query.id, []).append(record.choice)
@@ -924,3 +982,4 @@ class QueryQueue:
             self._closed = True
         self._inbox.put(None)
         self._committer.join()
+        self._record_leases_at_close()

@@ -103,9 +103,10 @@ class QuerySource:
                  seed: int, on_label: Callable[[ComparisonRecord], None],
                  hold_restored: bool = True) -> None:
         """``hold_restored``: queries that an earlier process offered and nobody answered
-        are withheld from new leases for one lease period, so that the labelers who held
-        them when it died can still answer (False where no labeler outlives the process:
-        the in-process oracle)."""
+        are withheld from new leases while their labelers may still answer: those leased
+        at a graceful stop for what was left of the lease, every one for a lease period
+        after a crash (False where no labeler outlives the process: the in-process
+        oracle)."""
         self.config = config
         self.schedule = schedule
         self.buffer = SegmentBuffer(config.buffer_capacity)

@@ -31,8 +31,9 @@ parent process that asked for port 0 can connect (a graceful stop removes it; a 
 server leaves it behind). It serves until SIGTERM or SIGINT, then stops gracefully: calls in
 flight finish, submitted labels are committed, the store closes. Queries are carried over a
 restart, as in a run: every query it offered and nobody answered is offered again under its
-id (withheld from new leases for one lease period, for the labelers who held it), so a label
-for it is accepted; a resubmitted request id that was stored gets the stored label.
+id, so a label for it is accepted (those leased at a graceful stop are withheld from new
+leases for what was left of the lease, every one for a lease period after a crash: their
+holders may still answer); a resubmitted request id that was stored gets the stored label.
 """
 
 from __future__ import annotations
