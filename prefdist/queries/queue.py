@@ -398,14 +398,18 @@ class QueryQueue:
             return None
         try:
             record = json.loads(text)
-            position = [self.store.last_query_seq(), self.store.comparison_count()]
-            if record["position"] != position:
+            if record["position"] != self._store_position():
                 return None
             return {str(qid): float(until) for qid, until in record["held"].items()}
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             _log.warning("the label store's record of the leases at the last close cannot "
                          "be read (%s): every query offered before is held back", e)
             return None
+
+    def _store_position(self) -> list[int]:
+        """What the close record is checked against: the store's latest query seq and its
+        label count (another program's writes move one of them)."""
+        return [self.store.last_query_seq(), self.store.comparison_count()]
 
     def _record_leases_at_close(self) -> None:
         """For the next queue over the store: the pending queries under a live lease or
@@ -419,9 +423,8 @@ class QueryQueue:
                 if until > now and qid in self._pending:
                     held[qid] = max(held.get(qid, 0.0), wall + (until - now))
         try:  # the writer thread has stopped: nothing of this queue's moves the position
-            position = [self.store.last_query_seq(), self.store.comparison_count()]
-            self.store.set_meta(LEASES_AT_CLOSE, json.dumps({"held": held,
-                                                              "position": position}))
+            self.store.set_meta(LEASES_AT_CLOSE, json.dumps(
+                {"held": held, "position": self._store_position()}))
         except (sqlite3.Error, ValueError) as e:  # e.g. the store was closed first
             _log.warning("could not record the live leases in the label store (%s): the "
                          "next start holds back every query offered before", e)
